@@ -1,0 +1,514 @@
+//! Reading and writing weights: checkpoint files, format detection and key renaming, all in
+//! one place.
+//!
+//! Every module of this crate names its parameters like the PyTorch reference
+//! (`blocks.0.attn.qkv.weight`), so a file in that layout loads with no renaming; Linear
+//! weights are stored `[out, in]` as PyTorch does and LayerNorm as `weight`/`bias` (burn's
+//! own `[in, out]` / `gamma`/`beta` are translated by burn-store's PyTorch adapters).
+//!
+//! DINOv2 checkpoints come in three layouts, detected from their key names:
+//! - **torch-hub** (`facebookresearch/dinov2`): `cls_token`, `pos_embed`, `patch_embed.proj`,
+//!   `blocks.N.{norm1,attn.qkv,attn.proj,ls1.gamma,norm2,mlp.fc1,mlp.fc2,ls2.gamma}`, `norm`;
+//!   saved with block chunks the blocks are `blocks.C.N.*`.
+//! - **timm**: the same names (un-chunked).
+//! - **Hugging Face `Dinov2Model`**: `embeddings.*`, `encoder.layer.N.attention.attention.
+//!   {query,key,value}` (transformers 5: `attention.{q,k,v}_proj`), `layer_scale1.lambda1`,
+//!   `layernorm`, optionally under `dinov2.`; q/k/v are concatenated into `qkv`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+use std::io::Write;
+use std::path::Path;
+use std::str::FromStr;
+
+use burn::module::Module;
+use burn::prelude::*;
+use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, bridge};
+
+use crate::error::{NnError, Result};
+use crate::vit::{Vit, VitConfig};
+
+/// A tensor read from a checkpoint, converted to f32, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawTensor {
+    /// Dimensions.
+    pub shape: Vec<usize>,
+    /// Elements, row-major.
+    pub data: Vec<f32>,
+}
+
+/// A checkpoint's tensors by name.
+pub type TensorMap = BTreeMap<String, RawTensor>;
+
+/// Reads every floating-point tensor of a `.safetensors` or PyTorch `.pth`/`.pt` file
+/// (told apart by their first bytes), converting f16/bf16/f64 to f32.
+pub fn read_tensors(path: &Path) -> Result<TensorMap> {
+    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
+    // PyTorch's zip container starts with "PK"; the legacy pickle format with 0x80.
+    if bytes.starts_with(b"PK") || bytes.first() == Some(&0x80) {
+        read_pytorch(path)
+    } else {
+        read_safetensors_bytes(&bytes).map_err(|e| match e {
+            NnError::Format(msg) => NnError::Format(format!("{}: {msg}", path.display())),
+            other => other,
+        })
+    }
+}
+
+/// Reads the tensors of a safetensors buffer.
+pub fn read_safetensors_bytes(bytes: &[u8]) -> Result<TensorMap> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| NnError::Format(format!("not a safetensors file: {e}")))?;
+    let mut out = TensorMap::new();
+    for (name, view) in st.tensors() {
+        let data = match to_f32(view.dtype(), view.data()) {
+            Some(d) => d,
+            None => continue, // integer buffers (e.g. step counters) are not weights
+        };
+        out.insert(name, RawTensor { shape: view.shape().to_vec(), data });
+    }
+    Ok(out)
+}
+
+/// Reads the `__metadata__` string map of a safetensors file.
+pub fn read_safetensors_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| NnError::Format(format!("{}: not a safetensors file: {e}", path.display())))?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
+fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
+    use safetensors::Dtype as D;
+    Some(match dtype {
+        D::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        D::F64 => data
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        D::F16 => data
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        D::BF16 => data
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        _ => return None,
+    })
+}
+
+fn read_pytorch(path: &Path) -> Result<TensorMap> {
+    use burn::store::pytorch_reader::{DType as P, PytorchReader};
+    let reader = PytorchReader::new(path)
+        .map_err(|e| NnError::Format(format!("{}: cannot read PyTorch file: {e}", path.display())))?;
+    let mut out = TensorMap::new();
+    for (name, tensor) in reader.tensors() {
+        let bytes = tensor
+            .read()
+            .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
+        let data: Vec<f32> = match tensor.dtype() {
+            P::F32 => bytes.chunks_exact(4).map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            P::F64 => bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes")) as f32)
+                .collect(),
+            P::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_ne_bytes([c[0], c[1]]).to_f32()).collect(),
+            P::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_ne_bytes([c[0], c[1]]).to_f32()).collect(),
+            _ => continue,
+        };
+        out.insert(name.clone(), RawTensor { shape: tensor.shape().to_vec(), data });
+    }
+    Ok(out)
+}
+
+/// Layout of a DINOv2 checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VitFormat {
+    /// Official torch-hub names (block chunks allowed).
+    TorchHub,
+    /// timm names (same as torch-hub).
+    Timm,
+    /// Hugging Face `Dinov2Model` names.
+    HuggingFace,
+}
+
+impl fmt::Display for VitFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            VitFormat::TorchHub => "torchhub",
+            VitFormat::Timm => "timm",
+            VitFormat::HuggingFace => "hf",
+        })
+    }
+}
+
+impl FromStr for VitFormat {
+    type Err = NnError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "torchhub" | "hub" => Ok(VitFormat::TorchHub),
+            "timm" => Ok(VitFormat::Timm),
+            "hf" | "huggingface" => Ok(VitFormat::HuggingFace),
+            _ => Err(NnError::Config(format!("unknown weight format `{s}` (auto, torchhub, timm, hf)"))),
+        }
+    }
+}
+
+/// Strips a prefix shared by every key (`dinov2.`, `module.`, `backbone.`, `model.`).
+fn strip_common_prefix(map: TensorMap) -> TensorMap {
+    for prefix in ["dinov2.", "module.", "backbone.", "model."] {
+        if !map.is_empty() && map.keys().all(|k| k.starts_with(prefix)) {
+            let stripped = map.into_iter().map(|(k, v)| (k[prefix.len()..].to_string(), v)).collect();
+            return strip_common_prefix(stripped);
+        }
+    }
+    map
+}
+
+/// Tells the layout of a DINOv2 checkpoint from its key names.
+pub fn detect_vit_format(map: &TensorMap) -> Result<VitFormat> {
+    let has = |needle: &str| map.keys().any(|k| k.contains(needle));
+    if has("embeddings.patch_embeddings") || has("encoder.layer.") {
+        Ok(VitFormat::HuggingFace)
+    } else if has("patch_embed.proj.") {
+        // timm and torch-hub share names; chunked blocks only come from the hub code.
+        Ok(if map.keys().any(|k| is_chunked_block_key(k)) || has("mask_token") {
+            VitFormat::TorchHub
+        } else {
+            VitFormat::Timm
+        })
+    } else {
+        let sample: Vec<&String> = map.keys().take(5).collect();
+        Err(NnError::Format(format!(
+            "not a DINOv2 checkpoint I know (no `patch_embed.proj` or `embeddings.patch_embeddings` keys; first keys: {sample:?})"
+        )))
+    }
+}
+
+/// `blocks.C.N.rest` (hub block chunks).
+fn is_chunked_block_key(k: &str) -> bool {
+    let mut parts = k.split('.');
+    parts.next() == Some("blocks")
+        && parts.next().is_some_and(|p| p.parse::<usize>().is_ok())
+        && parts.next().is_some_and(|p| p.parse::<usize>().is_ok())
+}
+
+/// Renames a DINOv2 checkpoint to torch-hub names, un-chunked, q/k/v fused; drops the
+/// tensors the encoder does not use (`mask_token`, a classifier `head`).
+pub fn canonical_vit_tensors(map: TensorMap, format: VitFormat) -> Result<TensorMap> {
+    let map = strip_common_prefix(map);
+    let mut out = match format {
+        VitFormat::TorchHub | VitFormat::Timm => {
+            let mut out = TensorMap::new();
+            for (k, v) in map {
+                let k = if is_chunked_block_key(&k) {
+                    // blocks.C.N.rest -> blocks.N.rest (N is already the global index)
+                    let rest: Vec<&str> = k.splitn(3, '.').collect();
+                    format!("blocks.{}", rest[2])
+                } else {
+                    k
+                };
+                out.insert(k, v);
+            }
+            out
+        }
+        VitFormat::HuggingFace => hf_to_hub(map)?,
+    };
+    if out.keys().any(|k| k.starts_with("register_tokens") || k.contains("embeddings.register_tokens")) {
+        return Err(NnError::Format(
+            "DINOv2 with registers (`register_tokens`) is not supported by this encoder".into(),
+        ));
+    }
+    out.retain(|k, _| k != "mask_token" && !k.starts_with("head."));
+    Ok(out)
+}
+
+fn take(map: &mut TensorMap, key: &str) -> Result<RawTensor> {
+    map.remove(key)
+        .ok_or_else(|| NnError::MissingKey { key: key.to_string(), format: "hf".into() })
+}
+
+/// Hugging Face names → torch-hub names.
+fn hf_to_hub(mut map: TensorMap) -> Result<TensorMap> {
+    let mut out = TensorMap::new();
+    for (src, dst) in [
+        ("embeddings.cls_token", "cls_token"),
+        ("embeddings.position_embeddings", "pos_embed"),
+        ("embeddings.patch_embeddings.projection.weight", "patch_embed.proj.weight"),
+        ("embeddings.patch_embeddings.projection.bias", "patch_embed.proj.bias"),
+        ("layernorm.weight", "norm.weight"),
+        ("layernorm.bias", "norm.bias"),
+    ] {
+        out.insert(dst.to_string(), take(&mut map, src)?);
+    }
+    map.remove("embeddings.mask_token");
+    let depth = map
+        .keys()
+        .filter_map(|k| k.strip_prefix("encoder.layer.")?.split('.').next()?.parse::<usize>().ok())
+        .max()
+        .map_or(0, |n| n + 1);
+    // transformers < 5 (and the Hub's files) vs transformers 5 names of the attention.
+    let legacy = map.keys().any(|k| k.contains("attention.attention.query"));
+    for n in 0..depth {
+        let p = format!("encoder.layer.{n}.");
+        let b = format!("blocks.{n}.");
+        for kind in ["weight", "bias"] {
+            let (q, k, v, o) = if legacy {
+                ("attention.attention.query", "attention.attention.key", "attention.attention.value", "attention.output.dense")
+            } else {
+                ("attention.q_proj", "attention.k_proj", "attention.v_proj", "attention.o_proj")
+            };
+            let parts = [q, k, v]
+                .iter()
+                .map(|name| take(&mut map, &format!("{p}{name}.{kind}")))
+                .collect::<Result<Vec<_>>>()?;
+            out.insert(format!("{b}attn.qkv.{kind}"), concat_rows(&parts, &format!("{p}{q}.{kind}"))?);
+            out.insert(format!("{b}attn.proj.{kind}"), take(&mut map, &format!("{p}{o}.{kind}"))?);
+            for name in ["norm1", "norm2", "mlp.fc1", "mlp.fc2"] {
+                out.insert(format!("{b}{name}.{kind}"), take(&mut map, &format!("{p}{name}.{kind}"))?);
+            }
+        }
+        out.insert(format!("{b}ls1.gamma"), take(&mut map, &format!("{p}layer_scale1.lambda1"))?);
+        out.insert(format!("{b}ls2.gamma"), take(&mut map, &format!("{p}layer_scale2.lambda1"))?);
+    }
+    if let Some(extra) = map.keys().find(|k| !k.starts_with("pooler")) {
+        return Err(NnError::Format(format!(
+            "unexpected tensor `{extra}` in a Hugging Face DINOv2 checkpoint (SwiGLU FFN and registers are not supported)"
+        )));
+    }
+    Ok(out)
+}
+
+/// Concatenates tensors along their first axis (q, k, v → qkv).
+fn concat_rows(parts: &[RawTensor], key: &str) -> Result<RawTensor> {
+    let tail = &parts[0].shape[1..];
+    if parts.iter().any(|p| &p.shape[1..] != tail) {
+        return Err(NnError::Format(format!("`{key}`: q/k/v shapes differ")));
+    }
+    let mut shape = parts[0].shape.clone();
+    shape[0] = parts.iter().map(|p| p.shape[0]).sum();
+    let data = parts.iter().flat_map(|p| p.data.iter().copied()).collect();
+    Ok(RawTensor { shape, data })
+}
+
+/// Infers a ViT config from canonical (torch-hub-named) tensors; the head count cannot be
+/// read from shapes, so it is `num_heads` or, by DINOv2's convention, `embed_dim / 64`.
+pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<VitConfig> {
+    let get = |k: &str| {
+        map.get(k).ok_or_else(|| NnError::MissingKey { key: k.to_string(), format: "torchhub".into() })
+    };
+    let proj = get("patch_embed.proj.weight")?;
+    let pos = get("pos_embed")?;
+    if proj.shape.len() != 4 || pos.shape.len() != 3 {
+        return Err(NnError::Format("patch_embed.proj.weight must be 4-D and pos_embed 3-D".into()));
+    }
+    let (dim, channels, patch) = (proj.shape[0], proj.shape[1], proj.shape[2]);
+    let n = pos.shape[1].saturating_sub(1);
+    let grid = (n as f64).sqrt().round() as usize;
+    if grid * grid != n {
+        return Err(NnError::Format(format!("pos_embed has {n} patch positions, not a square grid")));
+    }
+    let depth = map
+        .keys()
+        .filter_map(|k| k.strip_prefix("blocks.")?.split('.').next()?.parse::<usize>().ok())
+        .max()
+        .map_or(0, |n| n + 1);
+    let fc1 = get("blocks.0.mlp.fc1.weight")?;
+    let heads = num_heads.unwrap_or((dim / 64).max(1));
+    let config = VitConfig::new(dim, depth, heads)
+        .with_patch_size(patch)
+        .with_in_channels(channels)
+        .with_pretrain_image_size(grid * patch)
+        .with_mlp_ratio(fc1.shape[0] as f64 / dim as f64);
+    config.validate()?;
+    Ok(config)
+}
+
+/// Loads DINOv2 weights into `vit`. `format = None` detects the layout from the keys; a
+/// given format that disagrees with the keys is an error.
+pub fn load_vit(vit: Vit, path: &Path, format: Option<VitFormat>) -> Result<Vit> {
+    let map = strip_common_prefix(read_tensors(path)?);
+    let detected = detect_vit_format(&map)?;
+    let format = match format {
+        None => detected,
+        Some(f) if f == detected || (f != VitFormat::HuggingFace && detected != VitFormat::HuggingFace) => f,
+        Some(f) => {
+            return Err(NnError::Format(format!(
+                "{}: --format {f} given, but the keys are in {detected} layout",
+                path.display()
+            )));
+        }
+    };
+    let map = canonical_vit_tensors(map, format)?;
+    apply_tensors(vit, &map, &format.to_string(), true)
+}
+
+/// Loads a `.safetensors`/`.pth` DINOv2 checkpoint and builds the encoder it describes.
+pub fn vit_from_file(
+    path: &Path,
+    format: Option<VitFormat>,
+    num_heads: Option<usize>,
+    device: &Device,
+) -> Result<(VitConfig, Vit)> {
+    let map = strip_common_prefix(read_tensors(path)?);
+    let detected = detect_vit_format(&map)?;
+    let canonical = canonical_vit_tensors(map, format.unwrap_or(detected))?;
+    let config = infer_vit_config(&canonical, num_heads)?;
+    let vit = load_vit(config.init(device), path, format)?;
+    Ok((config, vit))
+}
+
+/// Expected tensors of a module, PyTorch names and `[out, in]` shapes.
+pub fn module_tensor_shapes<M: Module>(module: &M) -> BTreeMap<String, Vec<usize>> {
+    module
+        .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
+        .into_iter()
+        .map(|t| (t.name.clone(), t.shape.to_vec()))
+        .collect()
+}
+
+/// Copies `map` (PyTorch names and layouts) into `module`'s parameters. Every parameter must
+/// be present with its exact shape; a missing one or a wrong shape is an error naming the key.
+/// With `strict`, a tensor in `map` that the module lacks is an error too.
+pub fn apply_tensors<M: Module>(mut module: M, map: &TensorMap, format: &str, strict: bool) -> Result<M> {
+    let expected = module_tensor_shapes(&module);
+    for (key, shape) in &expected {
+        match map.get(key) {
+            None => return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() }),
+            Some(t) if &t.shape != shape => {
+                return Err(NnError::ShapeMismatch {
+                    key: key.clone(),
+                    expected: shape.clone(),
+                    found: t.shape.clone(),
+                });
+            }
+            Some(_) => {}
+        }
+    }
+    if strict {
+        if let Some(extra) = map.keys().find(|k| !expected.contains_key(*k)) {
+            return Err(NnError::Format(format!(
+                "checkpoint tensor `{extra}` ({format}) has no place in the model; wrong model size or format?"
+            )));
+        }
+    }
+    let tensors = expected
+        .keys()
+        .map(|key| {
+            let t = &map[key];
+            bridge::from_data(TensorData::new(t.data.clone(), t.shape.clone()), key.clone(), None)
+        })
+        .collect();
+    let result = module.apply(tensors, None, Some(Box::new(PyTorchToBurnAdapter)), true);
+    if let Some(err) = result.errors.first() {
+        return Err(NnError::Format(format!("loading weights: {err}")));
+    }
+    if let Some((missing, _)) = result.missing.first() {
+        return Err(NnError::MissingKey { key: missing.clone(), format: format.to_string() });
+    }
+    Ok(module)
+}
+
+/// The module's parameters as PyTorch-named, PyTorch-laid-out f32 tensors.
+pub fn module_tensors<M: Module>(module: &M) -> Result<TensorMap> {
+    let mut out = TensorMap::new();
+    for t in module.collect(None, Some(Box::new(BurnToPyTorchAdapter)), true) {
+        let name = t.name.clone();
+        let data = bridge::into_data(t).map_err(|e| NnError::Format(format!("reading `{name}`: {e}")))?;
+        let shape = data.shape().to_vec();
+        let data = data
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| NnError::Format(format!("reading `{name}`: {e:?}")))?;
+        out.insert(name, RawTensor { shape, data });
+    }
+    Ok(out)
+}
+
+/// Writes tensors (and string metadata) as a safetensors file, atomically: temp file, fsync,
+/// rename — an interrupted write never leaves a half-written file under `path`.
+pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: HashMap<String, String>) -> Result<()> {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone()))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(k, b, s)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (k.clone(), v))
+                .map_err(|e| NnError::Format(format!("tensor `{k}`: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let meta = (!metadata.is_empty()).then_some(metadata);
+    let buffer = safetensors::serialize(views, &meta)
+        .map_err(|e| NnError::Format(format!("serialising {}: {e}", path.display())))?;
+    write_atomic(path, &buffer)
+}
+
+/// Writes `bytes` to `path` through a temporary sibling file, fsynced, then renamed.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    result.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        NnError::io(path, e)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(shape: &[usize]) -> RawTensor {
+        RawTensor { shape: shape.to_vec(), data: vec![0.0; shape.iter().product()] }
+    }
+
+    #[test]
+    fn detects_formats_and_prefixes() {
+        let mut hf = TensorMap::new();
+        hf.insert("dinov2.embeddings.patch_embeddings.projection.weight".into(), t(&[2, 3, 14, 14]));
+        assert_eq!(detect_vit_format(&strip_common_prefix(hf)).unwrap(), VitFormat::HuggingFace);
+        let mut hub = TensorMap::new();
+        hub.insert("patch_embed.proj.weight".into(), t(&[2, 3, 14, 14]));
+        assert_eq!(detect_vit_format(&hub).unwrap(), VitFormat::Timm);
+        hub.insert("blocks.1.3.norm1.weight".into(), t(&[2]));
+        assert_eq!(detect_vit_format(&hub).unwrap(), VitFormat::TorchHub);
+        let c = canonical_vit_tensors(hub, VitFormat::TorchHub).unwrap();
+        assert!(c.contains_key("blocks.3.norm1.weight"));
+        let mut other = TensorMap::new();
+        other.insert("fc.weight".into(), t(&[2, 2]));
+        assert!(detect_vit_format(&other).is_err());
+    }
+
+    #[test]
+    fn hf_missing_value_projection_is_named() {
+        let mut hf = TensorMap::new();
+        for k in [
+            "embeddings.cls_token",
+            "embeddings.position_embeddings",
+            "embeddings.patch_embeddings.projection.weight",
+            "embeddings.patch_embeddings.projection.bias",
+            "layernorm.weight",
+            "layernorm.bias",
+            "encoder.layer.0.attention.attention.query.weight",
+            "encoder.layer.0.attention.attention.key.weight",
+        ] {
+            hf.insert(k.into(), t(&[2]));
+        }
+        let err = canonical_vit_tensors(hf, VitFormat::HuggingFace).unwrap_err().to_string();
+        assert!(err.contains("encoder.layer.0.attention.attention.value.weight"), "{err}");
+    }
+}

@@ -1,0 +1,16 @@
+//! Models for VIP (Vision Instructed Pre-training, ICML 2025) in burn.
+//!
+//! - [`vit`]: the DINOv2 ViT encoder; [`import`]: checkpoint formats and key renaming.
+//! - [`loss`]: the Laplace NLL of paper Eq. 1 and its L1 ablation.
+//! - [`policy`]: the one interface trainers and evaluators use; [`policies`]: VIRT and the
+//!   ACT, Diffusion Policy and ConvMLP baselines.
+//! - [`checkpoint`]: safetensors weights + JSON config + normalisation stats.
+//!
+//! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
+
+pub mod error;
+pub mod import;
+pub mod loss;
+pub mod vit;
+
+pub use error::{NnError, Result};

@@ -1,0 +1,99 @@
+//! DINOv2 forward parity against committed fixtures from `tests/fixtures/gen_dinov2.py`
+//! (Hugging Face transformers `Dinov2Model` and the official torch-hub forward).
+
+use std::path::PathBuf;
+
+use burn::prelude::*;
+use vip_nn::import::{self, RawTensor, VitFormat};
+use vip_nn::vit::VitConfig;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+fn io() -> import::TensorMap {
+    import::read_tensors(&fixture("dinov2_tiny_io.safetensors")).unwrap()
+}
+
+fn tiny(offset: f64) -> VitConfig {
+    VitConfig::new(24, 2, 2).with_pretrain_image_size(56).with_interpolate_offset(offset)
+}
+
+fn to_tensor4(t: &RawTensor, d: &Device) -> Tensor<4> {
+    let s: [usize; 4] = t.shape.clone().try_into().unwrap();
+    Tensor::from_data(TensorData::new(t.data.clone(), s), d)
+}
+
+/// max |a - b| / max |b|
+fn rel_err(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+    got.iter().zip(want).fold(0f32, |m, (a, b)| m.max((a - b).abs())) / scale
+}
+
+fn check(weights: &str, format: Option<VitFormat>, offset: f64, prefix: &str) {
+    let d = Device::flex();
+    let vit = import::load_vit(tiny(offset).init(&d), &fixture(weights), format).unwrap();
+    let io = io();
+    for case in ["a", "b"] {
+        let x = to_tensor4(&io[&format!("input_{case}")], &d);
+        let want = &io[&format!("{prefix}_{case}")];
+        let got = vit.forward(x);
+        assert_eq!(got.dims().to_vec(), want.shape);
+        let got = got.into_data().try_into_vec::<f32>().unwrap();
+        let err = rel_err(&got, &want.data);
+        assert!(err < 1e-4, "{weights} case {case}: relative error {err}");
+    }
+}
+
+#[test]
+fn hf_dinov2_matches_transformers() {
+    check("dinov2_tiny_hf.safetensors", None, 0.0, "hf");
+    check("dinov2_tiny_hf.safetensors", Some(VitFormat::HuggingFace), 0.0, "hf");
+}
+
+#[test]
+fn timm_layout_matches_torch_hub_forward() {
+    check("dinov2_tiny_timm.safetensors", None, 0.1, "hub");
+    check("dinov2_tiny_timm.safetensors", Some(VitFormat::Timm), 0.1, "hub");
+}
+
+#[test]
+fn chunked_hub_pth_matches_torch_hub_forward() {
+    check("dinov2_tiny_hub.pth", None, 0.1, "hub");
+    check("dinov2_tiny_hub.pth", Some(VitFormat::TorchHub), 0.1, "hub");
+}
+
+#[test]
+fn interpolation_offset_is_what_separates_hub_from_hf() {
+    // Same weights, HF resize rule: must match HF's outputs, not the hub's.
+    check("dinov2_tiny_timm.safetensors", None, 0.0, "hf");
+}
+
+#[test]
+fn config_inferred_from_weights() {
+    let (config, _) = import::vit_from_file(&fixture("dinov2_tiny_hf.safetensors"), None, Some(2), &Device::flex()).unwrap();
+    assert_eq!(config, tiny(0.1));
+}
+
+#[test]
+fn wrong_format_flag_is_refused() {
+    let err = import::load_vit(tiny(0.1).init(&Device::flex()), &fixture("dinov2_tiny_hf.safetensors"), Some(VitFormat::TorchHub))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("hf layout"), "{err}");
+}
+
+#[test]
+fn wrong_model_size_names_the_key_and_shapes() {
+    // ViT with 3 blocks and width 24 against a 2-block checkpoint: the first missing block.
+    let d = Device::flex();
+    let err = import::load_vit(VitConfig::new(24, 3, 2).with_pretrain_image_size(56).init(&d), &fixture("dinov2_tiny_timm.safetensors"), None)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("blocks.2."), "{err}");
+    let err = import::load_vit(VitConfig::new(48, 2, 2).with_pretrain_image_size(56).init(&d), &fixture("dinov2_tiny_hf.safetensors"), None)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("blocks.0.attn.proj.bias") && err.contains("[24]") && err.contains("[48]"), "{err}");
+}
