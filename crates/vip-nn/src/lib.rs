@@ -9,6 +9,7 @@
 //! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
 
 pub mod error;
+pub mod gradcheck;
 pub mod import;
 pub mod loss;
 pub mod vit;

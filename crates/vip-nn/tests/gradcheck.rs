@@ -1,0 +1,60 @@
+//! Finite-difference gradient checks (f64 on flex) of the loss and one block of each model.
+
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use vip_nn::gradcheck::{check_input_gradient, check_param_gradients, f64_device};
+use vip_nn::loss::laplace_nll;
+use vip_nn::vit::BlockConfig;
+
+const TOL: f64 = 1e-5;
+
+/// A fixed random projection so that a block's output becomes a scalar loss.
+fn project3(y: Tensor<3>, seed: u64) -> Tensor<1> {
+    let d = y.device();
+    d.seed(seed);
+    let w = Tensor::<3>::random(y.shape(), Distribution::Normal(0.0, 1.0), &d);
+    (y * w).sum()
+}
+
+#[test]
+fn f64_device_is_f64() {
+    let d = f64_device();
+    assert_eq!(Tensor::<1>::zeros([2], &d).dtype(), burn::tensor::DType::F64);
+}
+
+#[test]
+fn laplace_nll_gradients() {
+    let d = f64_device();
+    d.seed(1);
+    let target = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &d);
+    let pred = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &d);
+    let log_sigma = Tensor::<2>::random([2, 4], Distribution::Uniform(-1.0, 1.0), &d);
+    let valid = Tensor::<2>::from_data(TensorData::new(vec![1.0f64, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0], [2, 4]), &d);
+    let (t, ls, v) = (target.clone(), log_sigma.clone(), valid.clone());
+    let r = check_input_gradient(pred.clone(), |p| laplace_nll(p, ls.clone(), t.clone(), v.clone()), 20, 1e-6, 2);
+    assert!(r.max_rel_err < TOL, "d/d pred: {r:?}");
+    let r = check_input_gradient(log_sigma, |s| laplace_nll(pred.clone(), s, target.clone(), valid.clone()), 8, 1e-6, 3);
+    assert!(r.max_rel_err < TOL, "d/d log_sigma: {r:?}");
+}
+
+#[test]
+fn vit_block_gradients() {
+    let d = f64_device();
+    d.seed(4);
+    let block = BlockConfig::new(8, 2, 16).with_layer_scale_init(0.7).init(&d);
+    let x = Tensor::<3>::random([2, 5, 8], Distribution::Normal(0.0, 1.0), &d);
+    let xi = x.clone();
+    let r = check_param_gradients(&block, |b| project3(b.forward(xi.clone()), 9), 30, 1e-6, 5);
+    assert!(r.max_rel_err < TOL, "params: {r:?}");
+    let r = check_input_gradient(x, |x| project3(block.forward(x), 9), 10, 1e-6, 6);
+    assert!(r.max_rel_err < TOL, "input: {r:?}");
+}
+
+#[test]
+fn gradcheck_detects_a_wrong_gradient() {
+    // d/dx of detach(x)·x as autodiff sees it is x; the true derivative of x² is 2x.
+    let d = f64_device();
+    let x = Tensor::<1>::from_data(TensorData::new(vec![1.0f64, -2.0, 3.0], [3]), &d);
+    let r = check_input_gradient(x, |x| (x.clone().detach() * x).sum(), 3, 1e-6, 0);
+    assert!((r.max_rel_err - 0.5).abs() < 1e-6, "{r:?}");
+}
