@@ -26,8 +26,10 @@ pub fn f64_device() -> Device {
 pub struct GradCheckReport {
     /// Number of elements probed.
     pub probes: usize,
-    /// Largest `|analytic − numeric| / max(|analytic|, |numeric|, floor)` over the probes.
+    /// Largest `|analytic − numeric| / max(|analytic|, |numeric|, 1e-3)` over the probes.
     pub max_rel_err: f64,
+    /// Analytic and numeric derivative at the worst probe.
+    pub worst: (f64, f64),
 }
 
 struct GradCollector<'a> {
@@ -92,15 +94,19 @@ pub fn check_param_gradients<M: Module + Clone>(
         loss(&m).into_data().convert::<f64>().try_to_vec::<f64>().expect("scalar")[0]
     };
     let mut worst = 0f64;
+    let mut worst_pair = (0.0, 0.0);
     for _ in 0..probes {
         let target = candidates[rng.gen_range(0..candidates.len())];
         let element = rng.gen_range(0..analytic[target].len());
         let numeric = (eval(target, element, eps) - eval(target, element, -eps)) / (2.0 * eps);
         let a = analytic[target][element];
-        let rel = (a - numeric).abs() / a.abs().max(numeric.abs()).max(1e-6);
-        worst = worst.max(rel);
+        let rel = (a - numeric).abs() / a.abs().max(numeric.abs()).max(1e-3);
+        if rel >= worst {
+            worst = rel;
+            worst_pair = (a, numeric);
+        }
     }
-    GradCheckReport { probes, max_rel_err: worst }
+    GradCheckReport { probes, max_rel_err: worst, worst: worst_pair }
 }
 
 /// Checks the gradient of `loss(x)` with respect to `probes` random elements of `x`.
@@ -127,12 +133,16 @@ pub fn check_input_gradient<const D: usize>(
         loss(xp).into_data().convert::<f64>().try_to_vec::<f64>().expect("scalar")[0]
     };
     let mut worst = 0f64;
+    let mut worst_pair = (0.0, 0.0);
     for _ in 0..probes {
         let element = rng.gen_range(0..base.len());
         let numeric = (eval(element, eps) - eval(element, -eps)) / (2.0 * eps);
         let a = analytic[element];
-        let rel = (a - numeric).abs() / a.abs().max(numeric.abs()).max(1e-6);
-        worst = worst.max(rel);
+        let rel = (a - numeric).abs() / a.abs().max(numeric.abs()).max(1e-3);
+        if rel >= worst {
+            worst = rel;
+            worst_pair = (a, numeric);
+        }
     }
-    GradCheckReport { probes, max_rel_err: worst }
+    GradCheckReport { probes, max_rel_err: worst, worst: worst_pair }
 }

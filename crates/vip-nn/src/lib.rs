@@ -12,6 +12,10 @@ pub mod error;
 pub mod gradcheck;
 pub mod import;
 pub mod loss;
+pub mod policies;
+pub mod policy;
+pub mod tokens;
+pub mod transformer;
 pub mod vit;
 
 pub use error::{NnError, Result};

@@ -58,3 +58,21 @@ fn gradcheck_detects_a_wrong_gradient() {
     let r = check_input_gradient(x, |x| (x.clone().detach() * x).sum(), 3, 1e-6, 0);
     assert!((r.max_rel_err - 0.5).abs() < 1e-6, "{r:?}");
 }
+
+#[test]
+fn detr_decoder_layer_gradients() {
+    use vip_nn::transformer::TransformerLayerConfig;
+    let d = f64_device();
+    d.seed(12);
+    let layer = TransformerLayerConfig::new(8, 2, 16).with_dropout(0.0).init_decoder(&d);
+    let rnd = |s: [usize; 3]| Tensor::<3>::random(s, Distribution::Normal(0.0, 1.0), &d);
+    let (tgt, qpos, mem, mpos) = (rnd([2, 3, 8]), rnd([2, 3, 8]), rnd([2, 5, 8]), rnd([2, 5, 8]));
+    let pad = Tensor::<2>::from_data(TensorData::new(vec![0.0f64, 0., 0., 0., 1., 0., 0., 0., 0., 0.], [2, 5]), &d).greater_elem(0.5);
+    let f = |l: &vip_nn::transformer::DecoderLayer, mem: Tensor<3>| {
+        project3(l.forward(tgt.clone(), qpos.clone(), mem, mpos.clone(), Some(pad.clone())), 13)
+    };
+    let r = check_param_gradients(&layer, |l| f(l, mem.clone()), 30, 1e-6, 14);
+    assert!(r.max_rel_err < TOL, "params: {r:?}");
+    let r = check_input_gradient(mem.clone(), |m| f(&layer, m), 10, 1e-6, 15);
+    assert!(r.max_rel_err < TOL, "memory: {r:?}");
+}

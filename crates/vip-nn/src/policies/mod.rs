@@ -1,0 +1,99 @@
+//! VIRT and the baselines, and [`AnyPolicy`], which lets a trainer hold any of them.
+
+pub mod virt;
+
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+
+pub use virt::{Virt, VirtConfig};
+
+/// A policy configuration as it appears in a preset TOML (`kind = "virt"` + `[model]`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", content = "model", rename_all = "lowercase")]
+pub enum PolicyConfig {
+    /// VIRT.
+    Virt(VirtConfig),
+}
+
+impl PolicyConfig {
+    /// Parses a preset TOML.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| NnError::Config(e.to_string()))
+    }
+
+    /// Reads a preset TOML file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| NnError::io(path, e))?;
+        Self::from_toml(&text).map_err(|e| NnError::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// The preset as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("configs serialise")
+    }
+
+    /// Name of the policy kind (`virt`, `act`, `diffusion`, `convmlp`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            PolicyConfig::Virt(_) => "virt",
+        }
+    }
+
+    /// Input/output shapes.
+    pub fn io_shapes(&self) -> IoShapes {
+        match self {
+            PolicyConfig::Virt(c) => c.io_shapes(),
+        }
+    }
+
+    /// Checks the configuration.
+    pub fn validate(&self) -> Result<()> {
+        match self {
+            PolicyConfig::Virt(c) => c.validate(),
+        }
+    }
+
+    /// Builds the policy with fresh weights.
+    pub fn init(&self, device: &Device) -> Result<AnyPolicy> {
+        self.validate()?;
+        Ok(match self {
+            PolicyConfig::Virt(c) => AnyPolicy::Virt(c.init(device)),
+        })
+    }
+}
+
+/// Any policy of this crate behind the [`Policy`] interface.
+#[derive(Module, Debug)]
+pub enum AnyPolicy {
+    /// VIRT.
+    Virt(Virt),
+}
+
+impl Policy for AnyPolicy {
+    fn loss(&self, batch: &Batch) -> LossOutput {
+        match self {
+            AnyPolicy::Virt(p) => p.loss(batch),
+        }
+    }
+
+    fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
+        match self {
+            AnyPolicy::Virt(p) => p.predict_chunk(observation, instruction),
+        }
+    }
+
+    fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
+        match self {
+            AnyPolicy::Virt(p) => p.predict_sigma(observation, instruction),
+        }
+    }
+
+    fn after_step(self) -> Self {
+        match self {
+            AnyPolicy::Virt(p) => AnyPolicy::Virt(p.after_step()),
+        }
+    }
+}

@@ -1,0 +1,405 @@
+//! VIRT, the Vision Instructed Robotic Transformer (VIP paper, ICML 2025, §3).
+//!
+//! Every camera image goes through the DINOv2 encoder separately; the instruction image
+//! (future frame in pre-training, target crop afterwards) goes through the same encoder and
+//! comes with a box token; point flows become tokens through an MLP; proprioception becomes
+//! tokens too. These tokens are the memory of a DETR decoder (no encoder layers) whose T
+//! learned queries give one action, one log σ each, per decoder layer; the loss (paper Eq. 1)
+//! is summed over the layers. A stage head optionally predicts the current sub-task.
+
+use burn::module::Param;
+use burn::nn::loss::CrossEntropyLossConfig;
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+
+use crate::loss::{LOG_SIGMA_CLAMP, laplace_nll, masked_l1};
+use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind, pixel_keep_mask};
+use crate::transformer::{DecoderLayer, TransformerLayerConfig};
+use crate::vit::{Vit, VitConfig};
+
+/// VIRT configuration (defaults: the paper's model, DESIGN.md §6).
+#[derive(Config, Debug, PartialEq)]
+pub struct VirtConfig {
+    /// Image encoder (DINOv2 ViT-S/14 in the paper).
+    pub encoder: VitConfig,
+    /// Number of cameras.
+    #[config(default = 4)]
+    pub cameras: usize,
+    /// Camera image height in pixels.
+    #[config(default = 112)]
+    pub image_height: usize,
+    /// Camera image width in pixels.
+    #[config(default = 154)]
+    pub image_width: usize,
+    /// Instruction image height (crops are resized to it).
+    #[config(default = 112)]
+    pub instruction_height: usize,
+    /// Instruction image width.
+    #[config(default = 112)]
+    pub instruction_width: usize,
+    /// Decoder width.
+    #[config(default = 512)]
+    pub d_model: usize,
+    /// Decoder heads.
+    #[config(default = 8)]
+    pub n_heads: usize,
+    /// Decoder FFN width.
+    #[config(default = 3200)]
+    pub d_ffn: usize,
+    /// Decoder layers.
+    #[config(default = 3)]
+    pub decoder_layers: usize,
+    /// Dropout in the decoder.
+    #[config(default = 0.1)]
+    pub dropout: f64,
+    /// Action chunk length T (number of learned queries).
+    #[config(default = 20)]
+    pub chunk: usize,
+    /// Action width.
+    #[config(default = 8)]
+    pub action_dim: usize,
+    /// Proprioception width.
+    #[config(default = 16)]
+    pub proprio_dim: usize,
+    /// Proprioception history length.
+    #[config(default = 2)]
+    pub history: usize,
+    /// Frames per point-flow trajectory.
+    #[config(default = 8)]
+    pub flow_frames: usize,
+    /// Number of sub-task stages predicted by the stage head (0: no head).
+    #[config(default = 0)]
+    pub stages: usize,
+    /// Weight of the stage cross-entropy.
+    #[config(default = 1.0)]
+    pub stage_weight: f64,
+    /// Model σ (paper Eq. 1); false trains plain L1 (the ablation).
+    #[config(default = true)]
+    pub use_uncertainty: bool,
+    /// Pixel masking used in training.
+    #[config(default = "PixelMaskKind::Grid")]
+    pub pixel_mask: PixelMaskKind,
+    /// Fraction τ of training pixels masked.
+    #[config(default = 0.5)]
+    pub pixel_mask_ratio: f64,
+    /// Grid-mask cell in pixels.
+    #[config(default = 16)]
+    pub grid_mask_cell: usize,
+}
+
+const TYPE_CAMERA: usize = 0;
+const TYPE_INSTRUCTION: usize = 1;
+const TYPE_BOX: usize = 2;
+const TYPE_FLOW: usize = 3;
+const TYPE_PROPRIO: usize = 4;
+
+impl VirtConfig {
+    /// The paper's VIRT: DINOv2 ViT-S/14, 4 cameras at 154x112, d 512, 8 heads, FFN 3200,
+    /// 3 decoder layers, T = 20.
+    pub fn paper() -> Self {
+        Self::new(VitConfig::vit_s14())
+    }
+
+    /// CPU-sized VIRT for tests and demos.
+    pub fn tiny() -> Self {
+        Self::new(VitConfig::new(32, 2, 2).with_pretrain_image_size(56))
+            .with_cameras(2)
+            .with_image_height(28)
+            .with_image_width(42)
+            .with_instruction_height(28)
+            .with_instruction_width(28)
+            .with_d_model(32)
+            .with_n_heads(4)
+            .with_d_ffn(64)
+            .with_decoder_layers(2)
+            .with_dropout(0.0)
+            .with_chunk(4)
+            .with_action_dim(4)
+            .with_proprio_dim(6)
+            .with_flow_frames(4)
+            .with_stages(3)
+            .with_grid_mask_cell(8)
+    }
+
+    /// Input/output shapes.
+    pub fn io_shapes(&self) -> IoShapes {
+        IoShapes {
+            cameras: self.cameras,
+            height: self.image_height,
+            width: self.image_width,
+            instruction_height: self.instruction_height,
+            instruction_width: self.instruction_width,
+            history: self.history,
+            proprio_dim: self.proprio_dim,
+            chunk: self.chunk,
+            action_dim: self.action_dim,
+        }
+    }
+
+    /// Checks the configuration.
+    pub fn validate(&self) -> crate::Result<()> {
+        self.encoder.validate()?;
+        let p = self.encoder.patch_size;
+        if self.image_height < p || self.image_width < p || self.instruction_height < p || self.instruction_width < p {
+            return Err(crate::NnError::Config(format!("VIRT images must be at least one {p}px patch")));
+        }
+        if self.d_model % self.n_heads != 0 {
+            return Err(crate::NnError::Config(format!("d_model {} not divisible by n_heads {}", self.d_model, self.n_heads)));
+        }
+        Ok(())
+    }
+
+    /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
+    pub fn init(&self, device: &Device) -> Virt {
+        let d = self.d_model;
+        let (gh, gw) = self.encoder.grid_for(self.image_height, self.image_width);
+        let (ih, iw) = self.encoder.grid_for(self.instruction_height, self.instruction_width);
+        let small = Initializer::Normal { mean: 0.0, std: 0.02 };
+        let layer = TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
+        Virt {
+            encoder: self.encoder.init(device),
+            input_proj: LinearConfig::new(self.encoder.embed_dim, d).init(device),
+            camera_pos: small.init([1 + gh * gw, d], device),
+            camera_embed: small.init([self.cameras, d], device),
+            instruction_pos: small.init([1 + ih * iw, d], device),
+            type_embed: small.init([5, d], device),
+            box_embed: BoxEmbed::new(d, device),
+            flow_encoder: FlowEncoderConfig::new(self.flow_frames, d).init(device),
+            proprio_proj: LinearConfig::new(self.proprio_dim, d).init(device),
+            proprio_pos: small.init([self.history, d], device),
+            query_embed: small.init([self.chunk, d], device),
+            decoder: (0..self.decoder_layers).map(|_| layer.init_decoder(device)).collect(),
+            decoder_norm: LayerNormConfig::new(d).init(device),
+            action_head: LinearConfig::new(d, self.action_dim).init(device),
+            log_sigma_head: LinearConfig::new(d, 1).init(device),
+            stage_head: (self.stages > 0).then(|| LinearConfig::new(d, self.stages).init(device)),
+            shapes: VirtShapes::from(self),
+        }
+    }
+}
+
+/// Constants of a built VIRT that forward needs (a plain, non-parameter record).
+#[derive(Module, Debug)]
+pub struct VirtShapes {
+    /// Cameras.
+    pub cameras: usize,
+    /// Model σ.
+    pub use_uncertainty: bool,
+    /// Weight of the stage loss.
+    pub stage_weight: f64,
+    /// Pixel-mask kind, as its index in [`PixelMaskKind`] order.
+    pub pixel_mask: usize,
+    /// τ.
+    pub pixel_mask_ratio: f64,
+    /// Grid-mask cell.
+    pub grid_mask_cell: usize,
+}
+
+impl From<&VirtConfig> for VirtShapes {
+    fn from(c: &VirtConfig) -> Self {
+        Self {
+            cameras: c.cameras,
+            use_uncertainty: c.use_uncertainty,
+            stage_weight: c.stage_weight,
+            pixel_mask: mask_index(c.pixel_mask),
+            pixel_mask_ratio: c.pixel_mask_ratio,
+            grid_mask_cell: c.grid_mask_cell,
+        }
+    }
+}
+
+pub(crate) fn mask_index(k: PixelMaskKind) -> usize {
+    match k {
+        PixelMaskKind::None => 0,
+        PixelMaskKind::Grid => 1,
+        PixelMaskKind::Random => 2,
+        PixelMaskKind::Patch => 3,
+    }
+}
+
+pub(crate) fn mask_kind(i: usize) -> PixelMaskKind {
+    [PixelMaskKind::None, PixelMaskKind::Grid, PixelMaskKind::Random, PixelMaskKind::Patch][i.min(3)]
+}
+
+/// VIRT. Build with [`VirtConfig::init`].
+#[derive(Module, Debug)]
+pub struct Virt {
+    /// Shared DINOv2 encoder (cameras and instruction).
+    pub encoder: Vit,
+    /// Encoder width → decoder width.
+    pub input_proj: Linear,
+    /// Learned position of each token within a camera, `[1 + patches, d]`.
+    pub camera_pos: Param<Tensor<2>>,
+    /// Learned camera identity, `[cameras, d]`.
+    pub camera_embed: Param<Tensor<2>>,
+    /// Learned position of each instruction token, `[1 + patches, d]`.
+    pub instruction_pos: Param<Tensor<2>>,
+    /// Token-type embedding (camera, instruction, box, flow, proprio), `[5, d]`.
+    pub type_embed: Param<Tensor<2>>,
+    /// Crop-box token.
+    pub box_embed: BoxEmbed,
+    /// Point-flow tokens.
+    pub flow_encoder: FlowEncoder,
+    /// Proprioception tokens.
+    pub proprio_proj: Linear,
+    /// Learned position of each proprio step, `[history, d]`.
+    pub proprio_pos: Param<Tensor<2>>,
+    /// T learned queries, `[chunk, d]`.
+    pub query_embed: Param<Tensor<2>>,
+    /// DETR decoder layers.
+    pub decoder: Vec<DecoderLayer>,
+    /// Norm applied to every layer's output before the heads.
+    pub decoder_norm: LayerNorm,
+    /// Action head.
+    pub action_head: Linear,
+    /// log σ head, one per step.
+    pub log_sigma_head: Linear,
+    /// Sub-task stage head.
+    pub stage_head: Option<Linear>,
+    /// Constants.
+    pub shapes: VirtShapes,
+}
+
+/// Per-decoder-layer predictions.
+#[derive(Debug, Clone)]
+pub struct VirtOutput {
+    /// Actions of each layer, each `[batch, chunk, action_dim]` (last = final).
+    pub actions: Vec<Tensor<3>>,
+    /// log σ of each layer (clamped), each `[batch, chunk]`.
+    pub log_sigma: Vec<Tensor<2>>,
+    /// Stage logits from the last layer, `[batch, stages]`.
+    pub stage_logits: Option<Tensor<2>>,
+}
+
+impl Virt {
+    fn type_token(&self, kind: usize) -> Tensor<3> {
+        self.type_embed.val().narrow(0, kind, 1).unsqueeze_dim(0) // [1, 1, d]
+    }
+
+    /// Memory tokens, their positional embeddings and padding mask.
+    ///
+    /// # Shapes
+    /// - returns `[batch, tokens, d]`, `[batch, tokens, d]`, `[batch, tokens]` (true = padding)
+    pub fn memory(&self, obs: &Observation, ins: &Instruction, keep: Option<Tensor<4>>) -> (Tensor<3>, Tensor<3>, Tensor<2, Bool>) {
+        let [b, c, ch, h, w] = obs.images.dims();
+        let device = obs.images.device();
+        let mut images = obs.images.clone().reshape([b * c, ch, h, w]);
+        if let Some(keep) = keep {
+            images = images * keep;
+        }
+        let cam = self.input_proj.forward(self.encoder.forward(images)); // [b*c, n, d]
+        let [_, n, d] = cam.dims();
+        let cam = cam.reshape([b, c * n, d]);
+        let cam_pos = (self.camera_pos.val().unsqueeze_dim::<3>(0) // [1, n, d]
+            + self.camera_embed.val().unsqueeze_dim::<3>(1)) // [c, 1, d]
+            .reshape([1, c * n, d])
+            + self.type_token(TYPE_CAMERA);
+
+        let ins_tokens = self.input_proj.forward(self.encoder.forward(ins.image.clone()));
+        let [_, ni, _] = ins_tokens.dims();
+        let ins_pos = self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);
+        let box_token = self.box_embed.forward(ins.boxes.clone());
+        let box_pos = self.type_token(TYPE_BOX);
+
+        let prop = self.proprio_proj.forward(obs.proprio.clone());
+        let [_, hist, _] = prop.dims();
+        let prop_pos = self.proprio_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_PROPRIO);
+
+        let mut tokens = vec![cam, ins_tokens, box_token, prop];
+        let mut pos = vec![
+            cam_pos.expand([b, c * n, d]),
+            ins_pos.expand([b, ni, d]),
+            box_pos.expand([b, 1, d]),
+            prop_pos.expand([b, hist, d]),
+        ];
+        let fixed = c * n + ni + 1 + hist;
+        let mut pad = vec![Tensor::<2, Bool>::full([b, fixed], false, &device)];
+        if let Some((flow_tokens, flow_pad)) = self.flow_encoder.tokens(&ins.flows, &ins.flow_valid) {
+            let nf = flow_tokens.dims()[1];
+            tokens.push(flow_tokens);
+            pos.push(self.type_token(TYPE_FLOW).expand([b, nf, d]));
+            pad.push(flow_pad);
+        }
+        (Tensor::cat(tokens, 1), Tensor::cat(pos, 1), Tensor::cat(pad, 1))
+    }
+
+    /// Runs the decoder and heads.
+    ///
+    /// # Shapes
+    /// - see [`Observation`] and [`Instruction`]; `keep`: optional `[batch * cameras, 1, H, W]`
+    ///   pixel keep-mask for the camera images.
+    pub fn forward(&self, obs: &Observation, ins: &Instruction, keep: Option<Tensor<4>>) -> VirtOutput {
+        let (memory, memory_pos, pad) = self.memory(obs, ins, keep);
+        let [b, _, d] = memory.dims();
+        let t = self.query_embed.dims()[0];
+        let query_pos = self.query_embed.val().unsqueeze_dim::<3>(0).expand([b, t, d]);
+        let mut tgt = Tensor::<3>::zeros([b, t, d], &memory.device());
+        let mut out = VirtOutput { actions: vec![], log_sigma: vec![], stage_logits: None };
+        let mut last = None;
+        for layer in &self.decoder {
+            tgt = layer.forward(tgt, query_pos.clone(), memory.clone(), memory_pos.clone(), Some(pad.clone()));
+            let h = self.decoder_norm.forward(tgt.clone());
+            out.actions.push(self.action_head.forward(h.clone()));
+            let ls = self.log_sigma_head.forward(h.clone()).squeeze_dim::<2>(2);
+            out.log_sigma.push(ls.clamp(LOG_SIGMA_CLAMP.0, LOG_SIGMA_CLAMP.1));
+            last = Some(h);
+        }
+        if let (Some(head), Some(h)) = (&self.stage_head, last) {
+            out.stage_logits = Some(head.forward(h.mean_dim(1).squeeze_dim::<2>(1)));
+        }
+        out
+    }
+
+    /// The training keep-mask for a batch (τ of the pixels hidden), if masking is on.
+    pub fn training_mask(&self, obs: &Observation) -> Option<Tensor<4>> {
+        let [b, c, _, h, w] = obs.images.dims();
+        let s = &self.shapes;
+        pixel_keep_mask(mask_kind(s.pixel_mask), s.pixel_mask_ratio, s.grid_mask_cell, b * c, h, w, &obs.images.device())
+    }
+
+    /// Stage logits for choosing the next crop online, `[batch, stages]`.
+    pub fn predict_stage(&self, obs: &Observation, ins: &Instruction) -> Option<Tensor<2>> {
+        self.forward(obs, ins, None).stage_logits
+    }
+}
+
+impl Policy for Virt {
+    fn loss(&self, batch: &Batch) -> LossOutput {
+        let out = self.forward(&batch.observation, &batch.instruction, self.training_mask(&batch.observation));
+        let valid = batch.action_valid.clone();
+        let mut total: Option<Tensor<1>> = None;
+        for (a, ls) in out.actions.iter().zip(&out.log_sigma) {
+            let l = if self.shapes.use_uncertainty {
+                laplace_nll(a.clone(), ls.clone(), batch.actions.clone(), valid.clone())
+            } else {
+                masked_l1(a.clone(), batch.actions.clone(), valid.clone())
+            };
+            total = Some(match total {
+                Some(t) => t + l,
+                None => l,
+            });
+        }
+        let last = out.actions.last().expect("at least one decoder layer").clone();
+        let l1 = masked_l1(last, batch.actions.clone(), valid).detach();
+        let mut total = total.expect("at least one decoder layer");
+        let mut parts = vec![("l1", l1)];
+        if let (Some(logits), Some(stage)) = (out.stage_logits, &batch.stage) {
+            let ce = CrossEntropyLossConfig::new().init(&logits.device()).forward(logits, stage.clone());
+            total = total + ce.clone() * self.shapes.stage_weight;
+            parts.push(("stage", ce.detach()));
+        }
+        parts.push(("total", total.clone().detach()));
+        LossOutput { total, parts }
+    }
+
+    fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
+        self.forward(observation, instruction, None).actions.pop().expect("at least one decoder layer")
+    }
+
+    fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
+        self.shapes
+            .use_uncertainty
+            .then(|| self.forward(observation, instruction, None).log_sigma.pop().expect("layer").exp())
+    }
+}

@@ -1,0 +1,305 @@
+//! The one interface between policies and the code that trains or runs them.
+//!
+//! A data loader fills a [`Batch`]; a trainer calls [`Policy::loss`], steps its optimiser and
+//! calls [`Policy::after_step`]; an evaluator calls [`Policy::predict_chunk`]. Neither looks at
+//! which policy it holds ([`crate::policies::AnyPolicy`] dispatches).
+
+use burn::module::Module;
+use burn::prelude::*;
+use rand::Rng;
+
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+
+use crate::error::{NnError, Result};
+
+/// What the robot sees now.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// Camera images, ImageNet-normalised (`(x/255 − mean) / std`), `[batch, cameras, 3, height, width]`.
+    pub images: Tensor<5>,
+    /// Proprioception history (recent joint and end-effector states, normalised), oldest
+    /// first, `[batch, history, proprio_dim]`.
+    pub proprio: Tensor<3>,
+}
+
+/// The vision instruction: the future frame (pre-training) or the target crop (fine-tuning
+/// and inference), with the sparse point flows when they exist.
+#[derive(Debug, Clone)]
+pub struct Instruction {
+    /// Instruction image through the same normalisation, `[batch, 3, height, width]`.
+    pub image: Tensor<4>,
+    /// Box of the crop in its source image, normalised `x1, y1, x2, y2` in [0, 1];
+    /// `0, 0, 1, 1` for a whole future frame. `[batch, 4]`.
+    pub boxes: Tensor<2>,
+    /// Point flows: per point, per tracked frame, `(x, y, visibility)` with x, y normalised
+    /// to [0, 1]. `[batch, points, frames, 3]`; `None` when there are no flows.
+    pub flows: Option<Tensor<4>>,
+    /// 1 for a real flow, 0 for padding or a flow dropped by the masking schedule, `[batch, points]`.
+    pub flow_valid: Option<Tensor<2>>,
+}
+
+/// One training batch.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Current observation.
+    pub observation: Observation,
+    /// Vision instruction.
+    pub instruction: Instruction,
+    /// Target action chunk a_{t+1..t+T}, normalised, `[batch, chunk, action_dim]`.
+    pub actions: Tensor<3>,
+    /// 1 for a real step, 0 past the end of the episode, `[batch, chunk]`.
+    pub action_valid: Tensor<2>,
+    /// Index of the sub-task being executed, `[batch]`, for policies with a stage head.
+    pub stage: Option<Tensor<1, Int>>,
+}
+
+/// A scalar loss and its named parts (for logging).
+#[derive(Debug, Clone)]
+pub struct LossOutput {
+    /// What the optimiser minimises, `[1]`.
+    pub total: Tensor<1>,
+    /// Named components, each `[1]` (e.g. `l1`, `nll`, `kl`, `stage`).
+    pub parts: Vec<(&'static str, Tensor<1>)>,
+}
+
+impl LossOutput {
+    /// Value of a named part, if present.
+    pub fn part(&self, name: &str) -> Option<f32> {
+        self.parts.iter().find(|(n, _)| *n == name).map(|(_, t)| scalar(t))
+    }
+}
+
+/// Reads a one-element tensor.
+pub fn scalar(t: &Tensor<1>) -> f32 {
+    t.clone().into_scalar::<f32>()
+}
+
+/// A visuomotor policy (VIRT or a baseline).
+pub trait Policy: Module + Clone + Sized {
+    /// Training loss on a batch (pixel masking, CVAE sampling, diffusion noise happen here).
+    fn loss(&self, batch: &Batch) -> LossOutput;
+
+    /// The action chunk for an observation and instruction, normalised,
+    /// `[batch, chunk, action_dim]`.
+    fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3>;
+
+    /// Per-step uncertainty of the last prediction when the policy models one (VIRT's σ),
+    /// `[batch, chunk]`. Default: none.
+    fn predict_sigma(&self, _observation: &Observation, _instruction: &Instruction) -> Option<Tensor<2>> {
+        None
+    }
+
+    /// Called by the trainer after every optimiser step (Diffusion Policy's EMA lives here).
+    fn after_step(self) -> Self {
+        self
+    }
+}
+
+/// Shapes a policy was configured for; used to check batches at the boundary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IoShapes {
+    /// Number of cameras.
+    pub cameras: usize,
+    /// Camera image height.
+    pub height: usize,
+    /// Camera image width.
+    pub width: usize,
+    /// Instruction image height.
+    pub instruction_height: usize,
+    /// Instruction image width.
+    pub instruction_width: usize,
+    /// Proprioception history length.
+    pub history: usize,
+    /// Proprioception width.
+    pub proprio_dim: usize,
+    /// Action chunk length.
+    pub chunk: usize,
+    /// Action width.
+    pub action_dim: usize,
+}
+
+impl IoShapes {
+    /// Checks an observation + instruction against these shapes (one error naming the tensor).
+    pub fn check_inputs(&self, observation: &Observation, instruction: &Instruction) -> Result<()> {
+        let [b, c, ch, h, w] = observation.images.dims();
+        let want = [b, self.cameras, 3, self.height, self.width];
+        if [b, c, ch, h, w] != want {
+            return Err(NnError::Shape(format!("observation.images is {:?}, expected {:?}", [b, c, ch, h, w], want)));
+        }
+        let p = observation.proprio.dims();
+        if p != [b, self.history, self.proprio_dim] {
+            return Err(NnError::Shape(format!(
+                "observation.proprio is {p:?}, expected {:?}",
+                [b, self.history, self.proprio_dim]
+            )));
+        }
+        let i = instruction.image.dims();
+        if i != [b, 3, self.instruction_height, self.instruction_width] {
+            return Err(NnError::Shape(format!(
+                "instruction.image is {i:?}, expected {:?}",
+                [b, 3, self.instruction_height, self.instruction_width]
+            )));
+        }
+        if instruction.boxes.dims() != [b, 4] {
+            return Err(NnError::Shape(format!("instruction.boxes is {:?}, expected [{b}, 4]", instruction.boxes.dims())));
+        }
+        match (&instruction.flows, &instruction.flow_valid) {
+            (None, None) => {}
+            (Some(f), Some(m)) => {
+                let [fb, n, _, three] = f.dims();
+                if fb != b || three != 3 || m.dims() != [b, n] {
+                    return Err(NnError::Shape(format!(
+                        "instruction.flows {:?} / flow_valid {:?}: expected [{b}, N, K, 3] and [{b}, N]",
+                        f.dims(),
+                        m.dims()
+                    )));
+                }
+            }
+            _ => return Err(NnError::Shape("instruction.flows and flow_valid must be given together".into())),
+        }
+        Ok(())
+    }
+
+    /// Checks a whole training batch.
+    pub fn check_batch(&self, batch: &Batch) -> Result<()> {
+        self.check_inputs(&batch.observation, &batch.instruction)?;
+        let b = batch.actions.dims()[0];
+        let want = [b, self.chunk, self.action_dim];
+        if batch.actions.dims() != want {
+            return Err(NnError::Shape(format!("actions is {:?}, expected {want:?}", batch.actions.dims())));
+        }
+        if batch.action_valid.dims() != [b, self.chunk] {
+            return Err(NnError::Shape(format!(
+                "action_valid is {:?}, expected [{b}, {}]",
+                batch.action_valid.dims(),
+                self.chunk
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// AdamW with every setting explicit (burn's defaults differ from PyTorch's, DESIGN.md §3):
+/// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8.
+pub fn adamw(weight_decay: f32, beta_2: f32) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(beta_2)
+        .with_epsilon(1e-8)
+        .with_weight_decay(weight_decay)
+        .init()
+}
+
+/// One optimisation step: loss, backward, optimiser, [`Policy::after_step`].
+/// `policy` must live on an autodiff device.
+pub fn train_step<P: Policy>(policy: P, optim: &mut ModuleOptimizer, batch: &Batch, lr: f64) -> (P, LossOutput) {
+    let out = policy.loss(batch);
+    let grads = GradientsParams::from_grads(out.total.backward(), &policy);
+    let policy = optim.step(lr, policy, grads);
+    (policy.after_step(), out)
+}
+
+impl Batch {
+    /// A random batch of the given shapes (for tests and benchmarks): normal images,
+    /// proprio and actions, `flows` random flows of which the last one is padding, all steps
+    /// valid but the last of the second sample, stages when `stages > 0`.
+    pub fn random(shapes: &IoShapes, batch: usize, flows: usize, flow_frames: usize, stages: usize, device: &Device) -> Batch {
+        use burn::tensor::Distribution::{Normal, Uniform};
+        let s = shapes;
+        let mut valid = vec![1f32; batch * s.chunk];
+        if batch > 1 && s.chunk > 1 {
+            valid[2 * s.chunk - 1] = 0.0;
+        }
+        let mut flow_valid = vec![1f32; batch * flows];
+        for b in 0..batch {
+            if flows > 1 {
+                flow_valid[b * flows + flows - 1] = 0.0;
+            }
+        }
+        Batch {
+            observation: Observation {
+                images: Tensor::random([batch, s.cameras, 3, s.height, s.width], Normal(0.0, 1.0), device),
+                proprio: Tensor::random([batch, s.history, s.proprio_dim], Normal(0.0, 1.0), device),
+            },
+            instruction: Instruction {
+                image: Tensor::random([batch, 3, s.instruction_height, s.instruction_width], Normal(0.0, 1.0), device),
+                boxes: Tensor::random([batch, 4], Uniform(0.0, 1.0), device),
+                flows: (flows > 0).then(|| Tensor::random([batch, flows, flow_frames, 3], Uniform(0.0, 1.0), device)),
+                flow_valid: (flows > 0).then(|| Tensor::from_data(TensorData::new(flow_valid, [batch, flows]), device)),
+            },
+            actions: Tensor::random([batch, s.chunk, s.action_dim], Normal(0.0, 1.0), device),
+            action_valid: Tensor::from_data(TensorData::new(valid, [batch, s.chunk]), device),
+            stage: (stages > 0).then(|| {
+                let v: Vec<i64> = (0..batch as i64).map(|i| i % stages as i64).collect();
+                Tensor::from_data(TensorData::new(v, [batch]), device)
+            }),
+        }
+    }
+}
+
+/// Fraction of flows dropped at iteration `n` of `total` (paper: α_n = min(1.25 n / N, 1)).
+pub fn flow_drop_ratio(n: usize, total: usize) -> f64 {
+    if total == 0 {
+        return 1.0;
+    }
+    (1.25 * n as f64 / total as f64).min(1.0)
+}
+
+/// Drops a fraction `ratio` of the valid flows of each sample (sets their validity to 0).
+///
+/// # Shapes
+/// - `flow_valid`: `[batch, points]` → same.
+pub fn drop_flows(flow_valid: Tensor<2>, ratio: f64, rng: &mut impl Rng) -> Tensor<2> {
+    let [b, n] = flow_valid.dims();
+    let device = flow_valid.device();
+    let mut valid = flow_valid.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default();
+    for row in valid.chunks_mut(n.max(1)) {
+        let live: Vec<usize> = (0..row.len()).filter(|&i| row[i] > 0.5).collect();
+        let drop = ((live.len() as f64) * ratio).round() as usize;
+        for &i in rand::seq::index::sample(rng, live.len(), drop.min(live.len())).iter().map(|k| &live[k]).collect::<Vec<_>>() {
+            row[i] = 0.0;
+        }
+    }
+    Tensor::from_data(TensorData::new(valid, [b, n]), &device)
+}
+
+/// ImageNet mean and std of the RGB channels (what DINOv2 and ResNet18 were trained with).
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// See [`IMAGENET_MEAN`].
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Normalises interleaved RGB bytes (`height * width * 3`) into a `[3, height, width]`
+/// channel-first f32 buffer with ImageNet statistics.
+pub fn normalize_rgb(rgb: &[u8], height: usize, width: usize) -> Vec<f32> {
+    let mut out = vec![0f32; 3 * height * width];
+    for (i, px) in rgb.chunks_exact(3).take(height * width).enumerate() {
+        for c in 0..3 {
+            out[c * height * width + i] = (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn flow_schedule() {
+        assert_eq!(flow_drop_ratio(0, 100), 0.0);
+        assert!((flow_drop_ratio(40, 100) - 0.5).abs() < 1e-12);
+        assert_eq!(flow_drop_ratio(80, 100), 1.0);
+        assert_eq!(flow_drop_ratio(100, 100), 1.0);
+    }
+
+    #[test]
+    fn drop_flows_keeps_padding_and_drops_the_ratio() {
+        let d = Device::flex();
+        let valid = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0], [1, 6]), &d);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let out = drop_flows(valid, 0.5, &mut rng).into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(out.iter().sum::<f32>(), 2.0);
+        assert_eq!(&out[4..], &[0.0, 0.0]);
+    }
+}
