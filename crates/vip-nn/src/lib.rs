@@ -8,6 +8,7 @@
 //!
 //! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
 
+pub mod checkpoint;
 pub mod error;
 pub mod gradcheck;
 pub mod import;

@@ -1,0 +1,134 @@
+//! Policy checkpoints: one safetensors file holding the weights under PyTorch-style names
+//! (`encoder.blocks.0.attn.qkv.weight`, Linear weights `[out, in]`) and, in its string
+//! metadata, the JSON policy config (`vip.config`) and normalisation statistics
+//! (`vip.norm_stats`). Written atomically (temp file, fsync, rename).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{NnError, Result};
+use crate::import::{TensorMap, apply_tensors, module_tensors, read_safetensors_bytes, write_safetensors};
+use crate::policies::{AnyPolicy, PolicyConfig};
+
+/// Metadata key of the format marker.
+pub const FORMAT_KEY: &str = "vip.format";
+/// Value of the format marker.
+pub const FORMAT: &str = "vip-nn-policy/1";
+/// Metadata key of the JSON policy config.
+pub const CONFIG_KEY: &str = "vip.config";
+/// Metadata key of the JSON normalisation statistics.
+pub const STATS_KEY: &str = "vip.norm_stats";
+
+/// Per-dimension mean and std used to normalise actions and proprioception.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct NormStats {
+    /// Mean of each action dimension.
+    pub action_mean: Vec<f32>,
+    /// Std of each action dimension.
+    pub action_std: Vec<f32>,
+    /// Mean of each proprioception dimension.
+    pub proprio_mean: Vec<f32>,
+    /// Std of each proprioception dimension.
+    pub proprio_std: Vec<f32>,
+}
+
+impl NormStats {
+    /// Identity statistics (mean 0, std 1).
+    pub fn identity(action_dim: usize, proprio_dim: usize) -> Self {
+        Self {
+            action_mean: vec![0.0; action_dim],
+            action_std: vec![1.0; action_dim],
+            proprio_mean: vec![0.0; proprio_dim],
+            proprio_std: vec![1.0; proprio_dim],
+        }
+    }
+
+    /// Turns normalised actions back into robot units.
+    ///
+    /// # Shapes
+    /// - `actions`: `[batch, chunk, action_dim]` → same.
+    pub fn denormalize_actions(&self, actions: Tensor<3>) -> Tensor<3> {
+        let a = self.action_mean.len();
+        let device = actions.device();
+        let mean = Tensor::<1>::from_data(TensorData::new(self.action_mean.clone(), [a]), &device);
+        let std = Tensor::<1>::from_data(TensorData::new(self.action_std.clone(), [a]), &device);
+        actions * std.unsqueeze_dims::<3>(&[0, 1]) + mean.unsqueeze_dims::<3>(&[0, 1])
+    }
+}
+
+/// A loaded checkpoint.
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// The policy config it was trained with.
+    pub config: PolicyConfig,
+    /// Normalisation statistics of its training data.
+    pub stats: NormStats,
+    /// The policy with its weights.
+    pub policy: AnyPolicy,
+}
+
+/// Saves a policy with its config and statistics.
+pub fn save(path: &Path, policy: &AnyPolicy, config: &PolicyConfig, stats: &NormStats) -> Result<()> {
+    let tensors = module_tensors(policy)?;
+    let mut meta = HashMap::new();
+    meta.insert(FORMAT_KEY.to_string(), FORMAT.to_string());
+    meta.insert(CONFIG_KEY.to_string(), serde_json::to_string(config).map_err(|e| NnError::Config(e.to_string()))?);
+    meta.insert(STATS_KEY.to_string(), serde_json::to_string(stats).map_err(|e| NnError::Config(e.to_string()))?);
+    write_safetensors(path, &tensors, meta)
+}
+
+fn read(path: &Path) -> Result<(PolicyConfig, NormStats, TensorMap)> {
+    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| NnError::Format(format!("{}: not a safetensors file: {e}", path.display())))?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    if meta.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
+        return Err(NnError::Format(format!(
+            "{}: not a vip-nn policy checkpoint (metadata `{FORMAT_KEY}` is not `{FORMAT}`)",
+            path.display()
+        )));
+    }
+    let field = |key: &str| {
+        meta.get(key)
+            .ok_or_else(|| NnError::Format(format!("{}: checkpoint metadata lacks `{key}`", path.display())))
+    };
+    let config: PolicyConfig = serde_json::from_str(field(CONFIG_KEY)?)
+        .map_err(|e| NnError::Config(format!("{}: `{CONFIG_KEY}`: {e}", path.display())))?;
+    let stats: NormStats = serde_json::from_str(field(STATS_KEY)?)
+        .map_err(|e| NnError::Config(format!("{}: `{STATS_KEY}`: {e}", path.display())))?;
+    Ok((config, stats, read_safetensors_bytes(&bytes)?))
+}
+
+/// Loads a checkpoint: builds the policy its config describes and fills every weight.
+/// A missing tensor or a wrong shape is an error naming the tensor.
+pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
+    let (config, stats, tensors) = read(path)?;
+    let policy = config.init(device)?;
+    let policy = apply_tensors(policy, &tensors, "vip checkpoint", true)
+        .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
+    Ok(Checkpoint { config, stats, policy })
+}
+
+/// Loads only the tensors whose names start with one of `prefixes` from a checkpoint into
+/// `policy` (fine-tuning loads the encoder and decoder of a pre-trained model). Each selected
+/// parameter of `policy` must be in the file with the same shape.
+pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result<AnyPolicy> {
+    let (_, _, file) = read(path)?;
+    let mut current = module_tensors(&policy)?;
+    for (key, value) in current.iter_mut() {
+        if !prefixes.iter().any(|p| key.starts_with(p)) {
+            continue;
+        }
+        match file.get(key) {
+            None => return Err(NnError::MissingKey { key: key.clone(), format: "vip checkpoint".into() }),
+            Some(t) if t.shape != value.shape => {
+                return Err(NnError::ShapeMismatch { key: key.clone(), expected: value.shape.clone(), found: t.shape.clone() });
+            }
+            Some(t) => *value = t.clone(),
+        }
+    }
+    apply_tensors(policy, &current, "vip checkpoint", true)
+}

@@ -1,0 +1,99 @@
+//! Checkpoint round trip and refusal of bad files.
+
+use std::collections::HashMap;
+
+use burn::prelude::*;
+use vip_nn::checkpoint::{self, NormStats};
+use vip_nn::import::{read_safetensors_bytes, read_safetensors_metadata, write_safetensors};
+use vip_nn::policies::{PolicyConfig, VirtConfig};
+use vip_nn::policy::{Batch, Policy};
+
+fn setup(dir: &std::path::Path) -> (PolicyConfig, std::path::PathBuf, Batch, Tensor<3>) {
+    let d = Device::flex();
+    d.seed(21);
+    let config = PolicyConfig::Virt(VirtConfig::tiny());
+    let policy = config.init(&d).unwrap();
+    let batch = Batch::random(&config.io_shapes(), 2, 3, 4, 0, &d);
+    let pred = policy.predict_chunk(&batch.observation, &batch.instruction);
+    let path = dir.join("virt.safetensors");
+    let stats = NormStats::identity(4, 6);
+    checkpoint::save(&path, &policy, &config, &stats).unwrap();
+    (config, path, batch, pred)
+}
+
+fn tmpdir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("vip-nn-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn round_trip_gives_identical_predictions() {
+    let dir = tmpdir("roundtrip");
+    let (config, path, batch, pred) = setup(&dir);
+    let ck = checkpoint::load(&path, &Device::flex()).unwrap();
+    assert_eq!(ck.config, config);
+    assert_eq!(ck.stats, NormStats::identity(4, 6));
+    let again = ck.policy.predict_chunk(&batch.observation, &batch.instruction);
+    assert_eq!((again - pred).abs().max().into_scalar::<f32>(), 0.0);
+    // PyTorch-style names and layouts.
+    let tensors = read_safetensors_bytes(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(tensors["encoder.blocks.0.attn.qkv.weight"].shape, vec![96, 32]);
+    assert!(tensors.contains_key("encoder.norm.weight"));
+    assert!(tensors.contains_key("decoder.0.linear1.bias"));
+}
+
+fn tamper(path: &std::path::Path, edit: impl FnOnce(&mut vip_nn::import::TensorMap)) {
+    let mut tensors = read_safetensors_bytes(&std::fs::read(path).unwrap()).unwrap();
+    let meta: HashMap<String, String> = read_safetensors_metadata(path).unwrap();
+    edit(&mut tensors);
+    write_safetensors(path, &tensors, meta).unwrap();
+}
+
+#[test]
+fn missing_tensor_is_refused_with_its_name() {
+    let dir = tmpdir("missing");
+    let (_, path, _, _) = setup(&dir);
+    tamper(&path, |t| {
+        t.remove("decoder.1.cross_attn.value.weight");
+    });
+    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    assert!(err.contains("decoder.1.cross_attn.value.weight"), "{err}");
+}
+
+#[test]
+fn wrong_shape_is_refused_with_its_name_and_shapes() {
+    let dir = tmpdir("shape");
+    let (_, path, _, _) = setup(&dir);
+    tamper(&path, |t| {
+        let x = t.get_mut("action_head.weight").unwrap();
+        x.shape = vec![5, 32];
+        x.data = vec![0.0; 160];
+    });
+    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    assert!(err.contains("action_head.weight") && err.contains("[5, 32]") && err.contains("[4, 32]"), "{err}");
+}
+
+#[test]
+fn partial_load_takes_only_the_selected_prefixes() {
+    let dir = tmpdir("partial");
+    let (config, path, batch, _) = setup(&dir);
+    let d = Device::flex();
+    d.seed(99);
+    let fresh = config.init(&d).unwrap();
+    let before = vip_nn::import::module_tensors(&fresh).unwrap();
+    let loaded = checkpoint::load_partial(fresh, &path, &["encoder.", "decoder."]).unwrap();
+    let after = vip_nn::import::module_tensors(&loaded).unwrap();
+    let file = read_safetensors_bytes(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(after["encoder.pos_embed"], file["encoder.pos_embed"]);
+    assert_eq!(after["action_head.weight"], before["action_head.weight"]);
+    assert_ne!(after["action_head.weight"], file["action_head.weight"]);
+    let _ = loaded.predict_chunk(&batch.observation, &batch.instruction);
+}
+
+#[test]
+fn non_checkpoint_file_is_refused() {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2_tiny_timm.safetensors");
+    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    assert!(err.contains("not a vip-nn policy checkpoint"), "{err}");
+}
