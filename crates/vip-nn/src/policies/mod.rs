@@ -18,6 +18,19 @@ pub enum PolicyConfig {
     Virt(VirtConfig),
 }
 
+/// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
+pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14"];
+
+/// The preset of that name as built in code (the TOML files under `configs/` are these,
+/// serialised; a test keeps them equal).
+pub fn preset(name: &str) -> Option<PolicyConfig> {
+    Some(match name {
+        "virt-tiny" => PolicyConfig::Virt(VirtConfig::tiny()),
+        "virt-s14" => PolicyConfig::Virt(VirtConfig::paper()),
+        _ => return None,
+    })
+}
+
 impl PolicyConfig {
     /// Parses a preset TOML.
     pub fn from_toml(text: &str) -> Result<Self> {
