@@ -1,0 +1,34 @@
+//! `vip-sim`: the MuJoCo tabletop simulator of vip.
+//!
+//! A Panda-like 7-DoF arm ([`robot`]) on a table with a container and up to five coloured
+//! cubes ([`scene`]), three tasks with their success predicates ([`task`]), a 30 Hz
+//! environment with end-effector (damped-least-squares IK) or joint-position actions
+//! ([`env`]), four offscreen cameras with depth and segmentation ([`camera`]), a
+//! human-like scripted expert ([`expert`]) and the evaluation image perturbations
+//! ([`perturb`]). It knows nothing of neural networks.
+//!
+//! ```no_run
+//! use vip_sim::{env::TabletopEnv, expert::Expert, task::TaskKind};
+//! let mut env = TabletopEnv::new(TaskKind::MoveBox).unwrap();
+//! env.reset(0);
+//! let mut expert = Expert::new(&env, 0);
+//! while !env.done() {
+//!     let action = expert.act(&env);
+//!     env.step(&action).unwrap();
+//! }
+//! println!("success: {}", env.success());
+//! ```
+
+pub mod bench;
+pub mod camera;
+pub mod env;
+mod error;
+pub mod expert;
+pub mod ik;
+pub mod media;
+pub mod perturb;
+pub mod robot;
+pub mod scene;
+pub mod task;
+
+pub use error::SimError;

@@ -1,0 +1,346 @@
+//! The tabletop scene as MJCF, generated from the numbers in DESIGN.md §4: table, container,
+//! cubes, the Panda-like arm (from [`crate::robot`]) and the four cameras.
+//!
+//! The XML is generated rather than stored so that the arm's body tree follows the DH table
+//! exactly and the number of cubes follows the task.
+
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+use crate::robot::{dh_body_pose, FLANGE_D, GRIPPER_MAX_WIDTH, JOINT_LIMITS, PANDA_DH, TCP_OFFSET};
+
+/// Height of the table top (m).
+pub const TABLE_TOP_Z: f64 = 0.4;
+/// Centre of the table along x (m).
+pub const TABLE_CENTER_X: f64 = 0.5;
+/// Edge length of every cube (m).
+pub const CUBE_SIZE: f64 = 0.045;
+/// Centre of the container's base (x, y).
+pub const CONTAINER_CENTER: [f64; 2] = [0.5, -0.2];
+/// Outer size of the container's base (x, y), m.
+pub const CONTAINER_SIZE: [f64; 2] = [0.3, 0.2];
+/// Height of the container's walls (m).
+pub const CONTAINER_WALL_HEIGHT: f64 = 0.05;
+/// Thickness of the container's base and walls (m).
+pub const CONTAINER_WALL_THICKNESS: f64 = 0.01;
+
+/// The names of the four cameras, in the order observations list them.
+pub const CAMERA_NAMES: [&str; 4] = ["front", "left", "right", "hand"];
+
+/// The five cube colours; the instruction names cubes by colour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoxColor {
+    /// Red; the only cube of `move_box`.
+    Red,
+    /// Green.
+    Green,
+    /// Blue.
+    Blue,
+    /// Yellow.
+    Yellow,
+    /// Purple.
+    Purple,
+}
+
+impl BoxColor {
+    /// All colours in their fixed order.
+    pub const ALL: [BoxColor; 5] = [BoxColor::Red, BoxColor::Green, BoxColor::Blue, BoxColor::Yellow, BoxColor::Purple];
+
+    /// Lower-case English name, as used in instructions and body names.
+    pub fn name(self) -> &'static str {
+        match self {
+            BoxColor::Red => "red",
+            BoxColor::Green => "green",
+            BoxColor::Blue => "blue",
+            BoxColor::Yellow => "yellow",
+            BoxColor::Purple => "purple",
+        }
+    }
+
+    /// Surface colour as RGBA in 0..1.
+    pub fn rgba(self) -> [f32; 4] {
+        match self {
+            BoxColor::Red => [0.85, 0.12, 0.1, 1.0],
+            BoxColor::Green => [0.15, 0.7, 0.2, 1.0],
+            BoxColor::Blue => [0.12, 0.3, 0.9, 1.0],
+            BoxColor::Yellow => [0.95, 0.85, 0.1, 1.0],
+            BoxColor::Purple => [0.6, 0.2, 0.75, 1.0],
+        }
+    }
+
+    /// Name of the cube's body in the MJCF.
+    pub fn body_name(self) -> String {
+        format!("box_{}", self.name())
+    }
+}
+
+/// What the generated scene contains.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneSpec {
+    /// The cubes in the scene, one per colour listed.
+    pub cubes: Vec<BoxColor>,
+    /// Size of MuJoCo's offscreen buffer (width, height): must be at least the render size.
+    pub offscreen: (usize, usize),
+}
+
+/// A fixed camera: where it is and what it looks at, in world coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraPlacement {
+    /// Camera name (one of [`CAMERA_NAMES`]).
+    pub name: &'static str,
+    /// Position (m).
+    pub pos: [f64; 3],
+    /// Point the optical axis passes through (m).
+    pub look_at: [f64; 3],
+    /// Vertical field of view (degrees).
+    pub fovy: f64,
+}
+
+/// The three peripheral cameras; the hand camera is attached to the gripper.
+pub const PERIPHERAL_CAMERAS: [CameraPlacement; 3] = [
+    CameraPlacement { name: "front", pos: [1.08, 0.0, 0.88], look_at: [0.42, -0.02, 0.45], fovy: 48.0 },
+    CameraPlacement { name: "left", pos: [0.62, 0.62, 0.82], look_at: [0.45, -0.02, 0.42], fovy: 52.0 },
+    CameraPlacement { name: "right", pos: [0.62, -0.72, 0.82], look_at: [0.45, 0.02, 0.42], fovy: 52.0 },
+];
+
+/// MuJoCo `xyaxes` for a camera at `pos` looking at `target` with world z up.
+/// MuJoCo cameras look along their local -z with +y up in the image.
+pub fn look_at_xyaxes(pos: [f64; 3], target: [f64; 3]) -> [f64; 6] {
+    let f = normalize(sub(target, pos));
+    let up = [0.0, 0.0, 1.0];
+    let x = normalize(cross(f, up));
+    let y = cross(x, f);
+    [x[0], x[1], x[2], y[0], y[1], y[2]]
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+fn normalize(a: [f64; 3]) -> [f64; 3] {
+    let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    [a[0] / n, a[1] / n, a[2] / n]
+}
+
+fn v3(v: [f64; 3]) -> String {
+    format!("{:.6} {:.6} {:.6}", v[0], v[1], v[2])
+}
+
+/// Generates the complete MJCF for `spec`.
+pub fn scene_xml(spec: &SceneSpec) -> String {
+    let (offw, offh) = spec.offscreen;
+    let mut xml = String::with_capacity(16 * 1024);
+    let _ = write!(
+        xml,
+        r#"<mujoco model="vip_tabletop">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <global offwidth="{offw}" offheight="{offh}"/>
+    <quality shadowsize="512" offsamples="0"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
+  </visual>
+  <asset>
+    <texture name="floor_tex" type="2d" builtin="checker" rgb1="0.32 0.34 0.38" rgb2="0.26 0.28 0.31" width="256" height="256"/>
+    <material name="floor" texture="floor_tex" texrepeat="6 6"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.78 0.8 0.84" rgb2="0.45 0.47 0.52" width="64" height="64"/>
+    <texture name="wood_tex" type="2d" builtin="flat" rgb1="0.62 0.48 0.34" width="64" height="64" random="0.08" mark="random" markrgb="0.55 0.42 0.3"/>
+    <material name="table" texture="wood_tex" texrepeat="4 4" specular="0.1"/>
+    <material name="arm" rgba="0.93 0.93 0.95 1" specular="0.3" shininess="0.4"/>
+    <material name="joint" rgba="0.25 0.25 0.28 1"/>
+    <material name="container" rgba="0.55 0.58 0.62 1"/>
+    <material name="pad" rgba="0.15 0.15 0.15 1"/>
+  </asset>
+  <default>
+    <default class="link">
+      <geom type="capsule" material="arm" contype="2" conaffinity="0" group="1"/>
+      <joint type="hinge" axis="0 0 1" damping="5" armature="0.1"/>
+    </default>
+    <default class="finger">
+      <joint type="slide" range="0 {half_open}" damping="2" armature="0.01"/>
+    </default>
+  </default>
+  <worldbody>
+    <light name="sun" pos="0.4 0.3 2.2" dir="0.05 -0.1 -1" directional="true" diffuse="0.55 0.55 0.55" castshadow="false"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="1" conaffinity="3"/>
+    <geom name="table" type="box" pos="{tx} 0 {tz}" size="0.6 0.6 0.02" material="table" contype="1" conaffinity="3"/>
+"#,
+        timestep = crate::env::PHYSICS_TIMESTEP,
+        half_open = GRIPPER_MAX_WIDTH / 2.0,
+        tx = TABLE_CENTER_X - 0.1,
+        tz = TABLE_TOP_Z - 0.02,
+    );
+    write_container(&mut xml);
+    for cam in PERIPHERAL_CAMERAS {
+        let ax = look_at_xyaxes(cam.pos, cam.look_at);
+        let _ = writeln!(
+            xml,
+            r#"    <camera name="{}" pos="{}" xyaxes="{:.6} {:.6} {:.6} {:.6} {:.6} {:.6}" fovy="{}"/>"#,
+            cam.name,
+            v3(cam.pos),
+            ax[0],
+            ax[1],
+            ax[2],
+            ax[3],
+            ax[4],
+            ax[5],
+            cam.fovy
+        );
+    }
+    for color in &spec.cubes {
+        let c = color.rgba();
+        let h = CUBE_SIZE / 2.0;
+        let _ = writeln!(
+            xml,
+            r#"    <body name="{name}" pos="0 0 {z}">
+      <freejoint name="{name}_joint"/>
+      <geom name="{name}_geom" type="box" size="{h} {h} {h}" rgba="{r} {g} {b} 1" mass="0.05" friction="1.0 0.02 0.001" condim="4" contype="1" conaffinity="1"/>
+    </body>"#,
+            name = color.body_name(),
+            z = TABLE_TOP_Z + h,
+            r = c[0],
+            g = c[1],
+            b = c[2],
+        );
+    }
+    write_arm(&mut xml);
+    xml.push_str("  </worldbody>\n");
+    write_actuators(&mut xml);
+    xml.push_str("</mujoco>\n");
+    xml
+}
+
+fn write_container(xml: &mut String) {
+    let [cx, cy] = CONTAINER_CENTER;
+    let [sx, sy] = CONTAINER_SIZE;
+    let t = CONTAINER_WALL_THICKNESS;
+    let wh = CONTAINER_WALL_HEIGHT;
+    let z0 = TABLE_TOP_Z;
+    let _ = writeln!(xml, r#"    <body name="container" pos="{cx} {cy} {z0}">"#);
+    let walls = [
+        ("base", [0.0, 0.0, t / 2.0], [sx / 2.0, sy / 2.0, t / 2.0]),
+        ("wall_xn", [-sx / 2.0 + t / 2.0, 0.0, wh / 2.0], [t / 2.0, sy / 2.0, wh / 2.0]),
+        ("wall_xp", [sx / 2.0 - t / 2.0, 0.0, wh / 2.0], [t / 2.0, sy / 2.0, wh / 2.0]),
+        ("wall_yn", [0.0, -sy / 2.0 + t / 2.0, wh / 2.0], [sx / 2.0, t / 2.0, wh / 2.0]),
+        ("wall_yp", [0.0, sy / 2.0 - t / 2.0, wh / 2.0], [sx / 2.0, t / 2.0, wh / 2.0]),
+    ];
+    for (name, pos, size) in walls {
+        let _ = writeln!(
+            xml,
+            r#"      <geom name="container_{name}" type="box" pos="{}" size="{}" material="container" contype="1" conaffinity="3"/>"#,
+            v3(pos),
+            v3(size)
+        );
+    }
+    xml.push_str("    </body>\n");
+}
+
+/// The arm: base, seven links from the DH table, the hand with two fingers, the TCP site
+/// and the hand camera. Geoms are capsules along each link's offset.
+fn write_arm(xml: &mut String) {
+    let mut indent = String::from("    ");
+    let _ = writeln!(xml, r#"{indent}<body name="link0" pos="0 0 {TABLE_TOP_Z}">"#);
+    let _ = writeln!(xml, r#"{indent}  <geom class="link" type="cylinder" size="0.07 0.03" pos="0 0 0.03"/>"#);
+    for (i, row) in PANDA_DH.iter().enumerate() {
+        let (pos, quat) = dh_body_pose(row);
+        // Capsule in the parent frame from its origin to this joint, drawn in the parent.
+        if pos.iter().any(|v| v.abs() > 1e-9) {
+            let _ = writeln!(
+                xml,
+                r#"{indent}  <geom class="link" fromto="0 0 0 {}" size="0.055"/>"#,
+                v3(pos)
+            );
+        }
+        indent.push_str("  ");
+        let (lo, hi) = JOINT_LIMITS[i];
+        let _ = writeln!(
+            xml,
+            r#"{indent}<body name="link{n}" pos="{}" quat="{:.9} {:.9} {:.9} {:.9}" gravcomp="1">
+{indent}  <inertial pos="0 0 0" mass="{mass}" diaginertia="0.01 0.01 0.01"/>
+{indent}  <joint name="joint{n}" class="link" range="{lo} {hi}"/>
+{indent}  <geom class="link" type="cylinder" size="0.06 0.055" material="joint"/>"#,
+            v3(pos),
+            quat[0],
+            quat[1],
+            quat[2],
+            quat[3],
+            n = i + 1,
+            mass = [3.0, 3.0, 2.5, 2.5, 2.0, 1.5, 0.7][i],
+        );
+    }
+    // Flange and hand, rotated -45 degrees about z as on the Panda.
+    let _ = writeln!(xml, r#"{indent}  <geom class="link" fromto="0 0 0 0 0 {FLANGE_D}" size="0.045"/>"#);
+    let half = -std::f64::consts::FRAC_PI_8;
+    let _ = writeln!(
+        xml,
+        r#"{indent}  <body name="hand" pos="0 0 {FLANGE_D}" quat="{:.9} 0 0 {:.9}" gravcomp="1">
+{indent}    <inertial pos="0 0 0.04" mass="0.7" diaginertia="0.003 0.003 0.002"/>
+{indent}    <geom class="link" type="box" size="0.025 0.1 0.03" pos="0 0 0.03"/>
+{indent}    <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0" group="4"/>
+{indent}    <camera name="hand" pos="0.065 0 0.035" xyaxes="0 1 0 0.94 0 0.342" fovy="75"/>
+{indent}    <body name="left_finger" pos="0 0 0.0584" gravcomp="1">
+{indent}      <inertial pos="0 0.01 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
+{indent}      <joint name="finger_left" class="finger" axis="0 1 0"/>
+{indent}      <geom type="box" pos="0 0.016 0.022" size="0.01 0.006 0.022" material="arm" contype="1" conaffinity="1" group="1"/>
+{indent}      <geom name="pad_left" type="box" pos="0 0.005 0.045" size="0.01 0.005 0.012" material="pad" friction="1.6 0.02 0.001" condim="4" contype="1" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
+{indent}    </body>
+{indent}    <body name="right_finger" pos="0 0 0.0584" gravcomp="1">
+{indent}      <inertial pos="0 -0.01 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
+{indent}      <joint name="finger_right" class="finger" axis="0 -1 0"/>
+{indent}      <geom type="box" pos="0 -0.016 0.022" size="0.01 0.006 0.022" material="arm" contype="1" conaffinity="1" group="1"/>
+{indent}      <geom name="pad_right" type="box" pos="0 -0.005 0.045" size="0.01 0.005 0.012" material="pad" friction="1.6 0.02 0.001" condim="4" contype="1" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
+{indent}    </body>
+{indent}  </body>"#,
+        half.cos(),
+        half.sin(),
+    );
+    for _ in 0..=PANDA_DH.len() {
+        let _ = writeln!(xml, "{indent}</body>");
+        indent.truncate(indent.len().saturating_sub(2));
+    }
+}
+
+/// Position actuators on the seven joints (gravity is compensated per body) and on each
+/// finger; both fingers get the same target, half the commanded opening.
+fn write_actuators(xml: &mut String) {
+    xml.push_str("  <actuator>\n");
+    let gains = [2500.0, 2500.0, 2000.0, 2000.0, 1200.0, 1000.0, 600.0];
+    for (i, kp) in gains.iter().enumerate() {
+        let (lo, hi) = JOINT_LIMITS[i];
+        let _ = writeln!(
+            xml,
+            r#"    <position name="act_joint{n}" joint="joint{n}" kp="{kp}" dampratio="1" ctrlrange="{lo} {hi}" forcerange="-150 150"/>"#,
+            n = i + 1
+        );
+    }
+    let _ = writeln!(
+        xml,
+        r#"    <position name="act_finger_left" joint="finger_left" kp="800" kv="20" ctrlrange="0 {h}" forcerange="-30 30"/>
+    <position name="act_finger_right" joint="finger_right" kp="800" kv="20" ctrlrange="0 {h}" forcerange="-30 30"/>"#,
+        h = GRIPPER_MAX_WIDTH / 2.0
+    );
+    xml.push_str("  </actuator>\n");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn look_at_axes_are_orthonormal() {
+        let ax = look_at_xyaxes([1.0, 0.5, 1.0], [0.5, 0.0, 0.4]);
+        let x = [ax[0], ax[1], ax[2]];
+        let y = [ax[3], ax[4], ax[5]];
+        let dot: f64 = (0..3).map(|i| x[i] * y[i]).sum();
+        assert!(dot.abs() < 1e-9);
+        assert!(((0..3).map(|i| x[i] * x[i]).sum::<f64>() - 1.0).abs() < 1e-9);
+        assert!(((0..3).map(|i| y[i] * y[i]).sum::<f64>() - 1.0).abs() < 1e-9);
+        assert!(y[2] > 0.0, "image up must point upwards");
+    }
+}

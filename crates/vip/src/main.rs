@@ -1,0 +1,36 @@
+//! `vip`: the one binary. Parses arguments and calls the crates; each subcommand lives in
+//! its own module under `commands/`.
+
+mod commands;
+
+use clap::{Parser, Subcommand};
+
+/// Vision-instructed pre-training (VIP) for robot manipulation policies.
+#[derive(Parser, Debug)]
+#[command(name = "vip", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// The MuJoCo tabletop simulator: scripted expert, rendering, benchmarks.
+    Sim(commands::sim::SimArgs),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("VIP_LOG").unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(args) => commands::sim::run(args),
+    };
+    if let Err(err) = result {
+        // One line a user can act on: the outermost context, then its causes.
+        eprintln!("error: {}", commands::one_line(&err));
+        std::process::exit(1);
+    }
+}
