@@ -15,6 +15,7 @@ pub mod import;
 pub mod loss;
 pub mod policies;
 pub mod policy;
+pub mod resnet;
 pub mod tokens;
 pub mod transformer;
 pub mod vit;

@@ -65,6 +65,25 @@ impl FlowEncoder {
     }
 }
 
+/// Mean of the flow tokens that are not padding (zeros when there are none).
+///
+/// # Shapes
+/// - `tokens`: `[batch, points, d]`, `pad`: `[batch, points]` true = padding → `[batch, d]`.
+pub fn masked_mean_tokens(tokens: Tensor<3>, pad: Tensor<2, Bool>) -> Tensor<2> {
+    let [b, n, d] = tokens.dims();
+    let keep = pad.bool_not().float().reshape([b, n, 1]);
+    let sum = (tokens * keep.clone()).sum_dim(1).reshape([b, d]);
+    sum / keep.sum_dim(1).reshape([b, 1]).clamp_min(1.0)
+}
+
+/// Pooled flow feature `[batch, d]`: masked mean of the flow tokens, zeros without flows.
+pub fn pooled_flows(encoder: &FlowEncoder, flows: &Option<Tensor<4>>, valid: &Option<Tensor<2>>, batch: usize, d: usize, device: &Device) -> Tensor<2> {
+    match encoder.tokens(flows, valid) {
+        Some((tokens, pad)) => masked_mean_tokens(tokens, pad),
+        None => Tensor::zeros([batch, d], device),
+    }
+}
+
 /// Embeds a normalised crop box `x1, y1, x2, y2` as one token.
 #[derive(Module, Debug)]
 pub struct BoxEmbed {

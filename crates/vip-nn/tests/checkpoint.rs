@@ -97,3 +97,23 @@ fn non_checkpoint_file_is_refused() {
     let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
     assert!(err.contains("not a vip-nn policy checkpoint"), "{err}");
 }
+
+#[test]
+fn batchnorm_running_stats_survive_the_round_trip() {
+    use vip_nn::policies::ConvMlpConfig;
+    let dir = tmpdir("bn");
+    let d = Device::flex().autodiff();
+    d.seed(5);
+    let config = PolicyConfig::Convmlp(ConvMlpConfig::tiny());
+    let policy = config.init(&d).unwrap();
+    let batch = Batch::random(&config.io_shapes(), 2, 3, 4, 0, &d);
+    // a training-mode forward moves the running statistics away from their initial values
+    let _ = policy.loss(&batch);
+    let tensors = vip_nn::import::module_tensors(&policy).unwrap();
+    let key = "backbone.bn1.running_mean";
+    assert!(tensors[key].data.iter().any(|x| *x != 0.0), "{key} not updated");
+    let path = dir.join("convmlp.safetensors");
+    checkpoint::save(&path, &policy, &config, &NormStats::identity(4, 6)).unwrap();
+    let ck = checkpoint::load(&path, &Device::flex()).unwrap();
+    assert_eq!(vip_nn::import::module_tensors(&ck.policy).unwrap()[key], tensors[key]);
+}

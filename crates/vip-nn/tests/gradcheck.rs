@@ -76,3 +76,27 @@ fn detr_decoder_layer_gradients() {
     let r = check_input_gradient(mem.clone(), |m| f(&layer, m), 10, 1e-6, 15);
     assert!(r.max_rel_err < TOL, "memory: {r:?}");
 }
+
+fn project4(y: Tensor<4>, seed: u64) -> Tensor<1> {
+    let d = y.device();
+    d.seed(seed);
+    let w = Tensor::<4>::random(y.shape(), Distribution::Normal(0.0, 1.0), &d);
+    (y * w).sum()
+}
+
+#[test]
+fn resnet_basic_block_gradients() {
+    use vip_nn::resnet::{BasicBlockConfig, NormKind};
+    let d = f64_device();
+    for (seed, norm) in [(16, NormKind::Batch), (17, NormKind::Group)] {
+        d.seed(seed);
+        // stride 2 with a projection shortcut: every part of the block is exercised
+        let block = BasicBlockConfig::new(4, 16, 2, norm).init(&d);
+        let x = Tensor::<4>::random([2, 4, 6, 6], Distribution::Normal(0.0, 1.0), &d);
+        let xi = x.clone();
+        let r = check_param_gradients(&block, |b| project4(b.forward(xi.clone()), 18), 30, 1e-6, 19);
+        assert!(r.max_rel_err < TOL, "{norm:?} params: {r:?}");
+        let r = check_input_gradient(x, |x| project4(block.forward(x), 18), 10, 1e-6, 20);
+        assert!(r.max_rel_err < TOL, "{norm:?} input: {r:?}");
+    }
+}

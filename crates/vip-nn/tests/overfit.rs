@@ -40,3 +40,10 @@ fn virt_overfits_tiny_batch() {
     let (before, after) = overfit(&config, 500, 3e-3, 4, 3);
     assert!(after * 10.0 <= before, "L1 {before} -> {after}");
 }
+
+#[test]
+fn convmlp_overfits_tiny_batch() {
+    let config = PolicyConfig::Convmlp(vip_nn::policies::ConvMlpConfig::tiny());
+    let (before, after) = overfit(&config, 300, 1e-3, 4, 0);
+    assert!(after * 10.0 <= before, "L1 {before} -> {after}");
+}

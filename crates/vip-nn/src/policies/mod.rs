@@ -1,5 +1,6 @@
 //! VIRT and the baselines, and [`AnyPolicy`], which lets a trainer hold any of them.
 
+pub mod convmlp;
 pub mod virt;
 
 use burn::prelude::*;
@@ -8,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{NnError, Result};
 use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
 
+pub use convmlp::{ConvMlp, ConvMlpConfig};
 pub use virt::{Virt, VirtConfig};
 
 /// A policy configuration as it appears in a preset TOML (`kind = "virt"` + `[model]`).
@@ -16,10 +18,12 @@ pub use virt::{Virt, VirtConfig};
 pub enum PolicyConfig {
     /// VIRT.
     Virt(VirtConfig),
+    /// ConvMLP baseline.
+    Convmlp(ConvMlpConfig),
 }
 
 /// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
-pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14"];
+pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "convmlp", "convmlp-tiny"];
 
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
@@ -27,6 +31,8 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
     Some(match name {
         "virt-tiny" => PolicyConfig::Virt(VirtConfig::tiny()),
         "virt-s14" => PolicyConfig::Virt(VirtConfig::paper()),
+        "convmlp" => PolicyConfig::Convmlp(ConvMlpConfig::new()),
+        "convmlp-tiny" => PolicyConfig::Convmlp(ConvMlpConfig::tiny()),
         _ => return None,
     })
 }
@@ -52,6 +58,7 @@ impl PolicyConfig {
     pub fn kind(&self) -> &'static str {
         match self {
             PolicyConfig::Virt(_) => "virt",
+            PolicyConfig::Convmlp(_) => "convmlp",
         }
     }
 
@@ -59,6 +66,7 @@ impl PolicyConfig {
     pub fn io_shapes(&self) -> IoShapes {
         match self {
             PolicyConfig::Virt(c) => c.io_shapes(),
+            PolicyConfig::Convmlp(c) => c.io_shapes(),
         }
     }
 
@@ -66,6 +74,7 @@ impl PolicyConfig {
     pub fn validate(&self) -> Result<()> {
         match self {
             PolicyConfig::Virt(c) => c.validate(),
+            PolicyConfig::Convmlp(_) => Ok(()),
         }
     }
 
@@ -74,6 +83,7 @@ impl PolicyConfig {
         self.validate()?;
         Ok(match self {
             PolicyConfig::Virt(c) => AnyPolicy::Virt(c.init(device)),
+            PolicyConfig::Convmlp(c) => AnyPolicy::Convmlp(c.init(device)),
         })
     }
 }
@@ -83,30 +93,36 @@ impl PolicyConfig {
 pub enum AnyPolicy {
     /// VIRT.
     Virt(Virt),
+    /// ConvMLP baseline.
+    Convmlp(ConvMlp),
 }
 
 impl Policy for AnyPolicy {
     fn loss(&self, batch: &Batch) -> LossOutput {
         match self {
             AnyPolicy::Virt(p) => p.loss(batch),
+            AnyPolicy::Convmlp(p) => p.loss(batch),
         }
     }
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
         match self {
             AnyPolicy::Virt(p) => p.predict_chunk(observation, instruction),
+            AnyPolicy::Convmlp(p) => p.predict_chunk(observation, instruction),
         }
     }
 
     fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
         match self {
             AnyPolicy::Virt(p) => p.predict_sigma(observation, instruction),
+            AnyPolicy::Convmlp(p) => p.predict_sigma(observation, instruction),
         }
     }
 
     fn after_step(self) -> Self {
         match self {
             AnyPolicy::Virt(p) => AnyPolicy::Virt(p.after_step()),
+            AnyPolicy::Convmlp(p) => AnyPolicy::Convmlp(p.after_step()),
         }
     }
 }

@@ -1,0 +1,169 @@
+//! ConvMLP baseline: ResNet18 features of every camera and of the instruction image, the
+//! box, pooled flow tokens and proprioception, concatenated into an MLP that outputs the
+//! whole action chunk. Trained with L1.
+
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+use crate::loss::masked_l1;
+use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::resnet::{NormKind, ResNet, ResNetConfig};
+use crate::tokens::{FlowEncoder, FlowEncoderConfig, pooled_flows};
+
+/// ConvMLP configuration.
+#[derive(Config, Debug, PartialEq)]
+pub struct ConvMlpConfig {
+    /// Image backbone (shared by cameras and instruction).
+    #[config(default = "ResNetConfig::new()")]
+    pub backbone: ResNetConfig,
+    /// Cameras.
+    #[config(default = 4)]
+    pub cameras: usize,
+    /// Camera image height.
+    #[config(default = 112)]
+    pub image_height: usize,
+    /// Camera image width.
+    #[config(default = 154)]
+    pub image_width: usize,
+    /// Instruction image height.
+    #[config(default = 112)]
+    pub instruction_height: usize,
+    /// Instruction image width.
+    #[config(default = 112)]
+    pub instruction_width: usize,
+    /// Hidden width of the MLP.
+    #[config(default = 1024)]
+    pub hidden: usize,
+    /// Hidden layers of the MLP.
+    #[config(default = 2)]
+    pub hidden_layers: usize,
+    /// Width of the box and flow features.
+    #[config(default = 64)]
+    pub cond_dim: usize,
+    /// Action chunk length.
+    #[config(default = 20)]
+    pub chunk: usize,
+    /// Action width.
+    #[config(default = 8)]
+    pub action_dim: usize,
+    /// Proprioception width.
+    #[config(default = 16)]
+    pub proprio_dim: usize,
+    /// Proprioception history.
+    #[config(default = 2)]
+    pub history: usize,
+    /// Frames per flow trajectory.
+    #[config(default = 8)]
+    pub flow_frames: usize,
+}
+
+impl ConvMlpConfig {
+    /// CPU-sized variant for tests (same shapes as `VirtConfig::tiny`).
+    pub fn tiny() -> Self {
+        Self::new()
+            .with_backbone(ResNetConfig::tiny(NormKind::Batch))
+            .with_cameras(2)
+            .with_image_height(28)
+            .with_image_width(42)
+            .with_instruction_height(28)
+            .with_instruction_width(28)
+            .with_hidden(64)
+            .with_cond_dim(16)
+            .with_chunk(4)
+            .with_action_dim(4)
+            .with_proprio_dim(6)
+            .with_flow_frames(4)
+    }
+
+    /// Input/output shapes.
+    pub fn io_shapes(&self) -> IoShapes {
+        IoShapes {
+            cameras: self.cameras,
+            height: self.image_height,
+            width: self.image_width,
+            instruction_height: self.instruction_height,
+            instruction_width: self.instruction_width,
+            history: self.history,
+            proprio_dim: self.proprio_dim,
+            chunk: self.chunk,
+            action_dim: self.action_dim,
+        }
+    }
+
+    /// Builds the policy.
+    pub fn init(&self, device: &Device) -> ConvMlp {
+        let c = self.backbone.out_channels();
+        let input = self.cameras * c + c + 2 * self.cond_dim + self.history * self.proprio_dim;
+        let mut mlp = Vec::new();
+        let mut width = input;
+        for _ in 0..self.hidden_layers {
+            mlp.push(LinearConfig::new(width, self.hidden).init(device));
+            width = self.hidden;
+        }
+        ConvMlp {
+            backbone: self.backbone.init(device),
+            box_embed: LinearConfig::new(4, self.cond_dim).init(device),
+            flow_encoder: FlowEncoderConfig::new(self.flow_frames, self.cond_dim).init(device),
+            mlp,
+            head: LinearConfig::new(width, self.chunk * self.action_dim).init(device),
+            chunk: self.chunk,
+            action_dim: self.action_dim,
+            cond_dim: self.cond_dim,
+        }
+    }
+}
+
+/// See [`ConvMlpConfig`].
+#[derive(Module, Debug)]
+pub struct ConvMlp {
+    /// ResNet18 backbone.
+    pub backbone: ResNet,
+    /// Box features.
+    pub box_embed: Linear,
+    /// Flow tokens (mean-pooled).
+    pub flow_encoder: FlowEncoder,
+    /// Hidden layers.
+    pub mlp: Vec<Linear>,
+    /// Output layer, `chunk * action_dim` wide.
+    pub head: Linear,
+    /// Chunk length.
+    pub chunk: usize,
+    /// Action width.
+    pub action_dim: usize,
+    /// Box/flow feature width.
+    pub cond_dim: usize,
+}
+
+impl ConvMlp {
+    /// # Shapes
+    /// - see [`Observation`], [`Instruction`]; returns `[batch, chunk, action_dim]`.
+    pub fn forward(&self, obs: &Observation, ins: &Instruction) -> Tensor<3> {
+        let [b, c, ch, h, w] = obs.images.dims();
+        let device = obs.images.device();
+        let cams = self.backbone.pooled(obs.images.clone().reshape([b * c, ch, h, w]));
+        let cams = cams.clone().reshape([b, c * cams.dims()[1]]);
+        let instr = self.backbone.pooled(ins.image.clone());
+        let boxes = relu(self.box_embed.forward(ins.boxes.clone()));
+        let flows = pooled_flows(&self.flow_encoder, &ins.flows, &ins.flow_valid, b, self.cond_dim, &device);
+        let [_, hist, pd] = obs.proprio.dims();
+        let proprio = obs.proprio.clone().reshape([b, hist * pd]);
+        let mut x = Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1);
+        for layer in &self.mlp {
+            x = relu(layer.forward(x));
+        }
+        self.head.forward(x).reshape([b, self.chunk, self.action_dim])
+    }
+}
+
+impl Policy for ConvMlp {
+    fn loss(&self, batch: &Batch) -> LossOutput {
+        let pred = self.forward(&batch.observation, &batch.instruction);
+        let l1 = masked_l1(pred, batch.actions.clone(), batch.action_valid.clone());
+        LossOutput { total: l1.clone(), parts: vec![("l1", l1.detach())] }
+    }
+
+    fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
+        self.forward(observation, instruction)
+    }
+}
