@@ -47,3 +47,10 @@ fn convmlp_overfits_tiny_batch() {
     let (before, after) = overfit(&config, 300, 1e-3, 4, 0);
     assert!(after * 10.0 <= before, "L1 {before} -> {after}");
 }
+
+#[test]
+fn act_overfits_tiny_batch() {
+    let config = PolicyConfig::Act(vip_nn::policies::ActConfig::tiny());
+    let (before, after) = overfit(&config, 300, 1e-3, 4, 0);
+    assert!(after * 10.0 <= before, "L1 {before} -> {after}");
+}

@@ -1,5 +1,6 @@
 //! VIRT and the baselines, and [`AnyPolicy`], which lets a trainer hold any of them.
 
+pub mod act;
 pub mod convmlp;
 pub mod virt;
 
@@ -9,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{NnError, Result};
 use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
 
+pub use act::{Act, ActConfig};
 pub use convmlp::{ConvMlp, ConvMlpConfig};
 pub use virt::{Virt, VirtConfig};
 
@@ -18,12 +20,14 @@ pub use virt::{Virt, VirtConfig};
 pub enum PolicyConfig {
     /// VIRT.
     Virt(VirtConfig),
+    /// ACT baseline.
+    Act(ActConfig),
     /// ConvMLP baseline.
     Convmlp(ConvMlpConfig),
 }
 
 /// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
-pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "convmlp", "convmlp-tiny"];
+pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "act", "act-tiny", "convmlp", "convmlp-tiny"];
 
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
@@ -31,10 +35,23 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
     Some(match name {
         "virt-tiny" => PolicyConfig::Virt(VirtConfig::tiny()),
         "virt-s14" => PolicyConfig::Virt(VirtConfig::paper()),
+        "act" => PolicyConfig::Act(ActConfig::new()),
+        "act-tiny" => PolicyConfig::Act(ActConfig::tiny()),
         "convmlp" => PolicyConfig::Convmlp(ConvMlpConfig::new()),
         "convmlp-tiny" => PolicyConfig::Convmlp(ConvMlpConfig::tiny()),
         _ => return None,
     })
+}
+
+/// Runs `$body` with `$c` bound to the inner config of any [`PolicyConfig`].
+macro_rules! with_config {
+    ($config:expr, $c:ident => $body:expr) => {
+        match $config {
+            PolicyConfig::Virt($c) => $body,
+            PolicyConfig::Act($c) => $body,
+            PolicyConfig::Convmlp($c) => $body,
+        }
+    };
 }
 
 impl PolicyConfig {
@@ -58,23 +75,26 @@ impl PolicyConfig {
     pub fn kind(&self) -> &'static str {
         match self {
             PolicyConfig::Virt(_) => "virt",
+            PolicyConfig::Act(_) => "act",
             PolicyConfig::Convmlp(_) => "convmlp",
         }
     }
 
     /// Input/output shapes.
     pub fn io_shapes(&self) -> IoShapes {
-        match self {
-            PolicyConfig::Virt(c) => c.io_shapes(),
-            PolicyConfig::Convmlp(c) => c.io_shapes(),
-        }
+        with_config!(self, c => c.io_shapes())
+    }
+
+    /// Frames per flow trajectory the policy expects.
+    pub fn flow_frames(&self) -> usize {
+        with_config!(self, c => c.flow_frames)
     }
 
     /// Checks the configuration.
     pub fn validate(&self) -> Result<()> {
         match self {
             PolicyConfig::Virt(c) => c.validate(),
-            PolicyConfig::Convmlp(_) => Ok(()),
+            _ => Ok(()),
         }
     }
 
@@ -83,6 +103,7 @@ impl PolicyConfig {
         self.validate()?;
         Ok(match self {
             PolicyConfig::Virt(c) => AnyPolicy::Virt(c.init(device)),
+            PolicyConfig::Act(c) => AnyPolicy::Act(c.init(device)),
             PolicyConfig::Convmlp(c) => AnyPolicy::Convmlp(c.init(device)),
         })
     }
@@ -93,35 +114,40 @@ impl PolicyConfig {
 pub enum AnyPolicy {
     /// VIRT.
     Virt(Virt),
+    /// ACT baseline.
+    Act(Act),
     /// ConvMLP baseline.
     Convmlp(ConvMlp),
 }
 
+/// Runs `$body` with `$p` bound to the inner policy of any [`AnyPolicy`].
+macro_rules! with_policy {
+    ($policy:expr, $p:ident => $body:expr) => {
+        match $policy {
+            AnyPolicy::Virt($p) => $body,
+            AnyPolicy::Act($p) => $body,
+            AnyPolicy::Convmlp($p) => $body,
+        }
+    };
+}
+
 impl Policy for AnyPolicy {
     fn loss(&self, batch: &Batch) -> LossOutput {
-        match self {
-            AnyPolicy::Virt(p) => p.loss(batch),
-            AnyPolicy::Convmlp(p) => p.loss(batch),
-        }
+        with_policy!(self, p => p.loss(batch))
     }
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
-        match self {
-            AnyPolicy::Virt(p) => p.predict_chunk(observation, instruction),
-            AnyPolicy::Convmlp(p) => p.predict_chunk(observation, instruction),
-        }
+        with_policy!(self, p => p.predict_chunk(observation, instruction))
     }
 
     fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
-        match self {
-            AnyPolicy::Virt(p) => p.predict_sigma(observation, instruction),
-            AnyPolicy::Convmlp(p) => p.predict_sigma(observation, instruction),
-        }
+        with_policy!(self, p => p.predict_sigma(observation, instruction))
     }
 
     fn after_step(self) -> Self {
         match self {
             AnyPolicy::Virt(p) => AnyPolicy::Virt(p.after_step()),
+            AnyPolicy::Act(p) => AnyPolicy::Act(p.after_step()),
             AnyPolicy::Convmlp(p) => AnyPolicy::Convmlp(p.after_step()),
         }
     }
