@@ -6,13 +6,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum NnError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// What the OS said.
-        #[source]
-        source: std::io::Error,
+        /// What the OS said (shown in the message, so not chained as a source).
+        error: std::io::Error,
     },
     /// A checkpoint lacks a tensor the model needs.
     #[error("checkpoint has no tensor `{key}` (format {format}); is this the right model size/format?")]
@@ -49,6 +48,6 @@ pub type Result<T> = std::result::Result<T, NnError>;
 impl NnError {
     /// Wraps an I/O error with the path it concerns.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        NnError::Io { path: path.into(), source }
+        NnError::Io { path: path.into(), error: source }
     }
 }

@@ -329,34 +329,40 @@ pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<Vit
 /// given format that disagrees with the keys is an error.
 pub fn load_vit(vit: Vit, path: &Path, format: Option<VitFormat>) -> Result<Vit> {
     let map = strip_common_prefix(read_tensors(path)?);
-    let detected = detect_vit_format(&map)?;
-    let format = match format {
-        None => detected,
-        Some(f) if f == detected || (f != VitFormat::HuggingFace && detected != VitFormat::HuggingFace) => f,
-        Some(f) => {
-            return Err(NnError::Format(format!(
-                "{}: --format {f} given, but the keys are in {detected} layout",
-                path.display()
-            )));
-        }
-    };
+    let format = resolve_format(detect_vit_format(&map)?, format, path)?;
     let map = canonical_vit_tensors(map, format)?;
     apply_tensors(vit, &map, &format.to_string(), true)
 }
 
-/// Loads a `.safetensors`/`.pth` DINOv2 checkpoint and builds the encoder it describes.
+/// The detected layout, or the given one if the keys agree with it (timm and torch-hub
+/// share names, so either may be asked for the other).
+fn resolve_format(detected: VitFormat, given: Option<VitFormat>, path: &Path) -> Result<VitFormat> {
+    match given {
+        None => Ok(detected),
+        Some(f) if f == detected || (f != VitFormat::HuggingFace && detected != VitFormat::HuggingFace) => Ok(f),
+        Some(f) => Err(NnError::Format(format!(
+            "{}: format {f} given, but the keys are in {detected} layout",
+            path.display()
+        ))),
+    }
+}
+
+/// Loads a `.safetensors`/`.pth` DINOv2 checkpoint and builds the encoder it describes,
+/// resizing position embeddings as the checkpoint's reference code does (torch-hub/timm:
+/// scale factor with the +0.1 offset; Hugging Face: target size). Returns the detected format.
 pub fn vit_from_file(
     path: &Path,
     format: Option<VitFormat>,
     num_heads: Option<usize>,
     device: &Device,
-) -> Result<(VitConfig, Vit)> {
+) -> Result<(VitConfig, Vit, VitFormat)> {
     let map = strip_common_prefix(read_tensors(path)?);
-    let detected = detect_vit_format(&map)?;
-    let canonical = canonical_vit_tensors(map, format.unwrap_or(detected))?;
-    let config = infer_vit_config(&canonical, num_heads)?;
-    let vit = load_vit(config.init(device), path, format)?;
-    Ok((config, vit))
+    let format = resolve_format(detect_vit_format(&map)?, format, path)?;
+    let canonical = canonical_vit_tensors(map, format)?;
+    let offset = if format == VitFormat::HuggingFace { 0.0 } else { 0.1 };
+    let config = infer_vit_config(&canonical, num_heads)?.with_interpolate_offset(offset);
+    let vit = apply_tensors(config.init(device), &canonical, &format.to_string(), true)?;
+    Ok((config, vit, format))
 }
 
 /// Expected tensors of a module, PyTorch names and `[out, in]` shapes.

@@ -18,6 +18,7 @@ pub mod policy;
 pub mod resnet;
 pub mod tokens;
 pub mod transformer;
+pub mod unet1d;
 pub mod vit;
 
 pub use error::{NnError, Result};

@@ -280,10 +280,42 @@ pub fn normalize_rgb(rgb: &[u8], height: usize, width: usize) -> Vec<f32> {
     out
 }
 
+/// Bilinear resize of interleaved RGB bytes (half-pixel centres, edge clamped, no
+/// antialiasing: PyTorch's `interpolate(mode="bilinear", align_corners=False)`).
+pub fn resize_bilinear_rgb(rgb: &[u8], width: usize, height: usize, out_width: usize, out_height: usize) -> Vec<u8> {
+    let mut out = vec![0u8; out_width * out_height * 3];
+    let src = |x: usize, y: usize, c: usize| rgb[(y * width + x) * 3 + c] as f32;
+    let coord = |o: usize, inp: usize, outp: usize| {
+        let r = ((o as f32 + 0.5) * inp as f32 / outp as f32 - 0.5).max(0.0);
+        let i0 = (r.floor() as usize).min(inp - 1);
+        (i0, (i0 + 1).min(inp - 1), r - i0 as f32)
+    };
+    for oy in 0..out_height {
+        let (y0, y1, fy) = coord(oy, height, out_height);
+        for ox in 0..out_width {
+            let (x0, x1, fx) = coord(ox, width, out_width);
+            for c in 0..3 {
+                let top = src(x0, y0, c) * (1.0 - fx) + src(x1, y0, c) * fx;
+                let bottom = src(x0, y1, c) * (1.0 - fx) + src(x1, y1, c) * fx;
+                out[(oy * out_width + ox) * 3 + c] = (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn resize_keeps_constant_images_and_identity() {
+        let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        assert_eq!(resize_bilinear_rgb(&rgb, 4, 3, 4, 3), rgb);
+        let flat = vec![200u8; 5 * 4 * 3];
+        assert_eq!(resize_bilinear_rgb(&flat, 5, 4, 9, 7), vec![200u8; 9 * 7 * 3]);
+    }
 
     #[test]
     fn flow_schedule() {

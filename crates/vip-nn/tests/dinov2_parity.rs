@@ -72,8 +72,14 @@ fn interpolation_offset_is_what_separates_hub_from_hf() {
 
 #[test]
 fn config_inferred_from_weights() {
-    let (config, _) = import::vit_from_file(&fixture("dinov2_tiny_hf.safetensors"), None, Some(2), &Device::flex()).unwrap();
-    assert_eq!(config, tiny(0.1));
+    let d = Device::flex();
+    let (config, vit, format) = import::vit_from_file(&fixture("dinov2_tiny_hf.safetensors"), None, Some(2), &d).unwrap();
+    assert_eq!((config, format), (tiny(0.0), VitFormat::HuggingFace));
+    let io = io();
+    let got = vit.forward(to_tensor4(&io["input_a"], &d)).into_data().try_into_vec::<f32>().unwrap();
+    assert!(rel_err(&got, &io["hf_a"].data) < 1e-4);
+    let (config, _, format) = import::vit_from_file(&fixture("dinov2_tiny_hub.pth"), None, Some(2), &d).unwrap();
+    assert_eq!((config, format), (tiny(0.1), VitFormat::TorchHub));
 }
 
 #[test]

@@ -100,3 +100,21 @@ fn resnet_basic_block_gradients() {
         assert!(r.max_rel_err < TOL, "{norm:?} input: {r:?}");
     }
 }
+
+#[test]
+fn unet_residual_block_gradients() {
+    use vip_nn::unet1d::ResidualBlock1dConfig;
+    let d = f64_device();
+    d.seed(21);
+    // in != out: the 1x1 residual projection is exercised too
+    let block = ResidualBlock1dConfig::new(4, 8, 6, 5, 4).init(&d);
+    let x = Tensor::<3>::random([2, 4, 8], Distribution::Normal(0.0, 1.0), &d);
+    let cond = Tensor::<2>::random([2, 6], Distribution::Normal(0.0, 1.0), &d);
+    let (xi, ci) = (x.clone(), cond.clone());
+    let r = check_param_gradients(&block, |b| project3(b.forward(xi.clone(), ci.clone()), 22), 30, 1e-6, 23);
+    assert!(r.max_rel_err < TOL, "params: {r:?}");
+    let r = check_input_gradient(x, |x| project3(block.forward(x, cond.clone()), 22), 10, 1e-6, 24);
+    assert!(r.max_rel_err < TOL, "input: {r:?}");
+    let r = check_input_gradient(ci, |c| project3(block.forward(xi.clone(), c), 22), 10, 1e-6, 25);
+    assert!(r.max_rel_err < TOL, "condition: {r:?}");
+}

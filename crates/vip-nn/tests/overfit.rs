@@ -1,8 +1,9 @@
-//! Each policy drives its loss down ≥ 10x on a tiny fixed batch.
+//! VIRT, ACT and ConvMLP drive their error down ≥ 10x on a tiny fixed batch.
 //!
-//! The criterion is the L1 error of `predict_chunk` (inference mode: no pixel masking, no
-//! sampling noise) on the training batch, before vs after training: VIRT's Laplace NLL can
-//! go negative, so a ratio of it would mean nothing.
+//! The criterion is the L1 error of `predict_chunk` (inference mode: no pixel masking, z = 0
+//! for ACT) on the training batch, before vs after training: VIRT's Laplace NLL can go
+//! negative, so a ratio of it would mean nothing. Diffusion Policy, whose prediction is
+//! sampled, has its own criterion in `tests/diffusion.rs` (ε-MSE ≥ 10x down).
 
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;

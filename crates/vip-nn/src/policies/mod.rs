@@ -2,6 +2,7 @@
 
 pub mod act;
 pub mod convmlp;
+pub mod diffusion;
 pub mod virt;
 
 use burn::prelude::*;
@@ -12,6 +13,7 @@ use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Polic
 
 pub use act::{Act, ActConfig};
 pub use convmlp::{ConvMlp, ConvMlpConfig};
+pub use diffusion::{Diffusion, DiffusionConfig};
 pub use virt::{Virt, VirtConfig};
 
 /// A policy configuration as it appears in a preset TOML (`kind = "virt"` + `[model]`).
@@ -22,12 +24,14 @@ pub enum PolicyConfig {
     Virt(VirtConfig),
     /// ACT baseline.
     Act(ActConfig),
+    /// Diffusion Policy baseline.
+    Diffusion(DiffusionConfig),
     /// ConvMLP baseline.
     Convmlp(ConvMlpConfig),
 }
 
 /// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
-pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "act", "act-tiny", "convmlp", "convmlp-tiny"];
+pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "act", "act-tiny", "diffusion", "diffusion-tiny", "convmlp", "convmlp-tiny"];
 
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
@@ -37,6 +41,8 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         "virt-s14" => PolicyConfig::Virt(VirtConfig::paper()),
         "act" => PolicyConfig::Act(ActConfig::new()),
         "act-tiny" => PolicyConfig::Act(ActConfig::tiny()),
+        "diffusion" => PolicyConfig::Diffusion(DiffusionConfig::new()),
+        "diffusion-tiny" => PolicyConfig::Diffusion(DiffusionConfig::tiny()),
         "convmlp" => PolicyConfig::Convmlp(ConvMlpConfig::new()),
         "convmlp-tiny" => PolicyConfig::Convmlp(ConvMlpConfig::tiny()),
         _ => return None,
@@ -49,6 +55,7 @@ macro_rules! with_config {
         match $config {
             PolicyConfig::Virt($c) => $body,
             PolicyConfig::Act($c) => $body,
+            PolicyConfig::Diffusion($c) => $body,
             PolicyConfig::Convmlp($c) => $body,
         }
     };
@@ -76,6 +83,7 @@ impl PolicyConfig {
         match self {
             PolicyConfig::Virt(_) => "virt",
             PolicyConfig::Act(_) => "act",
+            PolicyConfig::Diffusion(_) => "diffusion",
             PolicyConfig::Convmlp(_) => "convmlp",
         }
     }
@@ -94,6 +102,7 @@ impl PolicyConfig {
     pub fn validate(&self) -> Result<()> {
         match self {
             PolicyConfig::Virt(c) => c.validate(),
+            PolicyConfig::Diffusion(c) => c.validate(),
             _ => Ok(()),
         }
     }
@@ -104,6 +113,7 @@ impl PolicyConfig {
         Ok(match self {
             PolicyConfig::Virt(c) => AnyPolicy::Virt(c.init(device)),
             PolicyConfig::Act(c) => AnyPolicy::Act(c.init(device)),
+            PolicyConfig::Diffusion(c) => AnyPolicy::Diffusion(c.init(device)),
             PolicyConfig::Convmlp(c) => AnyPolicy::Convmlp(c.init(device)),
         })
     }
@@ -116,6 +126,8 @@ pub enum AnyPolicy {
     Virt(Virt),
     /// ACT baseline.
     Act(Act),
+    /// Diffusion Policy baseline.
+    Diffusion(Diffusion),
     /// ConvMLP baseline.
     Convmlp(ConvMlp),
 }
@@ -126,6 +138,7 @@ macro_rules! with_policy {
         match $policy {
             AnyPolicy::Virt($p) => $body,
             AnyPolicy::Act($p) => $body,
+            AnyPolicy::Diffusion($p) => $body,
             AnyPolicy::Convmlp($p) => $body,
         }
     };
@@ -148,6 +161,7 @@ impl Policy for AnyPolicy {
         match self {
             AnyPolicy::Virt(p) => AnyPolicy::Virt(p.after_step()),
             AnyPolicy::Act(p) => AnyPolicy::Act(p.after_step()),
+            AnyPolicy::Diffusion(p) => AnyPolicy::Diffusion(p.after_step()),
             AnyPolicy::Convmlp(p) => AnyPolicy::Convmlp(p.after_step()),
         }
     }

@@ -1,0 +1,101 @@
+//! Diffusion Policy: the EMA is updated and used, the schedule, and training progress.
+
+use burn::prelude::*;
+use vip_nn::import::module_tensors;
+use vip_nn::loss::masked_l1;
+use vip_nn::policies::diffusion::squared_cosine_alphas_cumprod;
+use vip_nn::policies::{Diffusion, DiffusionConfig};
+use vip_nn::policy::{Batch, Policy, adamw, scalar, train_step};
+
+fn trained(steps: usize, batch_size: usize, lr: f64) -> (Diffusion, Diffusion, Batch) {
+    let config = DiffusionConfig::tiny();
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    let initial = config.init(&device);
+    let batch = Batch::random(&config.io_shapes(), batch_size, 3, config.flow_frames, 0, &device);
+    let mut optim = adamw(0.0, 0.999);
+    let mut policy = initial.clone();
+    for _ in 0..steps {
+        policy = train_step(policy, &mut optim, &batch, lr).0;
+    }
+    (initial, policy, batch)
+}
+
+#[test]
+fn ema_is_updated_and_differs_from_the_raw_weights() {
+    let (initial, policy, _) = trained(5, 2, 1e-3);
+    assert_eq!(policy.ema_updates, 5);
+    let key = "unet.final_conv.weight";
+    let (raw, ema, ema0) = (module_tensors(&policy.net).unwrap(), module_tensors(&policy.ema).unwrap(), module_tensors(&initial.ema).unwrap());
+    // the EMA starts equal to the model ...
+    assert_eq!(ema0[key], module_tensors(&initial.net).unwrap()[key]);
+    // ... moves with it, but lags behind it
+    assert_ne!(ema[key], ema0[key]);
+    assert_ne!(ema[key], raw[key]);
+    // and is never trained directly: it has no gradient-tracked parameters
+    let grads_free = module_tensors(&policy.ema).unwrap().len();
+    assert!(grads_free > 0);
+    assert!(!policy.ema.unet.final_conv.weight.is_require_grad());
+}
+
+#[test]
+fn predict_samples_with_the_ema_weights() {
+    let (_, policy, batch) = trained(5, 2, 1e-3);
+    let noise = policy.initial_noise(2, &batch.actions.device());
+    let (obs, ins) = (&batch.observation, &batch.instruction);
+    let predicted = policy.predict_with_noise(obs, ins, noise.clone());
+    let with_ema = policy.sample(&policy.ema, obs, ins, noise.clone());
+    let with_raw = policy.sample(&policy.net, obs, ins, noise);
+    let diff = |a: &Tensor<3>, b: &Tensor<3>| (a.clone() - b.clone()).abs().max().into_scalar::<f32>();
+    assert_eq!(diff(&predicted, &with_ema), 0.0);
+    assert!(diff(&predicted, &with_raw) > 1e-6);
+}
+
+#[test]
+fn ema_decay_follows_the_power_schedule() {
+    let p = DiffusionConfig::tiny().init(&Device::flex());
+    assert_eq!(p.ema_decay(1), 0.0);
+    assert!((p.ema_decay(2) - (1.0 - 2f64.powf(-0.75))).abs() < 1e-12);
+    assert_eq!(p.ema_decay(10_000_000_000), 0.9999);
+}
+
+#[test]
+fn squared_cosine_schedule() {
+    let ac = squared_cosine_alphas_cumprod(100);
+    assert_eq!(ac.len(), 100);
+    assert!(ac.windows(2).all(|w| w[1] < w[0]));
+    assert!(ac[0] > 0.999 && ac[99] < 1e-3);
+}
+
+/// Mean of `n` draws of the (stochastic) training loss.
+fn mean_loss(p: &Diffusion, batch: &Batch, n: usize) -> f32 {
+    (0..n).map(|_| scalar(&p.loss(batch).total)).sum::<f32>() / n as f32
+}
+
+/// Diffusion's loss is the ε-prediction MSE at random noise levels (averaged over 32 draws
+/// here); it falls more slowly than the other policies' losses, so this test takes more
+/// steps (1400, batch 8). It also checks that sampling (DDIM, EMA weights) ends closer to the
+/// targets than predicting the mean (zeros) does.
+#[test]
+fn diffusion_training_reduces_the_denoising_loss() {
+    let config = DiffusionConfig::tiny();
+    let device = Device::flex().autodiff();
+    device.seed(7);
+    let initial = config.init(&device);
+    let batch = Batch::random(&config.io_shapes(), 8, 3, config.flow_frames, 0, &device);
+    let sample_l1 = |p: &Diffusion| {
+        let pred = p.predict_chunk(&batch.observation, &batch.instruction);
+        scalar(&masked_l1(pred, batch.actions.clone(), batch.action_valid.clone()))
+    };
+    let (loss_before, l1_before) = (mean_loss(&initial, &batch, 32), sample_l1(&initial));
+    let mut optim = adamw(0.0, 0.999);
+    let mut policy = initial;
+    for _ in 0..1400 {
+        policy = train_step(policy, &mut optim, &batch, 2e-3).0;
+    }
+    let (loss_after, l1_after) = (mean_loss(&policy, &batch, 32), sample_l1(&policy));
+    eprintln!("diffusion: eps-MSE {loss_before} -> {loss_after}, DDIM/EMA sample L1 {l1_before} -> {l1_after}");
+    let zeros_l1 = scalar(&masked_l1(batch.actions.zeros_like(), batch.actions.clone(), batch.action_valid.clone()));
+    assert!(loss_after * 10.0 <= loss_before, "eps-MSE {loss_before} -> {loss_after}");
+    assert!(l1_after < 0.5 * zeros_l1 && l1_after < l1_before, "sample L1 {l1_before} -> {l1_after} (zeros: {zeros_l1})");
+}
