@@ -97,7 +97,35 @@ pub fn tile_frames(frames: &Frames, columns: usize) -> RgbImage {
     out
 }
 
-/// Streams RGB frames into an H.264 MP4 (constant frame rate, pts = k / fps) via `ffmpeg`.
+/// Video codec of an MP4 written by [`Mp4Writer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum VideoCodec {
+    /// H.264 (libx264), what vip writes by default.
+    #[default]
+    H264,
+    /// AV1 (libaom), as LeRobot's DROID port uses.
+    Av1,
+}
+
+impl VideoCodec {
+    /// LeRobot's name of the codec (`video.codec` in info.json).
+    pub fn name(self) -> &'static str {
+        match self {
+            VideoCodec::H264 => "h264",
+            VideoCodec::Av1 => "av1",
+        }
+    }
+
+    fn encoder_args(self) -> &'static [&'static str] {
+        match self {
+            VideoCodec::H264 => &["-c:v", "libx264", "-preset", "veryfast", "-crf", "18"],
+            VideoCodec::Av1 => &["-c:v", "libaom-av1", "-cpu-used", "8", "-row-mt", "1", "-crf", "30", "-b:v", "0"],
+        }
+    }
+}
+
+/// Streams RGB frames into an MP4 (constant frame rate, pts = k / fps, a key frame every
+/// second) via `ffmpeg`.
 pub struct Mp4Writer {
     child: Child,
     path: PathBuf,
@@ -108,9 +136,14 @@ pub struct Mp4Writer {
 }
 
 impl Mp4Writer {
-    /// Starts an encoder for `width` x `height` frames at `fps`. Odd sizes are padded by
-    /// one pixel, as H.264 with 4:2:0 chroma needs even sides.
+    /// Starts an H.264 encoder for `width` x `height` frames at `fps`. Odd sizes are padded
+    /// by one pixel, as 4:2:0 chroma needs even sides.
     pub fn create(path: &Path, width: usize, height: usize, fps: f64) -> Result<Self, SimError> {
+        Self::create_with(path, width, height, fps, VideoCodec::H264)
+    }
+
+    /// As [`Mp4Writer::create`] with a chosen codec.
+    pub fn create_with(path: &Path, width: usize, height: usize, fps: f64, codec: VideoCodec) -> Result<Self, SimError> {
         ensure_parent(path)?;
         let tmp = temp_path(path).with_extension("partial.mp4");
         let child = Command::new("ffmpeg")
@@ -118,8 +151,11 @@ impl Mp4Writer {
             .arg(format!("{width}x{height}"))
             .arg("-r")
             .arg(format!("{fps}"))
-            .args(["-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18"])
-            .args(["-preset", "veryfast", "-movflags", "+faststart"])
+            .args(["-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p"])
+            .args(codec.encoder_args())
+            .arg("-g")
+            .arg(format!("{}", fps.round().max(1.0)))
+            .args(["-movflags", "+faststart"])
             .arg(&tmp)
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
@@ -144,6 +180,16 @@ impl Mp4Writer {
         stdin.write_all(rgb).map_err(|e| output_err(&self.path, format!("ffmpeg stopped: {e}")))?;
         self.frames += 1;
         Ok(())
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Bytes of the partial file on disk so far (the encoder buffers a little).
+    pub fn bytes_on_disk(&self) -> u64 {
+        std::fs::metadata(&self.tmp).map(|m| m.len()).unwrap_or(0)
     }
 
     /// Finishes the file and moves it into place; returns the number of frames.

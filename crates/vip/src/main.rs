@@ -17,6 +17,10 @@ struct Cli {
 enum Command {
     /// The MuJoCo tabletop simulator: scripted expert, rendering, benchmarks.
     Sim(commands::sim::SimArgs),
+    /// Collect scripted-expert demonstrations as a LeRobot v3.0 dataset.
+    Collect(commands::collect::CollectArgs),
+    /// Inspect, validate and benchmark LeRobot v3.0 datasets.
+    Dataset(commands::dataset::DatasetArgs),
 }
 
 fn main() {
@@ -27,6 +31,8 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),
+        Command::Collect(args) => commands::collect::run(args),
+        Command::Dataset(args) => commands::dataset::run(args),
     };
     if let Err(err) = result {
         // One line a user can act on: the outermost context, then its causes.

@@ -1,5 +1,7 @@
 //! One module per subcommand.
 
+pub mod collect;
+pub mod dataset;
 pub mod sim;
 
 /// An error and its causes on one line: `outer: cause: root`.

@@ -1,0 +1,237 @@
+//! Feature statistics in LeRobot's `meta/stats.json` form: per dimension min, max, mean,
+//! std, count and the quantiles q01, q10, q50, q90, q99. Cameras get per-channel statistics
+//! of pixel values scaled to 0..1, shaped `[3, 1, 1]` as LeRobot writes them.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde_json::{json, Map, Value};
+
+use crate::error::{DataError, Result};
+
+/// The quantiles LeRobot stores, with their key names.
+pub const QUANTILES: [(&str, f64); 5] = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+
+/// Statistics of one feature, one entry per dimension (per channel for cameras).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureStats {
+    /// Minimum.
+    pub min: Vec<f64>,
+    /// Maximum.
+    pub max: Vec<f64>,
+    /// Mean.
+    pub mean: Vec<f64>,
+    /// Standard deviation (population).
+    pub std: Vec<f64>,
+    /// Number of frames.
+    pub count: u64,
+    /// Quantiles in [`QUANTILES`] order.
+    pub quantiles: Vec<Vec<f64>>,
+}
+
+/// Accumulates a vector feature frame by frame; exact quantiles at the end.
+#[derive(Debug, Clone, Default)]
+pub struct VectorStats {
+    dim: usize,
+    values: Vec<Vec<f32>>,
+}
+
+impl VectorStats {
+    /// For a feature of `dim` values per frame.
+    pub fn new(dim: usize) -> Self {
+        Self { dim, values: vec![Vec::new(); dim] }
+    }
+
+    /// Adds frames laid out `[frames, dim]`.
+    pub fn extend(&mut self, flat: &[f32]) {
+        for row in flat.chunks_exact(self.dim) {
+            for (d, v) in row.iter().enumerate() {
+                self.values[d].push(*v);
+            }
+        }
+    }
+
+    /// The statistics so far.
+    pub fn finish(&self) -> FeatureStats {
+        let mut s = FeatureStats { min: vec![], max: vec![], mean: vec![], std: vec![], count: 0, quantiles: vec![vec![]; QUANTILES.len()] };
+        for col in &self.values {
+            let mut sorted: Vec<f64> = col.iter().map(|&v| v as f64).filter(|v| v.is_finite()).collect();
+            sorted.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+            let n = sorted.len().max(1) as f64;
+            let mean = sorted.iter().sum::<f64>() / n;
+            let var = sorted.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+            s.min.push(sorted.first().copied().unwrap_or(0.0));
+            s.max.push(sorted.last().copied().unwrap_or(0.0));
+            s.mean.push(mean);
+            s.std.push(var.sqrt());
+            for (qi, (_, q)) in QUANTILES.iter().enumerate() {
+                s.quantiles[qi].push(quantile_sorted(&sorted, *q));
+            }
+            s.count = col.len() as u64;
+        }
+        s
+    }
+}
+
+/// Linear-interpolated quantile of sorted values (numpy's default).
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
+/// Per-channel histogram of RGB pixels (exact statistics of 8-bit data).
+#[derive(Debug, Clone)]
+pub struct ImageStats {
+    hist: [[u64; 256]; 3],
+    frames: u64,
+}
+
+impl Default for ImageStats {
+    fn default() -> Self {
+        Self { hist: [[0; 256]; 3], frames: 0 }
+    }
+}
+
+impl ImageStats {
+    /// Adds one interleaved RGB frame, using every `stride`-th pixel.
+    pub fn add_frame(&mut self, rgb: &[u8], stride: usize) {
+        for px in rgb.chunks_exact(3).step_by(stride.max(1)) {
+            for c in 0..3 {
+                self.hist[c][px[c] as usize] += 1;
+            }
+        }
+        self.frames += 1;
+    }
+
+    /// The statistics, on pixel values scaled to 0..1.
+    pub fn finish(&self) -> FeatureStats {
+        let mut s = FeatureStats { min: vec![], max: vec![], mean: vec![], std: vec![], count: self.frames, quantiles: vec![vec![]; QUANTILES.len()] };
+        for h in &self.hist {
+            let n: u64 = h.iter().sum();
+            let nf = n.max(1) as f64;
+            let mean = h.iter().enumerate().map(|(v, c)| v as f64 * *c as f64).sum::<f64>() / nf;
+            let var = h.iter().enumerate().map(|(v, c)| (v as f64 - mean).powi(2) * *c as f64).sum::<f64>() / nf;
+            let first = h.iter().position(|&c| c > 0).unwrap_or(0);
+            let last = h.iter().rposition(|&c| c > 0).unwrap_or(0);
+            s.min.push(first as f64 / 255.0);
+            s.max.push(last as f64 / 255.0);
+            s.mean.push(mean / 255.0);
+            s.std.push(var.sqrt() / 255.0);
+            for (qi, (_, q)) in QUANTILES.iter().enumerate() {
+                let target = (q * (n.saturating_sub(1)) as f64).round() as u64;
+                let mut acc = 0u64;
+                let mut value = last;
+                for (v, c) in h.iter().enumerate() {
+                    acc += c;
+                    if acc > target {
+                        value = v;
+                        break;
+                    }
+                }
+                s.quantiles[qi].push(value as f64 / 255.0);
+            }
+        }
+        s
+    }
+}
+
+impl FeatureStats {
+    /// JSON in LeRobot's layout; cameras (`image = true`) nest each value as `[[v]]`.
+    pub fn to_json(&self, image: bool) -> Value {
+        let wrap = |v: &[f64]| -> Value {
+            if image {
+                Value::from(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
+            } else {
+                Value::from(v.to_vec())
+            }
+        };
+        let mut m = Map::new();
+        m.insert("min".into(), wrap(&self.min));
+        m.insert("max".into(), wrap(&self.max));
+        m.insert("mean".into(), wrap(&self.mean));
+        m.insert("std".into(), wrap(&self.std));
+        m.insert("count".into(), json!([self.count]));
+        for (qi, (name, _)) in QUANTILES.iter().enumerate() {
+            m.insert((*name).into(), wrap(&self.quantiles[qi]));
+        }
+        Value::Object(m)
+    }
+
+    /// Parses LeRobot's JSON (flattening `[3, 1, 1]` camera entries).
+    pub fn from_json(v: &Value) -> Option<Self> {
+        fn flat(v: &Value, out: &mut Vec<f64>) {
+            match v {
+                Value::Array(a) => a.iter().for_each(|x| flat(x, out)),
+                Value::Number(n) => out.push(n.as_f64().unwrap_or(f64::NAN)),
+                _ => {}
+            }
+        }
+        let get = |k: &str| {
+            let mut out = Vec::new();
+            flat(v.get(k)?, &mut out);
+            Some(out)
+        };
+        let count = get("count").and_then(|c| c.first().copied()).unwrap_or(0.0) as u64;
+        Some(FeatureStats {
+            min: get("min")?,
+            max: get("max")?,
+            mean: get("mean")?,
+            std: get("std")?,
+            count,
+            quantiles: QUANTILES.iter().map(|(k, _)| get(k).unwrap_or_default()).collect(),
+        })
+    }
+}
+
+/// Reads `meta/stats.json` into per-feature statistics.
+pub fn load_stats(root: &Path) -> Result<BTreeMap<String, FeatureStats>> {
+    let path = root.join("meta/stats.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
+    let obj = v.as_object().ok_or_else(|| DataError::invalid(&path, "expected a JSON object"))?;
+    let mut out = BTreeMap::new();
+    for (k, s) in obj {
+        if let Some(fs) = FeatureStats::from_json(s) {
+            out.insert(k.clone(), fs);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vector_stats_match_hand_computation() {
+        let mut s = VectorStats::new(2);
+        s.extend(&[1.0, 10.0, 2.0, 20.0, 3.0, 30.0, 4.0, 40.0]);
+        let f = s.finish();
+        assert_eq!(f.min, vec![1.0, 10.0]);
+        assert_eq!(f.max, vec![4.0, 40.0]);
+        assert_eq!(f.mean, vec![2.5, 25.0]);
+        assert!((f.std[0] - 1.118033988749895).abs() < 1e-12);
+        assert_eq!(f.count, 4);
+        assert!((f.quantiles[2][0] - 2.5).abs() < 1e-12, "median");
+        assert!((f.quantiles[0][0] - 1.03).abs() < 1e-12, "q01 interpolates like numpy");
+    }
+
+    #[test]
+    fn image_stats_are_scaled_and_nested() {
+        let mut s = ImageStats::default();
+        s.add_frame(&[0, 255, 51, 255, 255, 51], 1);
+        let f = s.finish();
+        assert_eq!(f.min, vec![0.0, 1.0, 0.2]);
+        assert_eq!(f.max, vec![1.0, 1.0, 0.2]);
+        assert!((f.mean[0] - 0.5).abs() < 1e-12);
+        let j = f.to_json(true);
+        assert_eq!(j["mean"][0], json!([[0.5]]));
+        let back = FeatureStats::from_json(&j).unwrap();
+        assert_eq!(back.mean, f.mean);
+    }
+}

@@ -1,0 +1,170 @@
+//! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8:
+//! loss, backward, AdamW step) of a policy preset on burn's flex CPU backend.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use burn::module::Module;
+use burn::prelude::*;
+use clap::{Args, Subcommand};
+use serde::Serialize;
+use vip_nn::policies::{PRESETS, PolicyConfig, preset};
+use vip_nn::policy::{Batch, Policy, adamw, train_step};
+
+/// Arguments of `vip bench`.
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    command: BenchCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Time a policy's forward pass (batch 1) and training step (batch 8).
+    Model(ModelArgs),
+}
+
+/// Arguments of `vip bench model`.
+#[derive(Args, Debug)]
+struct ModelArgs {
+    /// Preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny, convmlp,
+    /// convmlp-tiny) or a preset TOML file.
+    #[arg(long)]
+    preset: String,
+    /// Override the number of cameras.
+    #[arg(long)]
+    cameras: Option<usize>,
+    /// Override the camera image size, WIDTHxHEIGHT.
+    #[arg(long, value_parser = parse_size)]
+    size: Option<(usize, usize)>,
+    /// Timed repetitions of each measurement (after one warm-up); the median is reported.
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
+    /// Sparse point flows per sample in the benchmark batches.
+    #[arg(long, default_value_t = 32)]
+    flows: usize,
+    /// Print one JSON object last instead of the human summary.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
+    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
+    Ok((parse(w)?, parse(h)?))
+}
+
+/// What `vip bench model --json` prints.
+#[derive(Serialize, Debug)]
+struct ModelReport {
+    preset: String,
+    kind: &'static str,
+    backend: &'static str,
+    threads: usize,
+    cameras: usize,
+    image: String,
+    chunk: usize,
+    parameters: usize,
+    iters: usize,
+    forward_ms_batch1: f64,
+    train_step_ms_batch8: f64,
+}
+
+/// Runs `vip bench`.
+pub fn run(args: BenchArgs) -> Result<()> {
+    match args.command {
+        BenchCommand::Model(a) => model(a),
+    }
+}
+
+fn load_preset(name: &str) -> Result<PolicyConfig> {
+    if let Some(config) = preset(name) {
+        return Ok(config);
+    }
+    let path = PathBuf::from(name);
+    if path.exists() {
+        return PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
+    }
+    bail!("unknown preset `{name}` (known: {}; or give a TOML file)", PRESETS.join(", "))
+}
+
+/// Applies `--cameras` / `--size` to the preset.
+fn override_shapes(config: &mut PolicyConfig, cameras: Option<usize>, size: Option<(usize, usize)>) {
+    let io = config.io_mut();
+    if let Some(n) = cameras {
+        io.cameras = n;
+    }
+    if let Some((w, h)) = size {
+        io.image_width = w;
+        io.image_height = h;
+    }
+}
+
+fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
+    f(); // warm-up: allocator, thread pool, lazy weights
+    let mut times: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(|a, b| a.total_cmp(b));
+    times[times.len() / 2]
+}
+
+fn model(a: ModelArgs) -> Result<()> {
+    let mut config = load_preset(&a.preset)?;
+    override_shapes(&mut config, a.cameras, a.size);
+    config.validate()?;
+    let shapes = config.io().clone();
+    let stages = match &config {
+        PolicyConfig::Virt(c) => c.stages,
+        _ => 0,
+    };
+
+    let device = Device::flex();
+    device.seed(0);
+    let policy = config.init(&device)?;
+    let parameters = policy.num_params();
+    let batch1 = Batch::random(&shapes, 1, a.flows, stages, &device);
+    let forward_ms = median_ms(a.iters, || {
+        let out = policy.predict_chunk(&batch1.observation, &batch1.instruction);
+        let _ = out.into_data(); // wait for the result
+    });
+    drop(policy);
+
+    let train_device = Device::flex().autodiff();
+    let mut policy = Some(config.init(&train_device)?);
+    let batch8 = Batch::random(&shapes, 8, a.flows, stages, &train_device);
+    let mut optim = adamw(1e-4, 0.99);
+    let train_ms = median_ms(a.iters, || {
+        let (p, out) = train_step(policy.take().expect("policy"), &mut optim, &batch8, 1e-5);
+        let _ = out.total.into_data();
+        policy = Some(p);
+    });
+
+    let report = ModelReport {
+        preset: a.preset.clone(),
+        kind: config.kind(),
+        backend: "flex (CPU)",
+        threads: rayon::current_num_threads(),
+        cameras: shapes.cameras,
+        image: format!("{}x{}", shapes.image_width, shapes.image_height),
+        chunk: shapes.chunk,
+        parameters,
+        iters: a.iters,
+        forward_ms_batch1: forward_ms,
+        train_step_ms_batch8: train_ms,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} ({}, {} params, {} cameras {}): forward {:.1} ms (batch 1), train step {:.1} ms (batch 8), median of {}",
+            report.preset, report.kind, report.parameters, report.cameras, report.image, forward_ms, train_ms, a.iters
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,83 @@
+//! `vip collect`: scripted-expert demonstrations written as a LeRobot v3.0 dataset.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, ValueEnum};
+use vip_data::collect::{collect, default_workers, CollectConfig};
+use vip_data::Storage;
+use vip_sim::camera::parse_image_size;
+use vip_sim::media::VideoCodec;
+use vip_sim::task::TaskKind;
+
+use super::progress_bar;
+
+/// How cameras are stored.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum StorageArg {
+    /// H.264 MP4 per camera, many episodes per file (LeRobot's default layout).
+    Video,
+    /// PNG bytes inside the data parquet.
+    Image,
+}
+
+/// Arguments of `vip collect`.
+#[derive(Args, Debug)]
+pub struct CollectArgs {
+    /// Task: move_box, transport_box or stack_boxes.
+    #[arg(long)]
+    task: TaskKind,
+    /// Episodes to run; episode k uses seed S + k (failed expert episodes are skipped).
+    #[arg(long)]
+    episodes: usize,
+    /// Output dataset folder; must not exist. Written as .NAME.partial and renamed at the end.
+    #[arg(long)]
+    out: PathBuf,
+    /// First seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera image size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "154x112", value_parser = |s: &str| parse_image_size(s).map_err(|e| e.to_string()))]
+    image_size: (usize, usize),
+    /// Camera storage.
+    #[arg(long, value_enum, default_value_t = StorageArg::Video)]
+    storage: StorageArg,
+    /// Parallel simulators (default: all cores).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Print one JSON object last.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `vip collect`.
+pub fn run(a: CollectArgs) -> Result<()> {
+    let cfg = CollectConfig {
+        task: a.task,
+        episodes: a.episodes,
+        seed: a.seed,
+        image_size: a.image_size,
+        storage: match a.storage {
+            StorageArg::Video => Storage::Video(VideoCodec::H264),
+            StorageArg::Image => Storage::Image,
+        },
+        workers: a.workers.unwrap_or_else(default_workers).max(1),
+        out: a.out,
+    };
+    let bar = progress_bar(cfg.episodes as u64, &format!("collect {}", cfg.task));
+    let summary = collect(&cfg, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!(
+            "{}: {} episodes, {} frames in {:.1} s{}",
+            summary.dataset,
+            summary.episodes,
+            summary.frames,
+            summary.seconds,
+            if summary.failed_seeds.is_empty() { String::new() } else { format!("; expert failed on seeds {:?} (skipped)", summary.failed_seeds) }
+        );
+    }
+    Ok(())
+}

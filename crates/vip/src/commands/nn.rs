@@ -1,0 +1,122 @@
+//! `vip nn …`: the neural-net pieces on their own, e.g. the bare DINOv2 encoder on one image
+//! so that parity with a reference implementation can be checked from outside the tests.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::prelude::*;
+use clap::{Args, Subcommand};
+use vip_nn::import::{self, RawTensor, TensorMap, VitFormat};
+use vip_nn::policy::{normalize_rgb, resize_bilinear_rgb};
+
+/// Arguments of `vip nn`.
+#[derive(Args, Debug)]
+pub struct NnArgs {
+    #[command(subcommand)]
+    command: NnCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum NnCommand {
+    /// Run a DINOv2 encoder on one image and write its final-norm tokens (cls + patches).
+    Features(FeaturesArgs),
+}
+
+/// Arguments of `vip nn features`.
+#[derive(Args, Debug)]
+struct FeaturesArgs {
+    /// DINOv2 checkpoint: .safetensors or PyTorch .pth (torch-hub, timm or Hugging Face names).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Key layout of the checkpoint: auto, torchhub, timm or hf.
+    #[arg(long, default_value = "auto")]
+    format: String,
+    /// Input image (PNG, RGB/RGBA/gray, 8 or 16 bit).
+    #[arg(long)]
+    image: PathBuf,
+    /// Resize the image to WIDTHxHEIGHT first (bilinear, half-pixel centres, no antialiasing);
+    /// default: the image's own size (pixels past a multiple of the patch size are unused).
+    #[arg(long, value_parser = parse_size)]
+    size: Option<(usize, usize)>,
+    /// Attention heads (cannot be read from the weights; default: width / 64 as in DINOv2).
+    #[arg(long)]
+    heads: Option<usize>,
+    /// How the position embedding is resized: `hub` (torch-hub/timm: scale factor with the
+    /// +0.1 offset), `hf` (Hugging Face: target size) or `auto` (as the checkpoint's format).
+    #[arg(long, default_value = "auto")]
+    interpolation: String,
+    /// Output safetensors file; the tokens are the tensor `tokens`, `[1, 1 + patches, dim]`.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Parses `WIDTHxHEIGHT`.
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
+    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
+    let (w, h) = (parse(w)?, parse(h)?);
+    if w == 0 || h == 0 {
+        return Err(format!("size `{s}` must be positive"));
+    }
+    Ok((w, h))
+}
+
+/// Runs `vip nn`.
+pub fn run(args: NnArgs) -> Result<()> {
+    match args.command {
+        NnCommand::Features(a) => features(a),
+    }
+}
+
+/// Reads a PNG as interleaved RGB bytes, `(rgb, width, height)`.
+fn read_png_rgb(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::normalize_to_color8());
+    let mut reader = decoder.read_info().with_context(|| format!("reading PNG {}", path.display()))?;
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).with_context(|| format!("decoding PNG {}", path.display()))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    let data = &buf[..info.buffer_size()];
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => data.to_vec(),
+        png::ColorType::Rgba => data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Grayscale => data.iter().flat_map(|&g| [g, g, g]).collect(),
+        png::ColorType::GrayscaleAlpha => data.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        other => bail!("{}: unsupported PNG colour type {other:?}", path.display()),
+    };
+    Ok((rgb, w, h))
+}
+
+fn features(a: FeaturesArgs) -> Result<()> {
+    let format = match a.format.as_str() {
+        "auto" => None,
+        f => Some(f.parse::<VitFormat>()?),
+    };
+    let device = Device::flex();
+    let (_, mut vit, _) = import::vit_from_file(&a.weights, format, a.heads, &device)
+        .with_context(|| format!("loading {}", a.weights.display()))?;
+    match a.interpolation.as_str() {
+        "auto" => {}
+        "hub" => vit.interpolate_offset = 0.1,
+        "hf" => vit.interpolate_offset = 0.0,
+        other => bail!("--interpolation `{other}`: expected auto, hub or hf"),
+    }
+
+    let (mut rgb, mut w, mut h) = read_png_rgb(&a.image)?;
+    if let Some((tw, th)) = a.size {
+        rgb = resize_bilinear_rgb(&rgb, w, h, tw, th);
+        (w, h) = (tw, th);
+    }
+    let pixels = normalize_rgb(&rgb, h, w);
+    let input = Tensor::<4>::from_data(TensorData::new(pixels, [1, 3, h, w]), &device);
+    vit.check_input(&input.dims())?;
+    let tokens = vit.forward(input);
+    let shape = tokens.dims().to_vec();
+    let data = tokens.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let mut out = TensorMap::new();
+    out.insert("tokens".to_string(), RawTensor { shape: shape.clone(), data });
+    import::write_safetensors(&a.out, &out, Default::default())?;
+    eprintln!("wrote tokens {shape:?} to {}", a.out.display());
+    Ok(())
+}
