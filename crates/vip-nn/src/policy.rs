@@ -8,9 +8,10 @@ use burn::module::Module;
 use burn::prelude::*;
 use rand::Rng;
 
+use burn::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 
-use crate::error::{NnError, Result};
+use crate::error::NnError;
 
 /// What the robot sees now.
 #[derive(Debug, Clone)]
@@ -95,34 +96,65 @@ pub trait Policy: Module + Clone + Sized {
     }
 }
 
-/// Shapes a policy was configured for; used to check batches at the boundary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct IoShapes {
+/// What goes in and out of a policy: cameras, image sizes, proprioception, action chunk,
+/// flows. Every policy config holds one (`[model.io]` in a preset TOML), so a data loader
+/// can fill a [`Batch`] without knowing the policy.
+#[derive(Config, Debug, PartialEq)]
+pub struct PolicyIo {
     /// Number of cameras.
+    #[config(default = 4)]
     pub cameras: usize,
-    /// Camera image height.
-    pub height: usize,
-    /// Camera image width.
-    pub width: usize,
-    /// Instruction image height.
+    /// Camera image height in pixels.
+    #[config(default = 112)]
+    pub image_height: usize,
+    /// Camera image width in pixels.
+    #[config(default = 154)]
+    pub image_width: usize,
+    /// Instruction image height (crops are resized to it).
+    #[config(default = 112)]
     pub instruction_height: usize,
     /// Instruction image width.
+    #[config(default = 112)]
     pub instruction_width: usize,
-    /// Proprioception history length.
-    pub history: usize,
-    /// Proprioception width.
-    pub proprio_dim: usize,
-    /// Action chunk length.
+    /// Action chunk length T.
+    #[config(default = 20)]
     pub chunk: usize,
     /// Action width.
+    #[config(default = 8)]
     pub action_dim: usize,
+    /// Proprioception width.
+    #[config(default = 16)]
+    pub proprio_dim: usize,
+    /// Proprioception history length.
+    #[config(default = 2)]
+    pub history: usize,
+    /// Frames per point-flow trajectory (K).
+    #[config(default = 8)]
+    pub flow_frames: usize,
 }
 
-impl IoShapes {
+impl PolicyIo {
+    /// The CPU-sized shapes of the tiny presets: 2 cameras at 42x28, 28x28 instruction,
+    /// chunk 4, 4-d actions, 6-d proprio, 4-frame flows.
+    pub fn tiny() -> Self {
+        Self::new()
+            .with_cameras(2)
+            .with_image_height(28)
+            .with_image_width(42)
+            .with_instruction_height(28)
+            .with_instruction_width(28)
+            .with_chunk(4)
+            .with_action_dim(4)
+            .with_proprio_dim(6)
+            .with_flow_frames(4)
+    }
+}
+
+impl PolicyIo {
     /// Checks an observation + instruction against these shapes (one error naming the tensor).
-    pub fn check_inputs(&self, observation: &Observation, instruction: &Instruction) -> Result<()> {
+    pub fn check_inputs(&self, observation: &Observation, instruction: &Instruction) -> crate::Result<()> {
         let [b, c, ch, h, w] = observation.images.dims();
-        let want = [b, self.cameras, 3, self.height, self.width];
+        let want = [b, self.cameras, 3, self.image_height, self.image_width];
         if [b, c, ch, h, w] != want {
             return Err(NnError::Shape(format!("observation.images is {:?}, expected {:?}", [b, c, ch, h, w], want)));
         }
@@ -146,12 +178,13 @@ impl IoShapes {
         match (&instruction.flows, &instruction.flow_valid) {
             (None, None) => {}
             (Some(f), Some(m)) => {
-                let [fb, n, _, three] = f.dims();
-                if fb != b || three != 3 || m.dims() != [b, n] {
+                let [fb, n, k, three] = f.dims();
+                if fb != b || k != self.flow_frames || three != 3 || m.dims() != [b, n] {
                     return Err(NnError::Shape(format!(
-                        "instruction.flows {:?} / flow_valid {:?}: expected [{b}, N, K, 3] and [{b}, N]",
+                        "instruction.flows {:?} / flow_valid {:?}: expected [{b}, N, {}, 3] and [{b}, N]",
                         f.dims(),
-                        m.dims()
+                        m.dims(),
+                        self.flow_frames
                     )));
                 }
             }
@@ -161,7 +194,7 @@ impl IoShapes {
     }
 
     /// Checks a whole training batch.
-    pub fn check_batch(&self, batch: &Batch) -> Result<()> {
+    pub fn check_batch(&self, batch: &Batch) -> crate::Result<()> {
         self.check_inputs(&batch.observation, &batch.instruction)?;
         let b = batch.actions.dims()[0];
         let want = [b, self.chunk, self.action_dim];
@@ -180,13 +213,15 @@ impl IoShapes {
 }
 
 /// AdamW with every setting explicit (burn's defaults differ from PyTorch's, DESIGN.md §3):
-/// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8.
-pub fn adamw(weight_decay: f32, beta_2: f32) -> ModuleOptimizer {
+/// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8. `clip_norm` clips
+/// each parameter's gradient to that L2 norm (burn clips per tensor, not globally).
+pub fn adamw(weight_decay: f32, beta_2: f32, clip_norm: Option<f32>) -> ModuleOptimizer {
     AdamWConfig::new()
         .with_beta_1(0.9)
         .with_beta_2(beta_2)
         .with_epsilon(1e-8)
         .with_weight_decay(weight_decay)
+        .with_grad_clipping(clip_norm.map(GradientClippingConfig::Norm))
         .init()
 }
 
@@ -203,7 +238,7 @@ impl Batch {
     /// A random batch of the given shapes (for tests and benchmarks): normal images,
     /// proprio and actions, `flows` random flows of which the last one is padding, all steps
     /// valid but the last of the second sample, stages when `stages > 0`.
-    pub fn random(shapes: &IoShapes, batch: usize, flows: usize, flow_frames: usize, stages: usize, device: &Device) -> Batch {
+    pub fn random(shapes: &PolicyIo, batch: usize, flows: usize, stages: usize, device: &Device) -> Batch {
         use burn::tensor::Distribution::{Normal, Uniform};
         let s = shapes;
         let mut valid = vec![1f32; batch * s.chunk];
@@ -218,13 +253,13 @@ impl Batch {
         }
         Batch {
             observation: Observation {
-                images: Tensor::random([batch, s.cameras, 3, s.height, s.width], Normal(0.0, 1.0), device),
+                images: Tensor::random([batch, s.cameras, 3, s.image_height, s.image_width], Normal(0.0, 1.0), device),
                 proprio: Tensor::random([batch, s.history, s.proprio_dim], Normal(0.0, 1.0), device),
             },
             instruction: Instruction {
                 image: Tensor::random([batch, 3, s.instruction_height, s.instruction_width], Normal(0.0, 1.0), device),
                 boxes: Tensor::random([batch, 4], Uniform(0.0, 1.0), device),
-                flows: (flows > 0).then(|| Tensor::random([batch, flows, flow_frames, 3], Uniform(0.0, 1.0), device)),
+                flows: (flows > 0).then(|| Tensor::random([batch, flows, s.flow_frames, 3], Uniform(0.0, 1.0), device)),
                 flow_valid: (flows > 0).then(|| Tensor::from_data(TensorData::new(flow_valid, [batch, flows]), device)),
             },
             actions: Tensor::random([batch, s.chunk, s.action_dim], Normal(0.0, 1.0), device),

@@ -13,7 +13,7 @@ fn setup(dir: &std::path::Path) -> (PolicyConfig, std::path::PathBuf, Batch, Ten
     d.seed(21);
     let config = PolicyConfig::Virt(VirtConfig::tiny());
     let policy = config.init(&d).unwrap();
-    let batch = Batch::random(&config.io_shapes(), 2, 3, 4, 0, &d);
+    let batch = Batch::random(config.io(), 2, 3, 0, &d);
     let pred = policy.predict_chunk(&batch.observation, &batch.instruction);
     let path = dir.join("virt.safetensors");
     let stats = NormStats::identity(4, 6);
@@ -106,7 +106,7 @@ fn batchnorm_running_stats_survive_the_round_trip() {
     d.seed(5);
     let config = PolicyConfig::Convmlp(ConvMlpConfig::tiny());
     let policy = config.init(&d).unwrap();
-    let batch = Batch::random(&config.io_shapes(), 2, 3, 4, 0, &d);
+    let batch = Batch::random(config.io(), 2, 3, 0, &d);
     // a training-mode forward moves the running statistics away from their initial values
     let _ = policy.loss(&batch);
     let tensors = vip_nn::import::module_tensors(&policy).unwrap();

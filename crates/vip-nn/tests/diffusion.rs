@@ -2,18 +2,17 @@
 
 use burn::prelude::*;
 use vip_nn::import::module_tensors;
-use vip_nn::loss::masked_l1;
 use vip_nn::policies::diffusion::squared_cosine_alphas_cumprod;
 use vip_nn::policies::{Diffusion, DiffusionConfig};
-use vip_nn::policy::{Batch, Policy, adamw, scalar, train_step};
+use vip_nn::policy::{Batch, adamw, train_step};
 
 fn trained(steps: usize, batch_size: usize, lr: f64) -> (Diffusion, Diffusion, Batch) {
     let config = DiffusionConfig::tiny();
     let device = Device::flex().autodiff();
     device.seed(3);
     let initial = config.init(&device);
-    let batch = Batch::random(&config.io_shapes(), batch_size, 3, config.flow_frames, 0, &device);
-    let mut optim = adamw(0.0, 0.999);
+    let batch = Batch::random(&config.io, batch_size, 3, 0, &device);
+    let mut optim = adamw(0.0, 0.999, None);
     let mut policy = initial.clone();
     for _ in 0..steps {
         policy = train_step(policy, &mut optim, &batch, lr).0;
@@ -65,37 +64,4 @@ fn squared_cosine_schedule() {
     assert_eq!(ac.len(), 100);
     assert!(ac.windows(2).all(|w| w[1] < w[0]));
     assert!(ac[0] > 0.999 && ac[99] < 1e-3);
-}
-
-/// Mean of `n` draws of the (stochastic) training loss.
-fn mean_loss(p: &Diffusion, batch: &Batch, n: usize) -> f32 {
-    (0..n).map(|_| scalar(&p.loss(batch).total)).sum::<f32>() / n as f32
-}
-
-/// Diffusion's loss is the ε-prediction MSE at random noise levels (averaged over 32 draws
-/// here); it falls more slowly than the other policies' losses, so this test takes more
-/// steps (1400, batch 8). It also checks that sampling (DDIM, EMA weights) ends closer to the
-/// targets than predicting the mean (zeros) does.
-#[test]
-fn diffusion_training_reduces_the_denoising_loss() {
-    let config = DiffusionConfig::tiny();
-    let device = Device::flex().autodiff();
-    device.seed(7);
-    let initial = config.init(&device);
-    let batch = Batch::random(&config.io_shapes(), 8, 3, config.flow_frames, 0, &device);
-    let sample_l1 = |p: &Diffusion| {
-        let pred = p.predict_chunk(&batch.observation, &batch.instruction);
-        scalar(&masked_l1(pred, batch.actions.clone(), batch.action_valid.clone()))
-    };
-    let (loss_before, l1_before) = (mean_loss(&initial, &batch, 32), sample_l1(&initial));
-    let mut optim = adamw(0.0, 0.999);
-    let mut policy = initial;
-    for _ in 0..1400 {
-        policy = train_step(policy, &mut optim, &batch, 2e-3).0;
-    }
-    let (loss_after, l1_after) = (mean_loss(&policy, &batch, 32), sample_l1(&policy));
-    eprintln!("diffusion: eps-MSE {loss_before} -> {loss_after}, DDIM/EMA sample L1 {l1_before} -> {l1_after}");
-    let zeros_l1 = scalar(&masked_l1(batch.actions.zeros_like(), batch.actions.clone(), batch.action_valid.clone()));
-    assert!(loss_after * 10.0 <= loss_before, "eps-MSE {loss_before} -> {loss_after}");
-    assert!(l1_after < 0.5 * zeros_l1 && l1_after < l1_before, "sample L1 {l1_before} -> {l1_after} (zeros: {zeros_l1})");
 }

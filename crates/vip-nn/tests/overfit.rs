@@ -3,7 +3,11 @@
 //! The criterion is the L1 error of `predict_chunk` (inference mode: no pixel masking, z = 0
 //! for ACT) on the training batch, before vs after training: VIRT's Laplace NLL can go
 //! negative, so a ratio of it would mean nothing. Diffusion Policy, whose prediction is
-//! sampled, has its own criterion in `tests/diffusion.rs` (ε-MSE ≥ 10x down).
+//! sampled, has its own criterion in `tests/diffusion_training.rs` (ε-MSE ≥ 10x down).
+//!
+//! With both pixel masking and the NLL, a 2-sample batch can settle with one sample left
+//! uncertain (large σ), which the NLL allows: we saw it for 1 seed in 6 (L1 stuck at 0.37);
+//! so the NLL case runs without masking and the masking case with the L1 ablation.
 
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;
@@ -16,14 +20,16 @@ fn predict_l1<P: Policy>(p: &P, batch: &Batch) -> f32 {
 }
 
 /// Trains `steps` steps and returns (L1 before, L1 after).
-fn overfit(config: &PolicyConfig, steps: usize, lr: f64, flow_frames: usize, stages: usize) -> (f32, f32) {
+fn overfit(config: &PolicyConfig, steps: usize, lr: f64, stages: usize, clip: Option<f32>) -> (f32, f32) {
     let device = Device::flex().autodiff();
     device.seed(7);
     let mut policy = config.init(&device).unwrap();
-    let batch = Batch::random(&config.io_shapes(), 2, 3, flow_frames, stages, &device);
+    let batch = Batch::random(config.io(), 2, 3, stages, &device);
     let before = predict_l1(&policy, &batch);
-    let mut optim = adamw(0.0, 0.999);
+    let mut optim = adamw(0.0, 0.999, clip);
     for step in 0..steps {
+        // cosine decay, so the last steps settle instead of bouncing around the minimum
+        let lr = lr * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / steps as f64).cos());
         let (p, out) = train_step(policy, &mut optim, &batch, lr);
         policy = p;
         if step % 50 == 0 {
@@ -35,23 +41,26 @@ fn overfit(config: &PolicyConfig, steps: usize, lr: f64, flow_frames: usize, sta
     (before, after)
 }
 
+/// One test, so the cases run one after another: burn's random stream is process-wide, and
+/// tests running side by side would draw from it in a different order each run.
 #[test]
-fn virt_overfits_tiny_batch() {
-    let config = PolicyConfig::Virt(vip_nn::policies::VirtConfig::tiny());
-    let (before, after) = overfit(&config, 500, 3e-3, 4, 3);
-    assert!(after * 10.0 <= before, "L1 {before} -> {after}");
-}
-
-#[test]
-fn convmlp_overfits_tiny_batch() {
-    let config = PolicyConfig::Convmlp(vip_nn::policies::ConvMlpConfig::tiny());
-    let (before, after) = overfit(&config, 300, 1e-3, 4, 0);
-    assert!(after * 10.0 <= before, "L1 {before} -> {after}");
-}
-
-#[test]
-fn act_overfits_tiny_batch() {
-    let config = PolicyConfig::Act(vip_nn::policies::ActConfig::tiny());
-    let (before, after) = overfit(&config, 300, 1e-3, 4, 0);
-    assert!(after * 10.0 <= before, "L1 {before} -> {after}");
+fn policies_overfit_tiny_batches() {
+    use vip_nn::policies::{ActConfig, ConvMlpConfig, VirtConfig};
+    let cases = [
+        // Laplace NLL (paper Eq. 1), pixel masking off
+        ("virt nll", PolicyConfig::Virt(VirtConfig::tiny().with_pixel_mask_ratio(0.0)), 800, 3e-3, 3, Some(1.0)),
+        // pixel masking on (τ = 0.5, grid) with the plain-L1 ablation loss
+        ("virt l1 masked", PolicyConfig::Virt(VirtConfig::tiny().with_use_uncertainty(false)), 800, 3e-3, 3, Some(1.0)),
+        ("convmlp", PolicyConfig::Convmlp(ConvMlpConfig::tiny()), 300, 1e-3, 0, None),
+        ("act", PolicyConfig::Act(ActConfig::tiny()), 500, 1e-3, 0, None),
+    ];
+    let mut failures = Vec::new();
+    for (name, config, steps, lr, stages, clip) in cases {
+        let (before, after) = overfit(&config, steps, lr, stages, clip);
+        eprintln!("{name}: predict L1 {before} -> {after} ({:.0}x)", before / after);
+        if after * 10.0 > before {
+            failures.push(format!("{name}: L1 {before} -> {after}"));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:?}");
 }

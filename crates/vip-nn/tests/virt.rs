@@ -14,16 +14,16 @@ fn padded_flows_do_not_change_prediction() {
     d.seed(11);
     let c = VirtConfig::tiny();
     let virt = c.init(&d);
-    let batch = Batch::random(&c.io_shapes(), 2, 3, c.flow_frames, 0, &d);
+    let batch = Batch::random(&c.io, 2, 3, 0, &d);
     let base = virt.predict_chunk(&batch.observation, &batch.instruction);
     // Scramble the last flow, which Batch::random marks as padding.
     let mut ins = batch.instruction.clone();
     let flows = ins.flows.clone().unwrap();
-    let noise = Tensor::<4>::ones([2, 1, c.flow_frames, 3], &d) * 5.0;
-    ins.flows = Some(flows.clone().slice_assign([0..2, 2..3, 0..c.flow_frames, 0..3], noise.clone()));
+    let noise = Tensor::<4>::ones([2, 1, c.io.flow_frames, 3], &d) * 5.0;
+    ins.flows = Some(flows.clone().slice_assign([0..2, 2..3, 0..c.io.flow_frames, 0..3], noise.clone()));
     assert!(max_abs_diff(base.clone(), virt.predict_chunk(&batch.observation, &ins)) < 1e-5);
     // ... while a valid flow does matter.
-    ins.flows = Some(flows.slice_assign([0..2, 0..1, 0..c.flow_frames, 0..3], noise));
+    ins.flows = Some(flows.slice_assign([0..2, 0..1, 0..c.io.flow_frames, 0..3], noise));
     assert!(max_abs_diff(base, virt.predict_chunk(&batch.observation, &ins)) > 1e-4);
 }
 
@@ -32,14 +32,14 @@ fn prediction_is_deterministic_and_shaped() {
     let d = Device::flex();
     let c = VirtConfig::tiny();
     let virt = c.init(&d);
-    let batch = Batch::random(&c.io_shapes(), 2, 0, c.flow_frames, 0, &d);
-    c.io_shapes().check_batch(&batch).unwrap();
+    let batch = Batch::random(&c.io, 2, 0, 0, &d);
+    c.io.check_batch(&batch).unwrap();
     let a = virt.predict_chunk(&batch.observation, &batch.instruction);
     let b = virt.predict_chunk(&batch.observation, &batch.instruction);
-    assert_eq!(a.dims(), [2, c.chunk, c.action_dim]);
+    assert_eq!(a.dims(), [2, c.io.chunk, c.io.action_dim]);
     assert_eq!(max_abs_diff(a, b), 0.0);
     let sigma = virt.predict_sigma(&batch.observation, &batch.instruction).unwrap();
-    assert_eq!(sigma.dims(), [2, c.chunk]);
+    assert_eq!(sigma.dims(), [2, c.io.chunk]);
     let out = virt.forward(&batch.observation, &batch.instruction, None);
     assert_eq!(out.actions.len(), c.decoder_layers);
     assert_eq!(out.stage_logits.unwrap().dims(), [2, c.stages]);
@@ -50,9 +50,9 @@ fn training_mask_hides_pixels_only_in_training() {
     let d = Device::flex();
     let c = VirtConfig::tiny();
     let virt = c.init(&d);
-    let batch = Batch::random(&c.io_shapes(), 1, 0, c.flow_frames, 0, &d);
+    let batch = Batch::random(&c.io, 1, 0, 0, &d);
     let keep = virt.training_mask(&batch.observation).unwrap();
-    assert_eq!(keep.dims(), [c.cameras, 1, c.image_height, c.image_width]);
+    assert_eq!(keep.dims(), [c.io.cameras, 1, c.io.image_height, c.io.image_width]);
     let hidden = 1.0 - keep.mean().into_scalar::<f32>();
     assert!(hidden > 0.2 && hidden < 0.8, "{hidden}");
 }
@@ -61,15 +61,15 @@ fn training_mask_hides_pixels_only_in_training() {
 fn wrong_batch_shape_is_an_error_naming_the_tensor() {
     let d = Device::flex();
     let c = VirtConfig::tiny();
-    let mut batch = Batch::random(&c.io_shapes(), 1, 0, c.flow_frames, 0, &d);
+    let mut batch = Batch::random(&c.io, 1, 0, 0, &d);
     batch.observation.proprio = Tensor::zeros([1, 5, 5], &d);
-    let err = c.io_shapes().check_batch(&batch).unwrap_err().to_string();
+    let err = c.io.check_batch(&batch).unwrap_err().to_string();
     assert!(err.contains("observation.proprio"), "{err}");
 }
 
 #[test]
 fn paper_config_grid_is_11_by_8() {
     let c = VirtConfig::paper();
-    assert_eq!(c.encoder.grid_for(c.image_height, c.image_width), (8, 11));
-    assert_eq!((c.d_model, c.n_heads, c.d_ffn, c.decoder_layers, c.chunk), (512, 8, 3200, 3, 20));
+    assert_eq!(c.encoder.grid_for(c.io.image_height, c.io.image_width), (8, 11));
+    assert_eq!((c.d_model, c.n_heads, c.d_ffn, c.decoder_layers, c.io.chunk), (512, 8, 3200, 3, 20));
 }

@@ -13,7 +13,7 @@ use burn::prelude::*;
 use burn::tensor::Distribution;
 
 use crate::loss::masked_l1;
-use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig};
 use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig};
 use crate::transformer::{DecoderLayer, EncoderLayer, TransformerLayerConfig};
@@ -21,24 +21,12 @@ use crate::transformer::{DecoderLayer, EncoderLayer, TransformerLayerConfig};
 /// ACT configuration (defaults: DESIGN.md §6, 4 encoder / 1 decoder layers, latent 32).
 #[derive(Config, Debug, PartialEq)]
 pub struct ActConfig {
+    /// Inputs and outputs.
+    #[config(default = "PolicyIo::new()")]
+    pub io: PolicyIo,
     /// Image backbone.
     #[config(default = "ResNetConfig::new()")]
     pub backbone: ResNetConfig,
-    /// Cameras.
-    #[config(default = 4)]
-    pub cameras: usize,
-    /// Camera image height.
-    #[config(default = 112)]
-    pub image_height: usize,
-    /// Camera image width.
-    #[config(default = 154)]
-    pub image_width: usize,
-    /// Instruction image height.
-    #[config(default = 112)]
-    pub instruction_height: usize,
-    /// Instruction image width.
-    #[config(default = 112)]
-    pub instruction_width: usize,
     /// Transformer width.
     #[config(default = 512)]
     pub d_model: usize,
@@ -66,33 +54,14 @@ pub struct ActConfig {
     /// Dropout.
     #[config(default = 0.1)]
     pub dropout: f64,
-    /// Chunk length.
-    #[config(default = 20)]
-    pub chunk: usize,
-    /// Action width.
-    #[config(default = 8)]
-    pub action_dim: usize,
-    /// Proprioception width.
-    #[config(default = 16)]
-    pub proprio_dim: usize,
-    /// Proprioception history.
-    #[config(default = 2)]
-    pub history: usize,
-    /// Frames per flow trajectory.
-    #[config(default = 8)]
-    pub flow_frames: usize,
 }
 
 impl ActConfig {
     /// CPU-sized variant for tests.
     pub fn tiny() -> Self {
         Self::new()
+            .with_io(PolicyIo::tiny())
             .with_backbone(ResNetConfig::tiny(NormKind::Batch))
-            .with_cameras(2)
-            .with_image_height(28)
-            .with_image_width(42)
-            .with_instruction_height(28)
-            .with_instruction_width(28)
             .with_d_model(32)
             .with_n_heads(4)
             .with_d_ffn(64)
@@ -100,25 +69,6 @@ impl ActConfig {
             .with_vae_encoder_layers(1)
             .with_latent_dim(8)
             .with_dropout(0.0)
-            .with_chunk(4)
-            .with_action_dim(4)
-            .with_proprio_dim(6)
-            .with_flow_frames(4)
-    }
-
-    /// Input/output shapes.
-    pub fn io_shapes(&self) -> IoShapes {
-        IoShapes {
-            cameras: self.cameras,
-            height: self.image_height,
-            width: self.image_width,
-            instruction_height: self.instruction_height,
-            instruction_width: self.instruction_width,
-            history: self.history,
-            proprio_dim: self.proprio_dim,
-            chunk: self.chunk,
-            action_dim: self.action_dim,
-        }
     }
 
     /// Feature-map size of the backbone for an image (stride 32, as the convolutions round).
@@ -139,26 +89,26 @@ impl ActConfig {
         let d = self.d_model;
         let layer = TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
         let small = Initializer::Normal { mean: 0.0, std: 0.02 };
-        let cam_tokens = Self::feature_grid(self.image_height, self.image_width);
-        let ins_tokens = Self::feature_grid(self.instruction_height, self.instruction_width);
+        let cam_tokens = Self::feature_grid(self.io.image_height, self.io.image_width);
+        let ins_tokens = Self::feature_grid(self.io.instruction_height, self.io.instruction_width);
         Act {
             backbone: self.backbone.init(device),
             input_proj: Conv2dConfig::new([self.backbone.out_channels(), d], [1, 1]).init(device),
-            camera_pos: small.init([self.cameras * cam_tokens, d], device),
+            camera_pos: small.init([self.io.cameras * cam_tokens, d], device),
             instruction_pos: small.init([ins_tokens, d], device),
             extra_pos: small.init([4, d], device),
             box_embed: BoxEmbed::new(d, device),
-            flow_encoder: FlowEncoderConfig::new(self.flow_frames, d).init(device),
-            proprio_proj: LinearConfig::new(self.history * self.proprio_dim, d).init(device),
+            flow_encoder: FlowEncoderConfig::new(self.io.flow_frames, d).init(device),
+            proprio_proj: LinearConfig::new(self.io.history * self.io.proprio_dim, d).init(device),
             latent_out_proj: LinearConfig::new(self.latent_dim, d).init(device),
             encoder: (0..self.encoder_layers).map(|_| layer.init_encoder(device)).collect(),
             decoder: (0..self.decoder_layers).map(|_| layer.init_decoder(device)).collect(),
-            query_embed: small.init([self.chunk, d], device),
-            action_head: LinearConfig::new(d, self.action_dim).init(device),
+            query_embed: small.init([self.io.chunk, d], device),
+            action_head: LinearConfig::new(d, self.io.action_dim).init(device),
             vae_cls: small.init([1, d], device),
-            vae_action_proj: LinearConfig::new(self.action_dim, d).init(device),
-            vae_proprio_proj: LinearConfig::new(self.history * self.proprio_dim, d).init(device),
-            vae_pos: small.init([2 + self.chunk, d], device),
+            vae_action_proj: LinearConfig::new(self.io.action_dim, d).init(device),
+            vae_proprio_proj: LinearConfig::new(self.io.history * self.io.proprio_dim, d).init(device),
+            vae_pos: small.init([2 + self.io.chunk, d], device),
             vae_encoder: (0..self.vae_encoder_layers).map(|_| layer.init_encoder(device)).collect(),
             latent_proj: LinearConfig::new(d, 2 * self.latent_dim).init(device),
             latent_dim: self.latent_dim,

@@ -7,31 +7,19 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use crate::loss::masked_l1;
-use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig};
 use crate::tokens::{FlowEncoder, FlowEncoderConfig, pooled_flows};
 
 /// ConvMLP configuration.
 #[derive(Config, Debug, PartialEq)]
 pub struct ConvMlpConfig {
+    /// Inputs and outputs.
+    #[config(default = "PolicyIo::new()")]
+    pub io: PolicyIo,
     /// Image backbone (shared by cameras and instruction).
     #[config(default = "ResNetConfig::new()")]
     pub backbone: ResNetConfig,
-    /// Cameras.
-    #[config(default = 4)]
-    pub cameras: usize,
-    /// Camera image height.
-    #[config(default = 112)]
-    pub image_height: usize,
-    /// Camera image width.
-    #[config(default = 154)]
-    pub image_width: usize,
-    /// Instruction image height.
-    #[config(default = 112)]
-    pub instruction_height: usize,
-    /// Instruction image width.
-    #[config(default = 112)]
-    pub instruction_width: usize,
     /// Hidden width of the MLP.
     #[config(default = 1024)]
     pub hidden: usize,
@@ -41,60 +29,22 @@ pub struct ConvMlpConfig {
     /// Width of the box and flow features.
     #[config(default = 64)]
     pub cond_dim: usize,
-    /// Action chunk length.
-    #[config(default = 20)]
-    pub chunk: usize,
-    /// Action width.
-    #[config(default = 8)]
-    pub action_dim: usize,
-    /// Proprioception width.
-    #[config(default = 16)]
-    pub proprio_dim: usize,
-    /// Proprioception history.
-    #[config(default = 2)]
-    pub history: usize,
-    /// Frames per flow trajectory.
-    #[config(default = 8)]
-    pub flow_frames: usize,
 }
 
 impl ConvMlpConfig {
     /// CPU-sized variant for tests (same shapes as `VirtConfig::tiny`).
     pub fn tiny() -> Self {
         Self::new()
+            .with_io(PolicyIo::tiny())
             .with_backbone(ResNetConfig::tiny(NormKind::Batch))
-            .with_cameras(2)
-            .with_image_height(28)
-            .with_image_width(42)
-            .with_instruction_height(28)
-            .with_instruction_width(28)
             .with_hidden(64)
             .with_cond_dim(16)
-            .with_chunk(4)
-            .with_action_dim(4)
-            .with_proprio_dim(6)
-            .with_flow_frames(4)
-    }
-
-    /// Input/output shapes.
-    pub fn io_shapes(&self) -> IoShapes {
-        IoShapes {
-            cameras: self.cameras,
-            height: self.image_height,
-            width: self.image_width,
-            instruction_height: self.instruction_height,
-            instruction_width: self.instruction_width,
-            history: self.history,
-            proprio_dim: self.proprio_dim,
-            chunk: self.chunk,
-            action_dim: self.action_dim,
-        }
     }
 
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> ConvMlp {
         let c = self.backbone.out_channels();
-        let input = self.cameras * c + c + 2 * self.cond_dim + self.history * self.proprio_dim;
+        let input = self.io.cameras * c + c + 2 * self.cond_dim + self.io.history * self.io.proprio_dim;
         let mut mlp = Vec::new();
         let mut width = input;
         for _ in 0..self.hidden_layers {
@@ -104,11 +54,11 @@ impl ConvMlpConfig {
         ConvMlp {
             backbone: self.backbone.init(device),
             box_embed: LinearConfig::new(4, self.cond_dim).init(device),
-            flow_encoder: FlowEncoderConfig::new(self.flow_frames, self.cond_dim).init(device),
+            flow_encoder: FlowEncoderConfig::new(self.io.flow_frames, self.cond_dim).init(device),
             mlp,
-            head: LinearConfig::new(width, self.chunk * self.action_dim).init(device),
-            chunk: self.chunk,
-            action_dim: self.action_dim,
+            head: LinearConfig::new(width, self.io.chunk * self.io.action_dim).init(device),
+            chunk: self.io.chunk,
+            action_dim: self.io.action_dim,
             cond_dim: self.cond_dim,
         }
     }

@@ -15,7 +15,7 @@ use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
 
 use crate::loss::masked_mse;
-use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig, SpatialSoftmax};
 use crate::tokens::{FlowEncoder, FlowEncoderConfig, pooled_flows};
 use crate::unet1d::{Unet1d, Unet1dConfig};
@@ -23,27 +23,15 @@ use crate::unet1d::{Unet1d, Unet1dConfig};
 /// Diffusion Policy configuration.
 #[derive(Config, Debug, PartialEq)]
 pub struct DiffusionConfig {
+    /// Inputs and outputs.
+    #[config(default = "PolicyIo::new()")]
+    pub io: PolicyIo,
     /// Image backbone (GroupNorm).
     #[config(default = "ResNetConfig::new().with_norm(NormKind::Group)")]
     pub backbone: ResNetConfig,
     /// Spatial-softmax keypoints per image.
     #[config(default = 32)]
     pub keypoints: usize,
-    /// Cameras.
-    #[config(default = 4)]
-    pub cameras: usize,
-    /// Camera image height.
-    #[config(default = 112)]
-    pub image_height: usize,
-    /// Camera image width.
-    #[config(default = 154)]
-    pub image_width: usize,
-    /// Instruction image height.
-    #[config(default = 112)]
-    pub instruction_height: usize,
-    /// Instruction image width.
-    #[config(default = 112)]
-    pub instruction_width: usize,
     /// U-Net channels per resolution.
     #[config(default = "vec![256, 512, 1024]")]
     pub down_dims: Vec<usize>,
@@ -69,68 +57,30 @@ pub struct DiffusionConfig {
     /// EMA decay cap.
     #[config(default = 0.9999)]
     pub ema_max_decay: f64,
-    /// Chunk length (a multiple of 2^(levels − 1)).
-    #[config(default = 20)]
-    pub chunk: usize,
-    /// Action width.
-    #[config(default = 8)]
-    pub action_dim: usize,
-    /// Proprioception width.
-    #[config(default = 16)]
-    pub proprio_dim: usize,
-    /// Proprioception history.
-    #[config(default = 2)]
-    pub history: usize,
-    /// Frames per flow trajectory.
-    #[config(default = 8)]
-    pub flow_frames: usize,
 }
 
 impl DiffusionConfig {
     /// CPU-sized variant for tests.
     pub fn tiny() -> Self {
         Self::new()
+            .with_io(PolicyIo::tiny())
             .with_backbone(ResNetConfig::tiny(NormKind::Group))
             .with_keypoints(8)
-            .with_cameras(2)
-            .with_image_height(28)
-            .with_image_width(42)
-            .with_instruction_height(28)
-            .with_instruction_width(28)
             .with_down_dims(vec![64, 128])
             .with_step_embed_dim(16)
             .with_cond_dim(16)
-            .with_chunk(4)
-            .with_action_dim(4)
-            .with_proprio_dim(6)
-            .with_flow_frames(4)
-    }
-
-    /// Input/output shapes.
-    pub fn io_shapes(&self) -> IoShapes {
-        IoShapes {
-            cameras: self.cameras,
-            height: self.image_height,
-            width: self.image_width,
-            instruction_height: self.instruction_height,
-            instruction_width: self.instruction_width,
-            history: self.history,
-            proprio_dim: self.proprio_dim,
-            chunk: self.chunk,
-            action_dim: self.action_dim,
-        }
     }
 
     fn unet(&self) -> Unet1dConfig {
-        let global = (self.cameras + 1) * 2 * self.keypoints + 2 * self.cond_dim + self.history * self.proprio_dim;
-        Unet1dConfig::new(self.action_dim, global).with_down_dims(self.down_dims.clone()).with_step_embed_dim(self.step_embed_dim)
+        let global = (self.io.cameras + 1) * 2 * self.keypoints + 2 * self.cond_dim + self.io.history * self.io.proprio_dim;
+        Unet1dConfig::new(self.io.action_dim, global).with_down_dims(self.down_dims.clone()).with_step_embed_dim(self.step_embed_dim)
     }
 
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
         let m = self.unet().length_multiple();
-        if self.down_dims.is_empty() || self.chunk % m != 0 {
-            return Err(crate::NnError::Config(format!("diffusion chunk {} must be a multiple of {m}", self.chunk)));
+        if self.down_dims.is_empty() || self.io.chunk % m != 0 {
+            return Err(crate::NnError::Config(format!("diffusion chunk {} must be a multiple of {m}", self.io.chunk)));
         }
         if self.inference_steps == 0 || self.inference_steps > self.train_steps {
             return Err(crate::NnError::Config("diffusion inference_steps must be in 1..=train_steps".into()));
@@ -143,7 +93,7 @@ impl DiffusionConfig {
             backbone: self.backbone.init(device),
             keypoints: SpatialSoftmax::new(self.backbone.out_channels(), self.keypoints, device),
             box_embed: LinearConfig::new(4, self.cond_dim).init(device),
-            flow_encoder: FlowEncoderConfig::new(self.flow_frames, self.cond_dim).init(device),
+            flow_encoder: FlowEncoderConfig::new(self.io.flow_frames, self.cond_dim).init(device),
             unet: self.unet().init(device),
             cond_dim: self.cond_dim,
         }
@@ -164,8 +114,8 @@ impl DiffusionConfig {
             ema_power: self.ema_power,
             ema_max_decay: self.ema_max_decay,
             ema_updates: 0,
-            chunk: self.chunk,
-            action_dim: self.action_dim,
+            chunk: self.io.chunk,
+            action_dim: self.io.action_dim,
         }
     }
 }

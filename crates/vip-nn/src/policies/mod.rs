@@ -9,7 +9,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
-use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 
 pub use act::{Act, ActConfig};
 pub use convmlp::{ConvMlp, ConvMlpConfig};
@@ -88,14 +88,14 @@ impl PolicyConfig {
         }
     }
 
-    /// Input/output shapes.
-    pub fn io_shapes(&self) -> IoShapes {
-        with_config!(self, c => c.io_shapes())
+    /// Inputs and outputs of the policy.
+    pub fn io(&self) -> &PolicyIo {
+        with_config!(self, c => &c.io)
     }
 
-    /// Frames per flow trajectory the policy expects.
-    pub fn flow_frames(&self) -> usize {
-        with_config!(self, c => c.flow_frames)
+    /// Mutable access to the inputs and outputs (e.g. to change cameras or image size).
+    pub fn io_mut(&mut self) -> &mut PolicyIo {
+        with_config!(self, c => &mut c.io)
     }
 
     /// Checks the configuration.

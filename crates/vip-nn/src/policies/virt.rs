@@ -13,7 +13,7 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
 use crate::loss::{LOG_SIGMA_CLAMP, laplace_nll, masked_l1};
-use crate::policy::{Batch, Instruction, IoShapes, LossOutput, Observation, Policy};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind, pixel_keep_mask};
 use crate::transformer::{DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
@@ -21,23 +21,11 @@ use crate::vit::{Vit, VitConfig};
 /// VIRT configuration (defaults: the paper's model, DESIGN.md §6).
 #[derive(Config, Debug, PartialEq)]
 pub struct VirtConfig {
+    /// Inputs and outputs.
+    #[config(default = "PolicyIo::new()")]
+    pub io: PolicyIo,
     /// Image encoder (DINOv2 ViT-S/14 in the paper).
     pub encoder: VitConfig,
-    /// Number of cameras.
-    #[config(default = 4)]
-    pub cameras: usize,
-    /// Camera image height in pixels.
-    #[config(default = 112)]
-    pub image_height: usize,
-    /// Camera image width in pixels.
-    #[config(default = 154)]
-    pub image_width: usize,
-    /// Instruction image height (crops are resized to it).
-    #[config(default = 112)]
-    pub instruction_height: usize,
-    /// Instruction image width.
-    #[config(default = 112)]
-    pub instruction_width: usize,
     /// Decoder width.
     #[config(default = 512)]
     pub d_model: usize,
@@ -53,21 +41,6 @@ pub struct VirtConfig {
     /// Dropout in the decoder.
     #[config(default = 0.1)]
     pub dropout: f64,
-    /// Action chunk length T (number of learned queries).
-    #[config(default = 20)]
-    pub chunk: usize,
-    /// Action width.
-    #[config(default = 8)]
-    pub action_dim: usize,
-    /// Proprioception width.
-    #[config(default = 16)]
-    pub proprio_dim: usize,
-    /// Proprioception history length.
-    #[config(default = 2)]
-    pub history: usize,
-    /// Frames per point-flow trajectory.
-    #[config(default = 8)]
-    pub flow_frames: usize,
     /// Number of sub-task stages predicted by the stage head (0: no head).
     #[config(default = 0)]
     pub stages: usize,
@@ -104,44 +77,21 @@ impl VirtConfig {
     /// CPU-sized VIRT for tests and demos.
     pub fn tiny() -> Self {
         Self::new(VitConfig::new(32, 2, 2).with_pretrain_image_size(56))
-            .with_cameras(2)
-            .with_image_height(28)
-            .with_image_width(42)
-            .with_instruction_height(28)
-            .with_instruction_width(28)
+            .with_io(PolicyIo::tiny())
             .with_d_model(32)
             .with_n_heads(4)
             .with_d_ffn(64)
             .with_decoder_layers(2)
             .with_dropout(0.0)
-            .with_chunk(4)
-            .with_action_dim(4)
-            .with_proprio_dim(6)
-            .with_flow_frames(4)
             .with_stages(3)
             .with_grid_mask_cell(8)
-    }
-
-    /// Input/output shapes.
-    pub fn io_shapes(&self) -> IoShapes {
-        IoShapes {
-            cameras: self.cameras,
-            height: self.image_height,
-            width: self.image_width,
-            instruction_height: self.instruction_height,
-            instruction_width: self.instruction_width,
-            history: self.history,
-            proprio_dim: self.proprio_dim,
-            chunk: self.chunk,
-            action_dim: self.action_dim,
-        }
     }
 
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
         self.encoder.validate()?;
         let p = self.encoder.patch_size;
-        if self.image_height < p || self.image_width < p || self.instruction_height < p || self.instruction_width < p {
+        if self.io.image_height < p || self.io.image_width < p || self.io.instruction_height < p || self.io.instruction_width < p {
             return Err(crate::NnError::Config(format!("VIRT images must be at least one {p}px patch")));
         }
         if self.d_model % self.n_heads != 0 {
@@ -153,25 +103,25 @@ impl VirtConfig {
     /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
     pub fn init(&self, device: &Device) -> Virt {
         let d = self.d_model;
-        let (gh, gw) = self.encoder.grid_for(self.image_height, self.image_width);
-        let (ih, iw) = self.encoder.grid_for(self.instruction_height, self.instruction_width);
+        let (gh, gw) = self.encoder.grid_for(self.io.image_height, self.io.image_width);
+        let (ih, iw) = self.encoder.grid_for(self.io.instruction_height, self.io.instruction_width);
         let small = Initializer::Normal { mean: 0.0, std: 0.02 };
         let layer = TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
         Virt {
             encoder: self.encoder.init(device),
             input_proj: LinearConfig::new(self.encoder.embed_dim, d).init(device),
             camera_pos: small.init([1 + gh * gw, d], device),
-            camera_embed: small.init([self.cameras, d], device),
+            camera_embed: small.init([self.io.cameras, d], device),
             instruction_pos: small.init([1 + ih * iw, d], device),
             type_embed: small.init([5, d], device),
             box_embed: BoxEmbed::new(d, device),
-            flow_encoder: FlowEncoderConfig::new(self.flow_frames, d).init(device),
-            proprio_proj: LinearConfig::new(self.proprio_dim, d).init(device),
-            proprio_pos: small.init([self.history, d], device),
-            query_embed: small.init([self.chunk, d], device),
+            flow_encoder: FlowEncoderConfig::new(self.io.flow_frames, d).init(device),
+            proprio_proj: LinearConfig::new(self.io.proprio_dim, d).init(device),
+            proprio_pos: small.init([self.io.history, d], device),
+            query_embed: small.init([self.io.chunk, d], device),
             decoder: (0..self.decoder_layers).map(|_| layer.init_decoder(device)).collect(),
             decoder_norm: LayerNormConfig::new(d).init(device),
-            action_head: LinearConfig::new(d, self.action_dim).init(device),
+            action_head: LinearConfig::new(d, self.io.action_dim).init(device),
             log_sigma_head: LinearConfig::new(d, 1).init(device),
             stage_head: (self.stages > 0).then(|| LinearConfig::new(d, self.stages).init(device)),
             shapes: VirtShapes::from(self),
@@ -199,7 +149,7 @@ pub struct VirtShapes {
 impl From<&VirtConfig> for VirtShapes {
     fn from(c: &VirtConfig) -> Self {
         Self {
-            cameras: c.cameras,
+            cameras: c.io.cameras,
             use_uncertainty: c.use_uncertainty,
             stage_weight: c.stage_weight,
             pixel_mask: mask_index(c.pixel_mask),
