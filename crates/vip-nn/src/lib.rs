@@ -8,6 +8,8 @@
 //!
 //! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
 
+#![warn(missing_docs)]
+
 pub mod checkpoint;
 pub mod error;
 pub mod gradcheck;

@@ -138,7 +138,7 @@ fn model(a: ModelArgs) -> Result<()> {
     let train_device = Device::flex().autodiff();
     let mut policy = Some(config.init(&train_device)?);
     let batch8 = Batch::random(&shapes, 8, a.flows, stages, &train_device);
-    let mut optim = adamw(1e-4, 0.99);
+    let mut optim = adamw(1e-4, 0.99, Some(1.0));
     let train_ms = median_ms(a.iters, || {
         let (p, out) = train_step(policy.take().expect("policy"), &mut optim, &batch8, 1e-5);
         let _ = out.total.into_data();
