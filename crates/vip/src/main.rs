@@ -21,6 +21,10 @@ enum Command {
     Collect(commands::collect::CollectArgs),
     /// Inspect, validate and benchmark LeRobot v3.0 datasets.
     Dataset(commands::dataset::DatasetArgs),
+    /// Neural-net tools: run the DINOv2 encoder on an image.
+    Nn(commands::nn::NnArgs),
+    /// Benchmarks of the models: forward and training-step time of a policy preset.
+    Bench(commands::bench_model::BenchArgs),
 }
 
 fn main() {
@@ -33,6 +37,8 @@ fn main() {
         Command::Sim(args) => commands::sim::run(args),
         Command::Collect(args) => commands::collect::run(args),
         Command::Dataset(args) => commands::dataset::run(args),
+        Command::Nn(args) => commands::nn::run(args),
+        Command::Bench(args) => commands::bench_model::run(args),
     };
     if let Err(err) = result {
         // One line a user can act on: the outermost context, then its causes.

@@ -1,7 +1,9 @@
 //! One module per subcommand.
 
+pub mod bench_model;
 pub mod collect;
 pub mod dataset;
+pub mod nn;
 pub mod sim;
 
 /// An error and its causes on one line: `outer: cause: root`.
