@@ -216,6 +216,28 @@ impl TabletopEnv {
         self.success = false;
     }
 
+    /// Puts the scene in a recorded state (arm joints, gripper opening, cube poses as
+    /// `[x, y, z, qw, qx, qy, qz]`) with zero velocity, for replaying a dataset's frames.
+    pub fn set_state(&mut self, joint_pos: &[f64; ARM_DOF], gripper: f64, cubes: &[(BoxColor, [f64; 7])]) {
+        {
+            let qpos = self.data.qpos_mut();
+            for (i, adr) in self.ids.qpos_adr.iter().enumerate() {
+                qpos[*adr] = joint_pos[i];
+            }
+            for adr in self.ids.finger_qpos_adr {
+                qpos[adr] = (gripper / 2.0).clamp(0.0, GRIPPER_MAX_WIDTH / 2.0);
+            }
+            for (color, pose) in cubes {
+                if let Some(k) = self.ids.cube_bodies.iter().position(|(c, _)| c == color) {
+                    let a = self.ids.cube_qpos_adr[k];
+                    qpos[a..a + 7].copy_from_slice(pose);
+                }
+            }
+        }
+        self.data.qvel_mut().fill(0.0);
+        self.data.forward();
+    }
+
     fn apply_ctrl(&mut self, gripper: f64) {
         let half = (gripper / 2.0).clamp(0.0, GRIPPER_MAX_WIDTH / 2.0);
         let target = self.joint_target;

@@ -21,6 +21,8 @@ enum Command {
     Collect(commands::collect::CollectArgs),
     /// Inspect, validate and benchmark LeRobot v3.0 datasets.
     Dataset(commands::dataset::DatasetArgs),
+    /// Sparse point flows: extract into a dataset's flows/ sidecar, draw, benchmark.
+    Flows(commands::flows::FlowsArgs),
     /// Neural-net tools: run the DINOv2 encoder on an image.
     Nn(commands::nn::NnArgs),
     /// Benchmarks of the models: forward and training-step time of a policy preset.
@@ -37,6 +39,7 @@ fn main() {
         Command::Sim(args) => commands::sim::run(args),
         Command::Collect(args) => commands::collect::run(args),
         Command::Dataset(args) => commands::dataset::run(args),
+        Command::Flows(args) => commands::flows::run(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
     };

@@ -1,0 +1,38 @@
+//! `vip-flow`: sparse point flows for vision-instructed pre-training (paper §3.2).
+//!
+//! For a clip from frame t to the future frame t+K of one camera: sample a uniform grid on
+//! frame t, track it, drop the flows that stay static or are mostly invisible; fewer than
+//! three moving flows make the clip unusable for pre-training; otherwise sample extra points
+//! around the moving ones and track those too, keeping a fixed budget of points.
+//!
+//! - [`tracker`]: the `Tracker` trait (frames + query points → positions and visibility);
+//! - [`klt`]: pyramidal Lucas–Kanade with forward–backward and patch-correlation checks;
+//! - [`sim`]: exact flows from the simulator, replaying a dataset's recorded state;
+//! - [`extract`]: the two-stage moving-point extraction;
+//! - [`store`]: the `flows/` sidecar of a dataset (per-episode parquet parts, resumable);
+//! - [`viz`]: tracks drawn over frames.
+
+pub mod compare;
+pub mod extract;
+pub mod klt;
+pub mod sim;
+pub mod store;
+pub mod tracker;
+pub mod viz;
+
+/// Errors of flow extraction.
+#[derive(Debug, thiserror::Error)]
+pub enum FlowError {
+    /// Dataset problems.
+    #[error(transparent)]
+    Data(#[from] vip_data::DataError),
+    /// Simulator problems.
+    #[error(transparent)]
+    Sim(#[from] vip_sim::SimError),
+    /// Bad arguments or unusable input.
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = FlowError> = std::result::Result<T, E>;
