@@ -136,6 +136,35 @@ fn video_storage_round_trips_within_codec_error_with_a_frame_cache() {
 }
 
 #[test]
+fn many_files_and_chunks_read_back_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    // Size limits of 0 MB close every file after one episode; 2 files per chunk.
+    let mut options = WriterOptions::new(30, "test", features(&CAMS), Storage::Video(VideoCodec::H264));
+    options.data_file_mb = 0;
+    options.video_file_mb = 0;
+    options.chunks_size = 2;
+    let mut w = DatasetWriter::create(&root, options).unwrap();
+    let eps = episodes();
+    for e in &eps {
+        w.add_episode(e).unwrap();
+    }
+    w.finish().unwrap();
+    assert!(root.join("data/chunk-001/file-000.parquet").exists());
+    assert!(root.join("videos/observation.images.hand/chunk-001/file-000.mp4").exists());
+    assert!(check(&root).is_empty(), "{}", problems(&root));
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!((ds.episodes[2].data_chunk, ds.episodes[2].data_file), (1, 0));
+    assert_eq!(ds.episodes[2].videos["observation.images.front"].from_timestamp, 0.0);
+    let ColumnData::F32(state) = &eps[2].columns["observation.state"] else { panic!() };
+    assert_eq!(&ds.vector("observation.state").unwrap().0[21 * 3..], &state[..]);
+    let frames = FrameStore::build(&ds, &CAMS.map(String::from), W, H, None).unwrap();
+    let want = &eps[2].cameras[CAMS[0]][..W * H * 3];
+    let err: f64 = want.iter().zip(frames.frame(0, 21)).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / want.len() as f64;
+    assert!(err < 4.0, "first frame of the third file: error {err}");
+}
+
+#[test]
 fn an_unfinished_dataset_never_looks_complete_and_nothing_is_overwritten() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");

@@ -19,6 +19,8 @@ pub struct Agreement {
     pub points: usize,
     /// Median distance (px) between the two tracks at the stored frames, both visible.
     pub median_error_px: f64,
+    /// The same over the flows ground truth calls moving (static points agree trivially).
+    pub median_error_moving_px: f64,
     /// Of the flows the tracker calls moving, the fraction ground truth calls moving.
     pub moving_precision: f64,
     /// Of the flows ground truth calls moving, the fraction the tracker finds.
@@ -34,7 +36,7 @@ pub fn compare(
     cfg: &FlowConfig,
     episodes: usize,
 ) -> Result<Agreement> {
-    let (mut errors, mut tp, mut fp, mut fnn, mut clips, mut points) = (Vec::new(), 0usize, 0usize, 0usize, 0usize, 0usize);
+    let (mut errors, mut moving_errors, mut tp, mut fp, mut fnn, mut clips, mut points) = (Vec::new(), Vec::new(), 0usize, 0usize, 0usize, 0usize, 0usize);
     let grid = grid_queries(frames.width, frames.height, cfg.grid);
     for ep in ds.episodes.iter().take(episodes) {
         for start in (ep.from_index..ep.to_index).step_by(cfg.clip_stride) {
@@ -52,7 +54,8 @@ pub fn compare(
                 clips += 1;
                 for p in 0..grid.len() {
                     points += 1;
-                    match (is_moving(&a, p, cfg), is_moving(&b, p, cfg)) {
+                    let truth_moving = is_moving(&b, p, cfg);
+                    match (is_moving(&a, p, cfg), truth_moving) {
                         (true, true) => tp += 1,
                         (true, false) => fp += 1,
                         (false, true) => fnn += 1,
@@ -61,15 +64,21 @@ pub fn compare(
                     for &f in &sampled {
                         if a.vis(f, p) && b.vis(f, p) {
                             let ((x0, y0), (x1, y1)) = (a.pos(f, p), b.pos(f, p));
-                            errors.push((((x0 - x1).powi(2) + (y0 - y1).powi(2)) as f64).sqrt());
+                            let e = (((x0 - x1).powi(2) + (y0 - y1).powi(2)) as f64).sqrt();
+                            errors.push(e);
+                            if truth_moving {
+                                moving_errors.push(e);
+                            }
                         }
                     }
                 }
             }
         }
     }
-    errors.sort_by(|x, y| x.partial_cmp(y).expect("finite"));
-    let median = errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN);
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|x, y| x.partial_cmp(y).expect("finite"));
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
     let ratio = |a: usize, b: usize| if a + b == 0 { f64::NAN } else { a as f64 / (a + b) as f64 };
-    Ok(Agreement { clips, points, median_error_px: median, moving_precision: ratio(tp, fp), moving_recall: ratio(tp, fnn) })
+    Ok(Agreement { clips, points, median_error_px: median(&mut errors), median_error_moving_px: median(&mut moving_errors), moving_precision: ratio(tp, fp), moving_recall: ratio(tp, fnn) })
 }
