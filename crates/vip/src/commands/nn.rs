@@ -70,22 +70,8 @@ pub fn run(args: NnArgs) -> Result<()> {
 
 /// Reads a PNG as interleaved RGB bytes, `(rgb, width, height)`.
 fn read_png_rgb(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
-    decoder.set_transformations(png::Transformations::normalize_to_color8());
-    let mut reader = decoder.read_info().with_context(|| format!("reading PNG {}", path.display()))?;
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf).with_context(|| format!("decoding PNG {}", path.display()))?;
-    let (w, h) = (info.width as usize, info.height as usize);
-    let data = &buf[..info.buffer_size()];
-    let rgb = match info.color_type {
-        png::ColorType::Rgb => data.to_vec(),
-        png::ColorType::Rgba => data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
-        png::ColorType::Grayscale => data.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => data.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
-        other => bail!("{}: unsupported PNG colour type {other:?}", path.display()),
-    };
-    Ok((rgb, w, h))
+    let bytes = std::fs::read(path).with_context(|| format!("opening {}", path.display()))?;
+    vip_data::arrow_io::decode_png(&bytes).map_err(|e| anyhow::anyhow!("{}: not a readable PNG ({e})", path.display()))
 }
 
 fn features(a: FeaturesArgs) -> Result<()> {
