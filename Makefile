@@ -6,10 +6,14 @@ CARGO ?= cargo
 OUT ?= out/demo
 VIP := target/release/vip
 
-.PHONY: setup build demo test bench clean-demo
+.PHONY: setup setup-onnx build demo test test-onnx bench clean-demo
 
 setup:
 	@./scripts/setup.sh
+
+# Optional: ONNX Runtime for `--features onnx` (the CoTracker3 ONNX tracker).
+setup-onnx: setup
+	@./scripts/setup.sh --onnx
 
 build: setup
 	$(CARGO) build --release --locked -p vip
@@ -19,6 +23,9 @@ demo: build
 
 test: setup
 	$(CARGO) test --release --locked --workspace
+
+test-onnx: setup-onnx
+	$(CARGO) test --release --locked -p vip-flow --features onnx
 
 bench: build
 	$(VIP) sim bench --json

@@ -15,6 +15,8 @@
 pub mod compare;
 pub mod extract;
 pub mod klt;
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub mod sim;
 pub mod store;
 pub mod tracker;

@@ -1,7 +1,7 @@
 //! `vip flows …`: extract sparse point flows into a dataset's `flows/` sidecar, draw them,
 //! and benchmark the trackers.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -45,7 +45,10 @@ struct ExtractArgs {
     /// Dataset folder; flows go to DIR/flows/.
     #[arg(long)]
     dataset: Option<PathBuf>,
-    /// Tracker: klt (any dataset), sim (exact; datasets from `vip collect`).
+    /// Tracker: klt (any dataset), sim (exact; datasets from `vip collect`), or onnx:MODEL.onnx
+    /// (build with `--features onnx`; ONNX Runtime from `make setup-onnx` or ORT_DYLIB_PATH).
+    /// ONNX contract: inputs video [1,T,3,H,W] float 0..255 and queries [1,N,3] (t, x, y in
+    /// pixels); outputs tracks [1,T,N,2] (x, y) and visibility [1,T,N].
     #[arg(long, default_value = "klt")]
     tracker: String,
     /// Part of the episodes to process, I/N (episodes at positions I mod N); parts can run on
@@ -133,14 +136,34 @@ fn tracker_factory(name: &str, ds: &Arc<LeRobotDataset>, cameras: &[String], w: 
             Ok(Box::new(move || Ok(Box::new(SimTracker::new(ds.clone(), &cameras, w, h)?) as Box<dyn Tracker>)))
         }
         other if other.starts_with("onnx:") => {
-            let path = &other[5..];
-            if !Path::new(path).is_file() {
-                bail!("--tracker {other}: no such file {path}");
+            let path = PathBuf::from(&other[5..]);
+            if !path.is_file() {
+                bail!("--tracker {other}: no such file {}", path.display());
             }
-            bail!("--tracker onnx: the CoTracker3 ONNX tracker is not part of this build yet; use --tracker klt or sim")
+            onnx_factory(path)
         }
         other => bail!("unknown tracker '{other}': expected klt, sim or onnx:PATH"),
     }
+}
+
+/// ONNX Runtime: `ORT_DYLIB_PATH`, else what `make setup-onnx` fetched into this checkout.
+#[cfg(feature = "onnx")]
+fn onnx_library() -> PathBuf {
+    std::env::var_os("ORT_DYLIB_PATH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so"))
+}
+
+#[cfg(feature = "onnx")]
+fn onnx_factory(model: PathBuf) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+    let lib = onnx_library();
+    vip_flow::onnx::OnnxTracker::load(&lib, &model)?; // check the model once, with a clear error
+    Ok(Box::new(move || Ok(Box::new(vip_flow::onnx::OnnxTracker::load(&lib, &model)?) as Box<dyn Tracker>)))
+}
+
+#[cfg(not(feature = "onnx"))]
+fn onnx_factory(_model: PathBuf) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+    bail!("--tracker onnx:PATH needs a build with the `onnx` feature: `make setup-onnx && cargo build --release -p vip --features onnx`")
 }
 
 fn dataset_cameras(ds: &LeRobotDataset, wanted: &[String]) -> Result<(Vec<String>, usize, usize)> {
