@@ -21,8 +21,10 @@ build: setup
 demo: build
 	@./scripts/demo.sh "$(VIP)" "$(OUT)"
 
+# One test at a time: burn's random stream is process-wide, so model tests that seed it must not
+# interleave (the suites are small; most of the time is one sequential overfit test).
 test: setup
-	$(CARGO) test --release --locked --workspace
+	$(CARGO) test --release --locked --workspace -- --test-threads=1
 
 test-onnx: setup-onnx
 	$(CARGO) test --release --locked -p vip-flow --features onnx

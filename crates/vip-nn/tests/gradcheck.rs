@@ -8,6 +8,15 @@ use vip_nn::vit::BlockConfig;
 
 const TOL: f64 = 1e-5;
 
+/// burn's random stream is process-wide and `project3`/`project4` reseed it on every call: two
+/// tests drawing at once would change the projection between the two sides of a finite
+/// difference. The tests of this file therefore run one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// A fixed random projection so that a block's output becomes a scalar loss.
 fn project3(y: Tensor<3>, seed: u64) -> Tensor<1> {
     let d = y.device();
@@ -18,12 +27,14 @@ fn project3(y: Tensor<3>, seed: u64) -> Tensor<1> {
 
 #[test]
 fn f64_device_is_f64() {
+    let _serial = serial();
     let d = f64_device();
     assert_eq!(Tensor::<1>::zeros([2], &d).dtype(), burn::tensor::DType::F64);
 }
 
 #[test]
 fn laplace_nll_gradients() {
+    let _serial = serial();
     let d = f64_device();
     d.seed(1);
     let target = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &d);
@@ -39,6 +50,7 @@ fn laplace_nll_gradients() {
 
 #[test]
 fn vit_block_gradients() {
+    let _serial = serial();
     let d = f64_device();
     d.seed(4);
     let block = BlockConfig::new(8, 2, 16).with_layer_scale_init(0.7).init(&d);
@@ -52,6 +64,7 @@ fn vit_block_gradients() {
 
 #[test]
 fn gradcheck_detects_a_wrong_gradient() {
+    let _serial = serial();
     // d/dx of detach(x)·x as autodiff sees it is x; the true derivative of x² is 2x.
     let d = f64_device();
     let x = Tensor::<1>::from_data(TensorData::new(vec![1.0f64, -2.0, 3.0], [3]), &d);
@@ -61,6 +74,7 @@ fn gradcheck_detects_a_wrong_gradient() {
 
 #[test]
 fn detr_decoder_layer_gradients() {
+    let _serial = serial();
     use vip_nn::transformer::TransformerLayerConfig;
     let d = f64_device();
     d.seed(12);
@@ -86,6 +100,7 @@ fn project4(y: Tensor<4>, seed: u64) -> Tensor<1> {
 
 #[test]
 fn resnet_basic_block_gradients() {
+    let _serial = serial();
     use vip_nn::resnet::{BasicBlockConfig, NormKind};
     let d = f64_device();
     for (seed, norm) in [(16, NormKind::Batch), (17, NormKind::Group)] {
@@ -103,6 +118,7 @@ fn resnet_basic_block_gradients() {
 
 #[test]
 fn unet_residual_block_gradients() {
+    let _serial = serial();
     use vip_nn::unet1d::ResidualBlock1dConfig;
     let d = f64_device();
     d.seed(21);
