@@ -1,7 +1,8 @@
 //! Policy checkpoints: one safetensors file holding the weights under PyTorch-style names
 //! (`encoder.blocks.0.attn.qkv.weight`, Linear weights `[out, in]`) and, in its string
 //! metadata, the JSON policy config (`vip.config`) and normalisation statistics
-//! (`vip.norm_stats`). Written atomically (temp file, fsync, rename).
+//! (`vip.norm_stats`), and optionally what the policy was trained on (`vip.data_spec`: cameras,
+//! state features, instruction). Written atomically (temp file, fsync, rename).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -21,6 +22,68 @@ pub const FORMAT: &str = "vip-nn-policy/1";
 pub const CONFIG_KEY: &str = "vip.config";
 /// Metadata key of the JSON normalisation statistics.
 pub const STATS_KEY: &str = "vip.norm_stats";
+
+/// Metadata key of the JSON [`DataSpec`].
+pub const SPEC_KEY: &str = "vip.data_spec";
+
+/// How the instruction image of a policy is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InstructionMode {
+    /// Crop of the target object in the current frame (fine-tuning and inference).
+    #[default]
+    Crop,
+    /// The ground-truth future frame t+K (pre-training; an upper-bound comparison).
+    Future,
+    /// No instruction (a blank image with a zero box).
+    None,
+}
+
+impl std::str::FromStr for InstructionMode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "crop" => Ok(Self::Crop),
+            "future" => Ok(Self::Future),
+            "none" => Ok(Self::None),
+            other => Err(format!("unknown instruction mode `{other}` (crop, future or none)")),
+        }
+    }
+}
+
+impl std::fmt::Display for InstructionMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Crop => "crop",
+            Self::Future => "future",
+            Self::None => "none",
+        })
+    }
+}
+
+/// What a policy was trained on, so evaluators and servers can feed it the same way.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DataSpec {
+    /// Camera features in the order of the policy's camera axis
+    /// (e.g. `observation.images.front`).
+    pub cameras: Vec<String>,
+    /// Proprioception features, concatenated in this order.
+    pub state_keys: Vec<String>,
+    /// Action feature.
+    pub action_key: String,
+    /// Control rate of the training data (frames per second).
+    pub fps: f64,
+    /// Simulator task of the training data (`move_box`, …), if it came from the simulator.
+    pub task: Option<String>,
+    /// Instruction the policy was trained with.
+    pub instruction: InstructionMode,
+    /// Index (into `cameras`) of the camera the instruction crop is taken from.
+    pub crop_camera: usize,
+    /// Crop box = target box scaled by this factor about its centre, then clamped.
+    pub crop_expand: f32,
+    /// Frames between the current and the future instruction frame (K).
+    pub future_offset: usize,
+}
 
 /// Per-dimension mean and std used to normalise actions and proprioception.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -46,6 +109,21 @@ impl NormStats {
         }
     }
 
+    /// Normalises proprioception in place: `(x - mean) / std` per dimension, for a history of
+    /// any length (`values.len()` a multiple of the proprio dimension).
+    pub fn normalize_proprio(&self, values: &mut [f32]) -> Result<()> {
+        let d = self.proprio_mean.len();
+        if d == 0 || values.len() % d != 0 || self.proprio_std.len() != d {
+            return Err(NnError::Shape(format!("proprioception of {} values is not a multiple of {d}", values.len())));
+        }
+        for step in values.chunks_mut(d) {
+            for (i, v) in step.iter_mut().enumerate() {
+                *v = (*v - self.proprio_mean[i]) / self.proprio_std[i];
+            }
+        }
+        Ok(())
+    }
+
     /// Turns normalised actions back into robot units.
     ///
     /// # Shapes
@@ -66,21 +144,33 @@ pub struct Checkpoint {
     pub config: PolicyConfig,
     /// Normalisation statistics of its training data.
     pub stats: NormStats,
+    /// What it was trained on (absent in checkpoints written without one).
+    pub spec: Option<DataSpec>,
     /// The policy with its weights.
     pub policy: AnyPolicy,
 }
 
 /// Saves a policy with its config and statistics.
 pub fn save(path: &Path, policy: &AnyPolicy, config: &PolicyConfig, stats: &NormStats) -> Result<()> {
+    save_with_spec(path, policy, config, stats, None)
+}
+
+/// Saves a policy with its config, statistics and training-data description.
+pub fn save_with_spec(path: &Path, policy: &AnyPolicy, config: &PolicyConfig, stats: &NormStats, spec: Option<&DataSpec>) -> Result<()> {
     let tensors = module_tensors(policy)?;
     let mut meta = HashMap::new();
+    if let Some(spec) = spec {
+        meta.insert(SPEC_KEY.to_string(), serde_json::to_string(spec).map_err(|e| NnError::Config(e.to_string()))?);
+    }
     meta.insert(FORMAT_KEY.to_string(), FORMAT.to_string());
     meta.insert(CONFIG_KEY.to_string(), serde_json::to_string(config).map_err(|e| NnError::Config(e.to_string()))?);
     meta.insert(STATS_KEY.to_string(), serde_json::to_string(stats).map_err(|e| NnError::Config(e.to_string()))?);
     write_safetensors(path, &tensors, meta)
 }
 
-fn read(path: &Path) -> Result<(PolicyConfig, NormStats, TensorMap)> {
+type Contents = (PolicyConfig, NormStats, Option<DataSpec>, TensorMap);
+
+fn read(path: &Path) -> Result<Contents> {
     let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| NnError::Format(format!("{}: not a safetensors file: {e}", path.display())))?;
@@ -99,24 +189,30 @@ fn read(path: &Path) -> Result<(PolicyConfig, NormStats, TensorMap)> {
         .map_err(|e| NnError::Config(format!("{}: `{CONFIG_KEY}`: {e}", path.display())))?;
     let stats: NormStats = serde_json::from_str(field(STATS_KEY)?)
         .map_err(|e| NnError::Config(format!("{}: `{STATS_KEY}`: {e}", path.display())))?;
-    Ok((config, stats, read_safetensors_bytes(&bytes)?))
+    let spec = match meta.get(SPEC_KEY) {
+        Some(text) => Some(
+            serde_json::from_str(text).map_err(|e| NnError::Config(format!("{}: `{SPEC_KEY}`: {e}", path.display())))?,
+        ),
+        None => None,
+    };
+    Ok((config, stats, spec, read_safetensors_bytes(&bytes)?))
 }
 
 /// Loads a checkpoint: builds the policy its config describes and fills every weight.
 /// A missing tensor or a wrong shape is an error naming the tensor.
 pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
-    let (config, stats, tensors) = read(path)?;
+    let (config, stats, spec, tensors) = read(path)?;
     let policy = config.init(device)?;
     let policy = apply_tensors(policy, &tensors, "vip checkpoint", true)
         .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
-    Ok(Checkpoint { config, stats, policy })
+    Ok(Checkpoint { config, stats, spec, policy })
 }
 
 /// Loads only the tensors whose names start with one of `prefixes` from a checkpoint into
 /// `policy` (fine-tuning loads the encoder and decoder of a pre-trained model). Each selected
 /// parameter of `policy` must be in the file with the same shape.
 pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result<AnyPolicy> {
-    let (_, _, file) = read(path)?;
+    let (_, _, _, file) = read(path)?;
     let mut current = module_tensors(&policy)?;
     for (key, value) in current.iter_mut() {
         if !prefixes.iter().any(|p| key.starts_with(p)) {

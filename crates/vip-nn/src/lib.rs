@@ -4,7 +4,9 @@
 //! - [`loss`]: the Laplace NLL of paper Eq. 1 and its L1 ablation.
 //! - [`policy`]: the one interface trainers and evaluators use; [`policies`]: VIRT and the
 //!   ACT, Diffusion Policy and ConvMLP baselines.
-//! - [`checkpoint`]: safetensors weights + JSON config + normalisation stats.
+//! - [`checkpoint`]: safetensors weights + JSON config + normalisation stats + data spec.
+//! - [`preprocess`]: raw images / boxes / proprio → input tensors; [`runner`]: a loaded policy
+//!   answering raw requests in robot units (evaluation, serving).
 //!
 //! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
 
@@ -17,7 +19,9 @@ pub mod import;
 pub mod loss;
 pub mod policies;
 pub mod policy;
+pub mod preprocess;
 pub mod resnet;
+pub mod runner;
 pub mod tokens;
 pub mod transformer;
 pub mod unet1d;

@@ -75,6 +75,17 @@ pub fn scalar(t: &Tensor<1>) -> f32 {
     t.clone().into_scalar::<f32>()
 }
 
+/// Everything a policy predicts for one observation + instruction, from one forward pass.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// Action chunk, normalised, `[batch, chunk, action_dim]`.
+    pub actions: Tensor<3>,
+    /// Per-step σ when the policy models uncertainty, `[batch, chunk]`.
+    pub sigma: Option<Tensor<2>>,
+    /// Sub-task stage logits when the policy has a stage head, `[batch, stages]`.
+    pub stage_logits: Option<Tensor<2>>,
+}
+
 /// A visuomotor policy (VIRT or a baseline).
 pub trait Policy: Module + Clone + Sized {
     /// Training loss on a batch (pixel masking, CVAE sampling, diffusion noise happen here).
@@ -88,6 +99,12 @@ pub trait Policy: Module + Clone + Sized {
     /// `[batch, chunk]`. Default: none.
     fn predict_sigma(&self, _observation: &Observation, _instruction: &Instruction) -> Option<Tensor<2>> {
         None
+    }
+
+    /// Actions, σ and stage in one forward pass (what evaluators and servers call).
+    /// Default: [`Policy::predict_chunk`] only.
+    fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
+        Prediction { actions: self.predict_chunk(observation, instruction), sigma: None, stage_logits: None }
     }
 
     /// Called by the trainer after every optimiser step (Diffusion Policy's EMA lives here).

@@ -9,7 +9,7 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
-use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo, Prediction};
 
 pub use act::{Act, ActConfig};
 pub use convmlp::{ConvMlp, ConvMlpConfig};
@@ -107,6 +107,14 @@ impl PolicyConfig {
         }
     }
 
+    /// Number of sub-task stages the policy predicts (0: no stage head).
+    pub fn stages(&self) -> usize {
+        match self {
+            PolicyConfig::Virt(c) => c.stages,
+            _ => 0,
+        }
+    }
+
     /// Builds the policy with fresh weights.
     pub fn init(&self, device: &Device) -> Result<AnyPolicy> {
         self.validate()?;
@@ -151,6 +159,10 @@ impl Policy for AnyPolicy {
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
         with_policy!(self, p => p.predict_chunk(observation, instruction))
+    }
+
+    fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
+        with_policy!(self, p => p.predict(observation, instruction))
     }
 
     fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {

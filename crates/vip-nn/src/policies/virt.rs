@@ -13,7 +13,7 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
 use crate::loss::{LOG_SIGMA_CLAMP, laplace_nll, masked_l1};
-use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
+use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo, Prediction};
 use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind, pixel_keep_mask};
 use crate::transformer::{DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
@@ -345,6 +345,16 @@ impl Policy for Virt {
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
         self.forward(observation, instruction, None).actions.pop().expect("at least one decoder layer")
+    }
+
+    fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
+        let mut out = self.forward(observation, instruction, None);
+        let log_sigma = out.log_sigma.pop().expect("at least one decoder layer");
+        Prediction {
+            actions: out.actions.pop().expect("at least one decoder layer"),
+            sigma: self.shapes.use_uncertainty.then(|| log_sigma.exp()),
+            stage_logits: out.stage_logits,
+        }
     }
 
     fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {

@@ -1,0 +1,108 @@
+//! A loaded policy that takes raw inputs (8-bit images of any size, proprioception in robot
+//! units, an instruction) and gives action chunks in robot units: what evaluators and the
+//! policy server call, batch by batch.
+
+use std::path::Path;
+
+use burn::prelude::*;
+
+use crate::checkpoint::{self, Checkpoint, DataSpec, NormStats};
+use crate::error::{NnError, Result};
+use crate::policy::{Policy, PolicyIo};
+use crate::preprocess::{ImageRef, InputBatch, InstructionInput};
+
+/// One request: what the robot sees and what it should do.
+#[derive(Debug, Clone)]
+pub struct RunnerInput<'a> {
+    /// Camera images in the policy's camera order (any size; resized).
+    pub cameras: Vec<ImageRef<'a>>,
+    /// Proprioception history in robot units, oldest first, `history * proprio_dim`.
+    pub proprio: Vec<f32>,
+    /// The instruction.
+    pub instruction: InstructionInput<'a>,
+}
+
+/// One answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunnerOutput {
+    /// Action chunk in robot units, `chunk * action_dim`, row-major.
+    pub actions: Vec<f32>,
+    /// Per-step σ (normalised action units) when the policy models it, `chunk`.
+    pub sigma: Option<Vec<f32>>,
+    /// Predicted sub-task stage when the policy has a stage head.
+    pub stage: Option<usize>,
+    /// The instruction box the policy saw (after expansion), normalised.
+    pub instruction_box: [f32; 4],
+}
+
+/// A policy with its normalisation, ready for inference.
+#[derive(Debug)]
+pub struct PolicyRunner {
+    /// The checkpoint (config, stats, spec, weights).
+    pub checkpoint: Checkpoint,
+    device: Device,
+}
+
+impl PolicyRunner {
+    /// Loads a checkpoint file on `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        Ok(Self::new(checkpoint::load(path, device)?, device.clone()))
+    }
+
+    /// Wraps an already loaded checkpoint.
+    pub fn new(checkpoint: Checkpoint, device: Device) -> Self {
+        Self { checkpoint, device }
+    }
+
+    /// Shapes of the policy's inputs and outputs.
+    pub fn io(&self) -> &PolicyIo {
+        self.checkpoint.config.io()
+    }
+
+    /// What the policy was trained on (required for inference from raw inputs).
+    pub fn spec(&self) -> Result<&DataSpec> {
+        self.checkpoint.spec.as_ref().ok_or_else(|| {
+            NnError::Format("checkpoint has no data spec (cameras, state features); write it with `vip finetune`/`vip pretrain`".into())
+        })
+    }
+
+    /// Normalisation statistics.
+    pub fn stats(&self) -> &NormStats {
+        &self.checkpoint.stats
+    }
+
+    /// Runs the policy on a batch of requests (one forward pass for all of them).
+    pub fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>> {
+        if inputs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let io = self.io().clone();
+        let stats = &self.checkpoint.stats;
+        let mut batch = InputBatch::new(&io);
+        let mut boxes = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let mut proprio = input.proprio.clone();
+            stats.normalize_proprio(&mut proprio)?;
+            boxes.push(batch.push(&input.cameras, &proprio, input.instruction)?);
+        }
+        let (observation, instruction) = batch.to_tensors(&self.device)?;
+        let pred = self.checkpoint.policy.predict(&observation, &instruction);
+        let actions = stats.denormalize_actions(pred.actions);
+        let actions = host_vec(actions.into_data())?;
+        let sigma = pred.sigma.map(|s| host_vec(s.into_data())).transpose()?;
+        let stage: Option<Vec<i64>> = pred.stage_logits.map(|l| host_vec(l.argmax(1).into_data())).transpose()?;
+        let per = io.chunk * io.action_dim;
+        Ok((0..inputs.len())
+            .map(|i| RunnerOutput {
+                actions: actions[i * per..(i + 1) * per].to_vec(),
+                sigma: sigma.as_ref().map(|s| s[i * io.chunk..(i + 1) * io.chunk].to_vec()),
+                stage: stage.as_ref().map(|s| s[i].max(0) as usize),
+                instruction_box: boxes[i],
+            })
+            .collect())
+    }
+}
+
+fn host_vec<T: burn::tensor::Element>(data: TensorData) -> Result<Vec<T>> {
+    data.convert::<T>().try_into_vec::<T>().map_err(|e| NnError::Format(format!("reading a prediction: {e:?}")))
+}
