@@ -35,6 +35,34 @@ pub struct RunnerOutput {
     pub instruction_box: [f32; 4],
 }
 
+/// Anything that answers batches of raw requests: a local [`PolicyRunner`], or a client of a
+/// remote policy server. Evaluators drive the simulator through this trait.
+pub trait PolicyBackend: Send + Sync {
+    /// Shapes of the policy's inputs and outputs.
+    fn io(&self) -> &PolicyIo;
+    /// What the policy was trained on (cameras, state features, instruction, rate).
+    fn spec(&self) -> &DataSpec;
+    /// Kind of policy (`virt`, `act`, `diffusion`, `convmlp`).
+    fn kind(&self) -> &str;
+    /// Answers a batch of requests, in order.
+    fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>>;
+}
+
+impl PolicyBackend for PolicyRunner {
+    fn io(&self) -> &PolicyIo {
+        self.checkpoint.config.io()
+    }
+    fn spec(&self) -> &DataSpec {
+        self.checkpoint.spec.as_ref().expect("PolicyRunner::load checks the spec")
+    }
+    fn kind(&self) -> &str {
+        self.checkpoint.config.kind()
+    }
+    fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>> {
+        PolicyRunner::infer(self, inputs)
+    }
+}
+
 /// A policy with its normalisation, ready for inference.
 #[derive(Debug)]
 pub struct PolicyRunner {
@@ -44,26 +72,20 @@ pub struct PolicyRunner {
 }
 
 impl PolicyRunner {
-    /// Loads a checkpoint file on `device`.
+    /// Loads a checkpoint file on `device`; it must carry a [`DataSpec`].
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        Ok(Self::new(checkpoint::load(path, device)?, device.clone()))
+        Self::new(checkpoint::load(path, device)?, device.clone())
+            .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))
     }
 
-    /// Wraps an already loaded checkpoint.
-    pub fn new(checkpoint: Checkpoint, device: Device) -> Self {
-        Self { checkpoint, device }
-    }
-
-    /// Shapes of the policy's inputs and outputs.
-    pub fn io(&self) -> &PolicyIo {
-        self.checkpoint.config.io()
-    }
-
-    /// What the policy was trained on (required for inference from raw inputs).
-    pub fn spec(&self) -> Result<&DataSpec> {
-        self.checkpoint.spec.as_ref().ok_or_else(|| {
-            NnError::Format("checkpoint has no data spec (cameras, state features); write it with `vip finetune`/`vip pretrain`".into())
-        })
+    /// Wraps an already loaded checkpoint; it must carry a [`DataSpec`].
+    pub fn new(checkpoint: Checkpoint, device: Device) -> Result<Self> {
+        if checkpoint.spec.is_none() {
+            return Err(NnError::Format(
+                "checkpoint has no data spec (cameras, state features); write it with `vip pretrain` or `vip finetune`".into(),
+            ));
+        }
+        Ok(Self { checkpoint, device })
     }
 
     /// Normalisation statistics.
@@ -76,7 +98,7 @@ impl PolicyRunner {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        let io = self.io().clone();
+        let io = self.checkpoint.config.io().clone();
         let stats = &self.checkpoint.stats;
         let mut batch = InputBatch::new(&io);
         let mut boxes = Vec::with_capacity(inputs.len());
