@@ -202,7 +202,8 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
     if cfg.episodes == 0 {
         return Err(DataError::Usage("--episodes must be at least 1".into()));
     }
-    let options = WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
+    let mut options = WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
+    options.extra_info.insert(crate::info::SIM_TASK_KEY.into(), cfg.task.name().into());
     let mut writer = DatasetWriter::create(&cfg.out, options)?;
     let workers = cfg.workers.clamp(1, cfg.episodes);
     let next = Arc::new(AtomicUsize::new(0));

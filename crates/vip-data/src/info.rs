@@ -166,7 +166,13 @@ pub struct DatasetInfo {
     pub video_path: Option<String>,
     /// The features.
     pub features: Features,
+    /// Any other keys (kept on read, written back; `vip collect` adds `vip_task`).
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
 }
+
+/// Key of `meta/info.json` naming the simulator task a dataset was collected for.
+pub const SIM_TASK_KEY: &str = "vip_task";
 
 fn default_chunks() -> usize {
     DEFAULT_CHUNK_SIZE

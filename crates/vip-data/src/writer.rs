@@ -77,6 +77,8 @@ pub struct WriterOptions {
     pub video_file_mb: usize,
     /// Files per chunk folder.
     pub chunks_size: usize,
+    /// Extra keys for `meta/info.json` (e.g. the simulator task).
+    pub extra_info: Map<String, Value>,
 }
 
 impl WriterOptions {
@@ -90,6 +92,7 @@ impl WriterOptions {
             data_file_mb: DEFAULT_DATA_FILE_MB,
             video_file_mb: DEFAULT_VIDEO_FILE_MB,
             chunks_size: DEFAULT_CHUNK_SIZE,
+            extra_info: Map::new(),
         }
     }
 }
@@ -414,6 +417,7 @@ impl DatasetWriter {
             data_path: DATA_PATH.into(),
             video_path: matches!(self.options.storage, Storage::Video(_)).then(|| VIDEO_PATH.to_string()),
             features: self.options.features.clone(),
+            extra: self.options.extra_info.clone(),
         };
         let text = serde_json::to_string_pretty(&info).expect("info serialises");
         write_file_synced(&self.tmp.join("meta/info.json"), text.as_bytes())?;

@@ -65,6 +65,16 @@ pub fn box_is_visible(bbox: &[f32]) -> bool {
     bbox.len() == 4 && bbox.iter().all(|v| v.is_finite() && *v >= 0.0) && bbox[2] > bbox[0] && bbox[3] > bbox[1]
 }
 
+/// Which camera to crop the target from: `preferred` when the target is visible there,
+/// else the first camera where it is; `None` when no camera sees it. `boxes` holds one
+/// normalised box per camera (`-1` entries for "not visible").
+pub fn choose_crop(boxes: &[[f32; 4]], preferred: usize) -> Option<(usize, [f32; 4])> {
+    if boxes.get(preferred).is_some_and(|b| box_is_visible(b)) {
+        return Some((preferred, boxes[preferred]));
+    }
+    boxes.iter().enumerate().find(|(_, b)| box_is_visible(*b)).map(|(i, b)| (i, *b))
+}
+
 /// The pixels of normalised box `bbox` of `image`, resized to `out_width x out_height`.
 pub fn crop_resize(image: ImageRef, bbox: [f32; 4], out_width: usize, out_height: usize) -> Vec<u8> {
     let px = |v: f32, n: usize| ((v * n as f32).clamp(0.0, n as f32)) as usize;

@@ -1,0 +1,220 @@
+//! Training settings: one serde struct with defaults (a `[train]` TOML table or CLI flags).
+
+use serde::{Deserialize, Serialize};
+use vip_nn::checkpoint::InstructionMode;
+
+/// Which stage of VIP a run is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// Vision-instructed pre-training: future frame t+K + sparse point flows as instruction.
+    Pretrain,
+    /// Fine-tuning: the target crop (or `future` / `none` for comparisons) as instruction.
+    Finetune,
+}
+
+impl Stage {
+    /// `pretrain` or `finetune`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Pretrain => "pretrain",
+            Stage::Finetune => "finetune",
+        }
+    }
+}
+
+/// Learning-rate schedule after the linear warm-up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// Cosine decay from `lr` to `lr * min_lr_ratio` at the last step.
+    #[default]
+    Cosine,
+    /// Constant `lr`.
+    Constant,
+}
+
+/// Everything a training run needs besides data and model (saved in the run folder, so a
+/// resumed run uses exactly the same settings).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Pre-training or fine-tuning.
+    pub stage: Stage,
+    /// Optimiser steps N.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (AdamW).
+    pub lr: f64,
+    /// Linear warm-up steps from 0 to `lr`.
+    pub warmup_steps: usize,
+    /// Schedule after warm-up.
+    pub schedule: LrSchedule,
+    /// Final learning rate as a fraction of `lr` (cosine).
+    pub min_lr_ratio: f64,
+    /// AdamW decoupled weight decay (PyTorch `weight_decay`).
+    pub weight_decay: f32,
+    /// AdamW β1.
+    pub beta_1: f32,
+    /// AdamW β2 (reference: 0.99).
+    pub beta_2: f32,
+    /// AdamW ε (PyTorch default 1e-8).
+    pub epsilon: f32,
+    /// Clip the global L2 norm of all gradients to this value (PyTorch `clip_grad_norm_`); 0 = off.
+    pub clip_grad_norm: f32,
+    /// Seed of weights, shuffling, masking and everything random.
+    pub seed: u64,
+    /// Save a checkpoint every this many steps (and always at the end).
+    pub checkpoint_every: usize,
+    /// Write a metrics line every this many steps.
+    pub log_every: usize,
+    /// Data-loading worker threads.
+    pub workers: usize,
+    /// Batches each worker may prepare ahead.
+    pub prefetch: usize,
+    /// Camera features the policy sees, in order (empty: the first `cameras` camera features
+    /// of the dataset, with `observation.images.front` first when present).
+    pub cameras: Vec<String>,
+    /// Proprioception features, concatenated (empty: `observation.state`, plus
+    /// `observation.ee_pose` when the dataset has it).
+    pub state_keys: Vec<String>,
+    /// Action feature.
+    pub action_key: String,
+    /// Frames between the current frame and the future instruction frame (K).
+    pub future_offset: usize,
+    /// Instruction during fine-tuning (`crop`, `future`, `none`); pre-training always uses the
+    /// future frame.
+    pub instruction: InstructionMode,
+    /// Camera the target crop is taken from (empty: the first policy camera).
+    pub crop_camera: String,
+    /// Target box enlargement about its centre before cropping.
+    pub crop_expand: f32,
+    /// Feature holding per-camera target boxes (`x1, y1, x2, y2` per camera, normalised; `-1`
+    /// when not visible), written by `vip collect`.
+    pub box_key: String,
+    /// Feature holding the sub-task stage per frame (for the stage head).
+    pub stage_key: String,
+    /// Use the point flows in pre-training (false: future frame only — the "F" ablation).
+    pub use_flows: bool,
+    /// Scale of the flow-masking schedule: α_n = min(flow_mask_rate · n / N, 1) (paper: 1.25,
+    /// so flows are gone by 80 % of training).
+    pub flow_mask_rate: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stage: Stage::Finetune,
+            steps: 1000,
+            batch_size: 32,
+            lr: 1e-4,
+            warmup_steps: 50,
+            schedule: LrSchedule::Cosine,
+            min_lr_ratio: 0.1,
+            weight_decay: 1e-4,
+            beta_1: 0.9,
+            beta_2: 0.99,
+            epsilon: 1e-8,
+            clip_grad_norm: 1.0,
+            seed: 0,
+            checkpoint_every: 500,
+            log_every: 10,
+            workers: 2,
+            prefetch: 2,
+            cameras: Vec::new(),
+            state_keys: Vec::new(),
+            action_key: "action".into(),
+            future_offset: 30,
+            instruction: InstructionMode::Crop,
+            crop_camera: String::new(),
+            crop_expand: vip_nn::preprocess::DEFAULT_CROP_EXPAND,
+            box_key: "sim.target_bbox".into(),
+            stage_key: "sim.stage".into(),
+            use_flows: true,
+            flow_mask_rate: 1.25,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Learning rate at step `n` (0-based): linear warm-up, then the schedule.
+    pub fn lr_at(&self, n: usize) -> f64 {
+        if self.warmup_steps > 0 && n < self.warmup_steps {
+            return self.lr * (n + 1) as f64 / self.warmup_steps as f64;
+        }
+        match self.schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+                let t = ((n - self.warmup_steps.min(n)) as f64 / span).min(1.0);
+                let min = self.lr * self.min_lr_ratio;
+                min + 0.5 * (self.lr - min) * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
+    }
+
+    /// Fraction of flows masked at step `n` (paper: α_n = min(1.25 n / N, 1)).
+    pub fn flow_mask_at(&self, n: usize) -> f64 {
+        if self.steps == 0 {
+            return 1.0;
+        }
+        (self.flow_mask_rate * n as f64 / self.steps as f64).min(1.0)
+    }
+
+    /// Checks the numbers make sense (one message naming the setting).
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |m: String| Err(crate::TrainError::Usage(m));
+        if self.steps == 0 {
+            return bad("steps must be at least 1".into());
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("lr must be positive, got {}", self.lr));
+        }
+        if !(0.0..1.0).contains(&self.beta_1) || !(0.0..1.0).contains(&self.beta_2) {
+            return bad(format!("AdamW betas must be in [0, 1), got {} and {}", self.beta_1, self.beta_2));
+        }
+        if self.checkpoint_every == 0 || self.log_every == 0 {
+            return bad("checkpoint_every and log_every must be at least 1".into());
+        }
+        if self.crop_expand < 1.0 {
+            return bad(format!("crop_expand must be >= 1, got {}", self.crop_expand));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warmup_then_cosine_down_to_the_floor() {
+        let c = TrainConfig { steps: 110, warmup_steps: 10, lr: 1.0, min_lr_ratio: 0.1, ..Default::default() };
+        assert!((c.lr_at(0) - 0.1).abs() < 1e-12);
+        assert!((c.lr_at(9) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(10) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(60) - 0.55).abs() < 1e-9);
+        assert!((c.lr_at(110) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn flow_mask_follows_alpha_n() {
+        let c = TrainConfig { steps: 1000, ..Default::default() };
+        assert_eq!(c.flow_mask_at(0), 0.0);
+        assert!((c.flow_mask_at(500) - 0.625).abs() < 1e-12);
+        assert_eq!(c.flow_mask_at(800), 1.0);
+        assert_eq!(c.flow_mask_at(1000), 1.0);
+    }
+
+    #[test]
+    fn toml_round_trip_and_unknown_keys_refused() {
+        let c = TrainConfig { steps: 7, ..Default::default() };
+        let text = toml::to_string(&c).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&text).unwrap(), c);
+        assert!(toml::from_str::<TrainConfig>("stepz = 3").is_err());
+    }
+}

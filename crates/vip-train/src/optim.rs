@@ -1,0 +1,110 @@
+//! Optimiser plumbing burn leaves to us: PyTorch-style global-norm gradient clipping, and
+//! parameter identities that survive a save/load so AdamW's state can be resumed.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
+
+/// AdamW with the run's settings. Gradient clipping is not burn's (per tensor) but
+/// [`clip_global_norm`], applied before the step.
+pub fn adamw(config: &TrainConfig) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_beta_1(config.beta_1)
+        .with_beta_2(config.beta_2)
+        .with_epsilon(config.epsilon)
+        .with_weight_decay(config.weight_decay)
+        .init()
+}
+
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    total: Option<Tensor<1>>,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            let sq = g.square().sum();
+            self.total = Some(match self.total.take() {
+                Some(t) => t + sq,
+                None => sq,
+            });
+        }
+    }
+}
+
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f32,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register(param.id, g * self.factor);
+        }
+    }
+}
+
+/// Scales all gradients so their joint L2 norm is at most `max_norm` (PyTorch's
+/// `clip_grad_norm_`, factor `max_norm / (norm + 1e-6)`). Returns the norm before clipping.
+pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f32) -> f32 {
+    let mut v = SquaredNorm { grads, total: None };
+    module.visit(&mut v);
+    let norm = v.total.map(|t| t.into_scalar::<f32>().sqrt()).unwrap_or(0.0);
+    if max_norm > 0.0 && norm > max_norm {
+        module.visit(&mut Scale { grads, factor: max_norm / (norm + 1e-6) });
+    }
+    norm
+}
+
+struct CollectIds(Vec<u64>);
+
+impl ModuleVisitor for CollectIds {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.id.val());
+    }
+}
+
+/// Identities of the module's float parameters, in visiting order (the optimiser's state is
+/// keyed by them).
+pub fn param_ids<M: Module>(module: &M) -> Vec<u64> {
+    let mut c = CollectIds(Vec::new());
+    module.visit(&mut c);
+    c.0
+}
+
+struct AssignIds<'a> {
+    ids: &'a [u64],
+    next: usize,
+}
+
+impl ModuleMapper for AssignIds<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let id = self.ids.get(self.next).copied();
+        self.next += 1;
+        match id {
+            Some(id) => {
+                let (_, value, mapper) = param.consume();
+                Param::from_mapped_value(ParamId::from(id), value, mapper)
+            }
+            None => param,
+        }
+    }
+}
+
+/// Gives the module's float parameters the identities `ids` (from [`param_ids`] of the same
+/// architecture), so a saved optimiser state applies to a freshly loaded model.
+pub fn with_param_ids<M: Module>(module: M, ids: &[u64]) -> Result<M> {
+    let n = param_ids(&module).len();
+    if n != ids.len() {
+        return Err(TrainError::Usage(format!(
+            "training state lists {} parameters, the model has {n}: resume with the same model config",
+            ids.len()
+        )));
+    }
+    Ok(module.map(&mut AssignIds { ids, next: 0 }))
+}

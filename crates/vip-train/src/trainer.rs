@@ -1,0 +1,307 @@
+//! The training loop shared by `vip pretrain` and `vip finetune`.
+//!
+//! Step `n` (0-based): reseed burn's random stream with (seed, n) (pixel masks, dropout,
+//! CVAE and diffusion noise), take batch `n` from the loader, loss, backward, global-norm
+//! clipping, AdamW at the scheduled learning rate, [`Policy::after_step`]. Everything random
+//! is a function of (seed, n), so `--resume` from a checkpoint repeats the losses of an
+//! uninterrupted run.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use serde::Serialize;
+use vip_nn::checkpoint;
+use vip_nn::policies::{AnyPolicy, PolicyConfig};
+use vip_nn::policy::{scalar, Policy};
+
+use crate::config::{Stage, TrainConfig};
+use crate::data::{Loader, TrainData};
+use crate::error::{Result, TrainError};
+use crate::optim::{adamw, clip_global_norm, param_ids, with_param_ids};
+use crate::run::{resolve_checkpoint, RunDir, RunMeta, TrainingState, MODEL_FILE, RUN_FORMAT};
+
+/// A new training run.
+#[derive(Debug, Clone)]
+pub struct TrainPlan {
+    /// Training datasets (the first one's statistics normalise all).
+    pub datasets: Vec<PathBuf>,
+    /// The policy (data-dependent shapes are filled in from the datasets).
+    pub policy: PolicyConfig,
+    /// Training settings.
+    pub train: TrainConfig,
+    /// Run folder to create.
+    pub out: PathBuf,
+    /// Initialise parameters with these name prefixes from a checkpoint (fine-tuning from a
+    /// pre-trained model); `None`: from scratch.
+    pub init_from: Option<PathBuf>,
+    /// Prefixes to load from `init_from` (empty: [`default_init_prefixes`]).
+    pub init_prefixes: Vec<String>,
+    /// Memory-map decoded frames from this folder (see `vip_data::frames`).
+    pub cache_dir: Option<PathBuf>,
+}
+
+/// What [`train`] reports as it goes.
+#[derive(Debug, Clone)]
+pub enum TrainEvent {
+    /// Data and model are ready; steps `start..total` will run.
+    Started {
+        /// First step to run.
+        start: usize,
+        /// Total steps of the run.
+        total: usize,
+        /// Training samples in the mix.
+        samples: usize,
+        /// Model parameters.
+        parameters: usize,
+    },
+    /// A step finished.
+    Step(StepMetrics),
+    /// A checkpoint was written.
+    Checkpoint(PathBuf),
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepMetrics {
+    /// Steps done.
+    pub step: usize,
+    /// The loss the optimiser minimised.
+    pub loss: f32,
+    /// Named loss components (`l1`, `nll`, `kl`, `stage`, …).
+    pub parts: Vec<(String, f32)>,
+    /// Learning rate of this step.
+    pub lr: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Fraction of flows masked by the schedule (α_n; pre-training).
+    pub flow_mask: f64,
+    /// Training samples per second since the start of this call.
+    pub samples_per_s: f64,
+    /// Fraction of wall time spent waiting for data since the start of this call.
+    pub data_wait_fraction: f64,
+    /// Seconds since the start of this call.
+    pub elapsed_s: f64,
+}
+
+/// What a finished call of [`train`] did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    /// The run folder.
+    pub run: PathBuf,
+    /// Stage.
+    pub stage: Stage,
+    /// Steps done in total.
+    pub steps: usize,
+    /// Steps run by this call.
+    pub steps_this_call: usize,
+    /// Loss of the last step.
+    pub final_loss: f32,
+    /// Mean loss of the first and last tenth of this call's steps.
+    pub loss_first_tenth: f32,
+    /// See `loss_first_tenth`.
+    pub loss_last_tenth: f32,
+    /// Training samples per second.
+    pub samples_per_s: f64,
+    /// Fraction of wall time spent waiting for data.
+    pub data_wait_fraction: f64,
+    /// Seconds of this call.
+    pub seconds: f64,
+    /// The newest checkpoint (`model.safetensors`).
+    pub checkpoint: PathBuf,
+}
+
+/// Parameter prefixes fine-tuning takes from a pre-trained checkpoint: the encoder and the
+/// decoder (DESIGN.md §6); heads, query and token embeddings start fresh.
+pub fn default_init_prefixes(kind: &str) -> Vec<String> {
+    let p: &[&str] = match kind {
+        "virt" => &["encoder.", "input_proj.", "decoder."],
+        "act" => &["backbone.", "input_proj.", "encoder.", "decoder."],
+        "diffusion" => &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."],
+        _ => &["backbone."],
+    };
+    p.iter().map(|s| s.to_string()).collect()
+}
+
+/// Starts a new run (see [`TrainPlan`]); `stop_after` ends this call early after that many
+/// steps in total (the run can then be resumed).
+pub fn train(plan: &TrainPlan, stop_after: Option<usize>, on_event: &mut dyn FnMut(&TrainEvent)) -> Result<TrainSummary> {
+    let stages = plan.policy.stages();
+    let data = TrainData::open(&plan.datasets, &plan.train, plan.policy.io(), stages, plan.cache_dir.as_deref())?;
+    let mut policy_config = plan.policy.clone();
+    *policy_config.io_mut() = data.io.clone();
+    policy_config.validate()?;
+    let init_prefixes = if plan.init_prefixes.is_empty() { default_init_prefixes(policy_config.kind()) } else { plan.init_prefixes.clone() };
+    let init_from = plan.init_from.as_ref().map(|p| resolve_checkpoint(p)).transpose()?;
+    let meta = RunMeta {
+        format: RUN_FORMAT,
+        stage: plan.train.stage,
+        datasets: plan.datasets.clone(),
+        policy: policy_config.clone(),
+        train: plan.train.clone(),
+        init_from: init_from.clone(),
+        init_prefixes: if init_from.is_some() { init_prefixes.clone() } else { vec![] },
+    };
+    // Check the pre-trained checkpoint before creating anything.
+    let device = Device::flex().autodiff();
+    device.seed(plan.train.seed);
+    let mut policy = policy_config.init(&device)?;
+    if let Some(path) = &init_from {
+        let prefixes: Vec<&str> = init_prefixes.iter().map(String::as_str).collect();
+        policy = checkpoint::load_partial(policy, path, &prefixes).map_err(|e| {
+            TrainError::Usage(format!("initialising from {}: {e} (was it trained with the same preset?)", path.display()))
+        })?;
+    }
+    let run = RunDir::create(&plan.out, &meta)?;
+    let optim = adamw(&plan.train);
+    run_loop(&run, &meta, Arc::new(data), policy, optim, 0, 0.0, stop_after, on_event)
+}
+
+/// Continues a run from its `last` checkpoint with the settings in its `run.json`.
+pub fn resume(root: &Path, cache_dir: Option<&Path>, stop_after: Option<usize>, on_event: &mut dyn FnMut(&TrainEvent)) -> Result<TrainSummary> {
+    let (run, meta) = RunDir::open(root)?;
+    run.clean_partial();
+    let last = run.last().ok_or_else(|| {
+        TrainError::Usage(format!("{} has no complete checkpoint to resume from; start it again without --resume", root.display()))
+    })?;
+    let state = RunDir::training_state(&last)?;
+    let data = TrainData::open(&meta.datasets, &meta.train, meta.policy.io(), meta.policy.stages(), cache_dir)?;
+    if &data.io != meta.policy.io() {
+        return Err(TrainError::Usage(format!("{}: the datasets no longer match the run's shapes", root.display())));
+    }
+    let device = Device::flex().autodiff();
+    let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
+    let policy = with_param_ids(loaded.policy, &state.param_ids)?;
+    let opt_path = last.join("training_state/optimizer.bpk");
+    let optim = adamw(&meta.train).load(&opt_path).map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
+    run_loop(&run, &meta, Arc::new(data), policy, optim, state.step, state.elapsed_s, stop_after, on_event)
+}
+
+fn step_seed(seed: u64, step: usize) -> u64 {
+    seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_loop(
+    run: &RunDir,
+    meta: &RunMeta,
+    data: Arc<TrainData>,
+    mut policy: AnyPolicy,
+    mut optim: burn::optim::ModuleOptimizer,
+    start: usize,
+    elapsed_before: f64,
+    stop_after: Option<usize>,
+    on_event: &mut dyn FnMut(&TrainEvent),
+) -> Result<TrainSummary> {
+    let cfg = &meta.train;
+    let total = cfg.steps;
+    let end = stop_after.map_or(total, |s| s.min(total));
+    if start >= total {
+        return Err(TrainError::Usage(format!("{} already finished all {total} steps", run.root.display())));
+    }
+    on_event(&TrainEvent::Started { start, total, samples: data.len(), parameters: policy.num_params() });
+    let device = Device::flex().autodiff();
+    let mut metrics = run.metrics_writer(start)?;
+    let mut loader = Loader::new(data.clone(), cfg.batch_size, cfg.seed, start, cfg.workers, cfg.prefetch);
+    let t0 = Instant::now();
+    let mut losses = Vec::new();
+    let mut last_ckpt = run.last().map(|d| d.join(MODEL_FILE));
+    for n in start..end {
+        device.seed(step_seed(cfg.seed, n));
+        let host = loader.next_batch()?;
+        let batch = host.to_batch(&device)?;
+        let lr = cfg.lr_at(n);
+        let out = policy.loss(&batch);
+        let mut grads = GradientsParams::from_grads(out.total.backward(), &policy);
+        let grad_norm = clip_global_norm(&policy, &mut grads, cfg.clip_grad_norm);
+        policy = optim.step(lr, policy, grads).after_step();
+        let loss = scalar(&out.total);
+        if !loss.is_finite() {
+            return Err(TrainError::Usage(format!(
+                "loss became {loss} at step {}; lower the learning rate (now {lr:e}) or check the data",
+                n + 1
+            )));
+        }
+        losses.push(loss);
+        let done = n + 1;
+        let elapsed = t0.elapsed().as_secs_f64();
+        let m = StepMetrics {
+            step: done,
+            loss,
+            parts: out.parts.iter().map(|(k, t)| (k.to_string(), scalar(t))).collect(),
+            lr,
+            grad_norm,
+            flow_mask: if cfg.stage == Stage::Pretrain && cfg.use_flows { cfg.flow_mask_at(n) } else { 0.0 },
+            samples_per_s: ((done - start) * cfg.batch_size) as f64 / elapsed.max(1e-9),
+            data_wait_fraction: loader.waited.as_secs_f64() / elapsed.max(1e-9),
+            elapsed_s: elapsed,
+        };
+        if done % cfg.log_every == 0 || done == end {
+            writeln!(metrics, "{}", metrics_line(&m)).map_err(|e| TrainError::io(run.metrics_path(), e))?;
+        }
+        on_event(&TrainEvent::Step(m));
+        if done % cfg.checkpoint_every == 0 || done == total || done == end {
+            let state = TrainingState {
+                format: RUN_FORMAT,
+                step: done,
+                param_ids: param_ids(&policy),
+                elapsed_s: elapsed_before + t0.elapsed().as_secs_f64(),
+            };
+            let dir = run.save_checkpoint(done, &policy, &meta.policy, cfg, &data.stats, &data.spec, &optim, &state)?;
+            last_ckpt = Some(dir.join(MODEL_FILE));
+            on_event(&TrainEvent::Checkpoint(dir));
+        }
+    }
+    metrics.flush().map_err(|e| TrainError::io(run.metrics_path(), e))?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let tenth = (losses.len() / 10).max(1);
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    Ok(TrainSummary {
+        run: run.root.clone(),
+        stage: cfg.stage,
+        steps: end,
+        steps_this_call: end - start,
+        final_loss: *losses.last().unwrap_or(&f32::NAN),
+        loss_first_tenth: mean(&losses[..tenth.min(losses.len())]),
+        loss_last_tenth: mean(&losses[losses.len().saturating_sub(tenth)..]),
+        samples_per_s: ((end - start) * cfg.batch_size) as f64 / seconds.max(1e-9),
+        data_wait_fraction: loader.waited.as_secs_f64() / seconds.max(1e-9),
+        seconds,
+        checkpoint: last_ckpt.ok_or_else(|| TrainError::Usage("no checkpoint was written".into()))?,
+    })
+}
+
+fn metrics_line(m: &StepMetrics) -> String {
+    let mut v = serde_json::json!({
+        "step": m.step,
+        "loss": m.loss,
+        "lr": m.lr,
+        "grad_norm": m.grad_norm,
+        "flow_mask": m.flow_mask,
+        "samples_per_s": m.samples_per_s,
+        "data_wait_fraction": m.data_wait_fraction,
+        "elapsed_s": m.elapsed_s,
+    });
+    for (k, x) in &m.parts {
+        v[format!("loss.{k}")] = serde_json::json!(x);
+    }
+    v.to_string()
+}
+
+/// Reads `metrics.jsonl` of a run: `(step, {name: value})` per line.
+pub fn read_metrics(run: &Path) -> Result<Vec<(usize, serde_json::Map<String, serde_json::Value>)>> {
+    let path = run.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let v: serde_json::Value =
+            serde_json::from_str(line).map_err(|e| TrainError::Usage(format!("{} line {}: {e}", path.display(), i + 1)))?;
+        let obj = v.as_object().cloned().unwrap_or_default();
+        let step = obj.get("step").and_then(|s| s.as_u64()).unwrap_or(0) as usize;
+        out.push((step, obj));
+    }
+    Ok(out)
+}
