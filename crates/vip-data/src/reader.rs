@@ -340,6 +340,17 @@ impl LeRobotDataset {
         }
     }
 
+    /// The camera feature a user means by `name`: a full feature name
+    /// (`observation.images.front`) or its last part (`front`).
+    pub fn resolve_camera(&self, name: &str) -> Option<String> {
+        self.info
+            .features
+            .cameras()
+            .map(|(n, _)| n)
+            .find(|n| *n == name || n.rsplit('.').next() == Some(name))
+            .map(str::to_string)
+    }
+
     /// Names of the loaded columns.
     pub fn column_names(&self) -> impl Iterator<Item = &str> {
         self.columns.keys().map(String::as_str)

@@ -114,7 +114,8 @@ impl TrainData {
         let crop_camera = if config.crop_camera.is_empty() {
             0
         } else {
-            cameras.iter().position(|c| c == &config.crop_camera || c.ends_with(&format!(".{}", config.crop_camera))).ok_or_else(|| {
+            let wanted = first.resolve_camera(&config.crop_camera);
+            cameras.iter().position(|c| Some(c) == wanted.as_ref()).ok_or_else(|| {
                 TrainError::Usage(format!("crop camera `{}` is not one of the policy cameras {cameras:?}", config.crop_camera))
             })?
         };
@@ -366,9 +367,7 @@ fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<V
         return wanted
             .iter()
             .map(|w| {
-                all.iter()
-                    .find(|a| *a == w || a.ends_with(&format!(".{w}")))
-                    .cloned()
+                ds.resolve_camera(w)
                     .ok_or_else(|| TrainError::Usage(format!("camera `{w}` is not in {} (it has {all:?})", ds.root.display())))
             })
             .collect();

@@ -23,6 +23,10 @@ enum Command {
     Dataset(commands::dataset::DatasetArgs),
     /// Sparse point flows: extract into a dataset's flows/ sidecar, draw, benchmark.
     Flows(commands::flows::FlowsArgs),
+    /// VIP pre-training: future frame + progressively masked point flows as the instruction.
+    Pretrain(commands::train::PretrainArgs),
+    /// Fine-tuning with the target crop as the instruction (from a pre-trained checkpoint or from scratch).
+    Finetune(commands::train::FinetuneArgs),
     /// Neural-net tools: run the DINOv2 encoder on an image.
     Nn(commands::nn::NnArgs),
     /// Benchmarks of the models: forward and training-step time of a policy preset.
@@ -40,6 +44,8 @@ fn main() {
         Command::Collect(args) => commands::collect::run(args),
         Command::Dataset(args) => commands::dataset::run(args),
         Command::Flows(args) => commands::flows::run(args),
+        Command::Pretrain(args) => commands::train::pretrain(args),
+        Command::Finetune(args) => commands::train::finetune(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
     };

@@ -171,12 +171,14 @@ fn dataset_cameras(ds: &LeRobotDataset, wanted: &[String]) -> Result<(Vec<String
     if all.is_empty() {
         bail!("{} has no camera features", ds.root.display());
     }
-    let cams = if wanted.is_empty() { all.clone() } else { wanted.to_vec() };
-    for c in &cams {
-        if !all.contains(c) {
-            bail!("camera '{c}' is not in {}: it has {}", ds.root.display(), all.join(", "));
-        }
-    }
+    let cams = if wanted.is_empty() {
+        all.clone()
+    } else {
+        wanted
+            .iter()
+            .map(|c| ds.resolve_camera(c).with_context(|| format!("camera '{c}' is not in {}: it has {}", ds.root.display(), all.join(", "))))
+            .collect::<Result<Vec<_>>>()?
+    };
     let spec = ds.info.features.get(&cams[0]).expect("camera");
     Ok((cams, spec.shape[1], spec.shape[0]))
 }

@@ -6,6 +6,7 @@ pub mod dataset;
 pub mod flows;
 pub mod nn;
 pub mod sim;
+pub mod train;
 
 /// An error and its causes on one line: `outer: cause: root`.
 pub fn one_line(err: &anyhow::Error) -> String {

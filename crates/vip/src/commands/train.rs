@@ -1,0 +1,287 @@
+//! `vip pretrain` and `vip finetune`: the two training stages of VIP, one loop
+//! (`vip_train::trainer`), a progress bar and a JSON summary.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use vip_nn::checkpoint::{self, InstructionMode};
+use vip_nn::policies::{preset, PolicyConfig, PRESETS};
+use vip_train::run::resolve_checkpoint;
+use vip_train::trainer::{self, TrainEvent, TrainPlan};
+use vip_train::{Stage, TrainConfig};
+
+use super::progress_bar;
+
+/// Options both stages share.
+#[derive(Args, Debug)]
+pub struct CommonArgs {
+    /// Training dataset (LeRobot v3.0 folder); repeat for a mix. The first one's statistics
+    /// normalise actions and proprioception.
+    #[arg(long = "dataset", required_unless_present = "resume")]
+    datasets: Vec<PathBuf>,
+    /// Run folder to create (checkpoints/, metrics.jsonl, run.json); with --resume, the run to continue.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint, with the settings saved in its run.json.
+    #[arg(long)]
+    resume: bool,
+    /// Policy kind at paper size: virt (virt-s14), act, diffusion, convmlp. Default: the
+    /// CPU-sized virt-tiny preset.
+    #[arg(long, conflicts_with = "preset")]
+    policy: Option<String>,
+    /// Policy preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny,
+    /// convmlp, convmlp-tiny) or a preset TOML file.
+    #[arg(long)]
+    preset: Option<String>,
+    /// Training settings TOML (the fields of vip_train::TrainConfig); flags below override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Optimiser steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Samples per step.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate (AdamW, after warm-up; cosine decay by default).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Warm-up steps.
+    #[arg(long)]
+    warmup_steps: Option<usize>,
+    /// Seed of weights, shuffling and masking.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Checkpoint every N steps (and at the end).
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Write a metrics line every N steps.
+    #[arg(long)]
+    log_every: Option<usize>,
+    /// Data-loading threads.
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Policy cameras, comma-separated (`front,hand` or full feature names); default: the
+    /// preset's camera count, front first.
+    #[arg(long, value_delimiter = ',')]
+    cameras: Option<Vec<String>>,
+    /// Memory-map decoded frames in this folder instead of holding them in memory.
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Stop this call after N steps in total (the run stays resumable).
+    #[arg(long, hide = true)]
+    stop_after: Option<usize>,
+    /// Print one JSON object last.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `vip pretrain`.
+#[derive(Args, Debug)]
+pub struct PretrainArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Train on the future frame alone (the "F" ablation): no point flows.
+    #[arg(long)]
+    no_flows: bool,
+}
+
+/// Arguments of `vip finetune`.
+#[derive(Args, Debug)]
+pub struct FinetuneArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Pre-trained checkpoint (file, checkpoint folder or run folder): its encoder and decoder
+    /// are loaded, the rest starts fresh. The preset defaults to the checkpoint's.
+    #[arg(long, conflicts_with = "from_scratch", required_unless_present_any = ["from_scratch", "resume"])]
+    from: Option<PathBuf>,
+    /// Start from random weights (the "without pre-training" rows).
+    #[arg(long)]
+    from_scratch: bool,
+    /// Instruction: crop (target crop from the dataset's boxes), future (ground-truth future
+    /// frame), none.
+    #[arg(long, default_value = "crop")]
+    instruction: InstructionMode,
+    /// Camera the target crop comes from (default: the first policy camera).
+    #[arg(long)]
+    crop_camera: Option<String>,
+    /// Enlarge the target box by this factor about its centre before cropping.
+    #[arg(long)]
+    crop_expand: Option<f32>,
+}
+
+fn load_preset(name: &str) -> Result<PolicyConfig> {
+    if let Some(config) = preset(name) {
+        return Ok(config);
+    }
+    let path = PathBuf::from(name);
+    if path.exists() {
+        return PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
+    }
+    bail!("unknown preset `{name}` (known: {}; or give a TOML file)", PRESETS.join(", "))
+}
+
+fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig> {
+    if let Some(kind) = &a.policy {
+        let name = match kind.as_str() {
+            "virt" => "virt-s14",
+            "act" | "diffusion" | "convmlp" => kind.as_str(),
+            other => bail!("unknown policy `{other}` (virt, act, diffusion, convmlp)"),
+        };
+        return load_preset(name);
+    }
+    if let Some(p) = &a.preset {
+        return load_preset(p);
+    }
+    if let Some(from) = from {
+        let path = resolve_checkpoint(from)?;
+        return Ok(checkpoint::load(&path, &burn::prelude::Device::flex())
+            .with_context(|| format!("reading the pre-trained checkpoint {}", path.display()))?
+            .config);
+    }
+    load_preset("virt-tiny")
+}
+
+fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
+    let mut c = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str::<TrainConfig>(&text).with_context(|| format!("{}", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    c.stage = stage;
+    macro_rules! set {
+        ($($f:ident),*) => { $( if let Some(v) = a.$f.clone() { c.$f = v; } )* };
+    }
+    set!(steps, batch_size, lr, warmup_steps, seed, checkpoint_every, log_every, workers, cameras);
+    c.validate()?;
+    Ok(c)
+}
+
+/// Runs `vip pretrain`.
+pub fn pretrain(a: PretrainArgs) -> Result<()> {
+    if a.common.resume {
+        return resume(&a.common);
+    }
+    let mut train = train_config(&a.common, Stage::Pretrain)?;
+    if a.no_flows {
+        train.use_flows = false;
+    }
+    let plan = TrainPlan {
+        datasets: a.common.datasets.clone(),
+        policy: policy_config(&a.common, None)?,
+        train,
+        out: a.common.out.clone(),
+        init_from: None,
+        init_prefixes: vec![],
+        cache_dir: a.common.cache.clone(),
+    };
+    run_plan(&plan, &a.common)
+}
+
+/// Runs `vip finetune`.
+pub fn finetune(a: FinetuneArgs) -> Result<()> {
+    if a.common.resume {
+        return resume(&a.common);
+    }
+    let mut train = train_config(&a.common, Stage::Finetune)?;
+    train.instruction = a.instruction;
+    if let Some(c) = &a.crop_camera {
+        train.crop_camera = c.clone();
+    }
+    if let Some(e) = a.crop_expand {
+        train.crop_expand = e;
+    }
+    train.validate()?;
+    let plan = TrainPlan {
+        datasets: a.common.datasets.clone(),
+        policy: policy_config(&a.common, a.from.as_ref())?,
+        train,
+        out: a.common.out.clone(),
+        init_from: a.from.clone(),
+        init_prefixes: vec![],
+        cache_dir: a.common.cache.clone(),
+    };
+    run_plan(&plan, &a.common)
+}
+
+fn run_plan(plan: &TrainPlan, a: &CommonArgs) -> Result<()> {
+    let mut events = Progress::new(plan.train.stage.name());
+    let summary = trainer::train(plan, a.stop_after, &mut |e| events.on(e))?;
+    events.finish();
+    report(&summary, a.json)
+}
+
+fn resume(a: &CommonArgs) -> Result<()> {
+    let mut events = Progress::new("resume");
+    let summary = trainer::resume(&a.out, a.cache.as_deref(), a.stop_after, &mut |e| events.on(e))?;
+    events.finish();
+    report(&summary, a.json)
+}
+
+fn report(s: &trainer::TrainSummary, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(s)?);
+    } else {
+        println!(
+            "{} done: {} steps ({} now), loss {:.4} -> {:.4}, {:.1} samples/s, {:.1} % waiting for data; checkpoint {}",
+            s.stage.name(),
+            s.steps,
+            s.steps_this_call,
+            s.loss_first_tenth,
+            s.loss_last_tenth,
+            s.samples_per_s,
+            100.0 * s.data_wait_fraction,
+            s.checkpoint.display()
+        );
+        println!("plot the curves with: vip plot {}", s.run.display());
+    }
+    Ok(())
+}
+
+/// Progress bar fed by trainer events.
+struct Progress {
+    what: String,
+    bar: Option<indicatif::ProgressBar>,
+}
+
+impl Progress {
+    fn new(what: &str) -> Self {
+        Self { what: what.to_string(), bar: None }
+    }
+
+    fn on(&mut self, e: &TrainEvent) {
+        match e {
+            TrainEvent::Started { start, total, samples, parameters } => {
+                let bar = progress_bar(*total as u64, &self.what);
+                bar.set_position(*start as u64);
+                bar.println(format!("{} samples, {parameters} parameters, steps {start}..{total}", samples));
+                self.bar = Some(bar);
+            }
+            TrainEvent::Step(m) => {
+                if let Some(bar) = &self.bar {
+                    bar.set_position(m.step as u64);
+                    bar.set_message(format!(
+                        "loss {:.4} lr {:.1e} {:.1} samples/s data-wait {:.0}%",
+                        m.loss,
+                        m.lr,
+                        m.samples_per_s,
+                        100.0 * m.data_wait_fraction
+                    ));
+                }
+            }
+            TrainEvent::Checkpoint(dir) => {
+                if let Some(bar) = &self.bar {
+                    bar.println(format!("checkpoint {}", dir.display()));
+                }
+            }
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}

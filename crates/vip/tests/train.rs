@@ -1,0 +1,159 @@
+//! End to end through the binary: collect a few episodes, extract flows, pre-train and
+//! fine-tune a tiny VIRT, resume, survive a crash during a checkpoint write.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use vip_nn::checkpoint;
+
+fn vip() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_vip"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("vip runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+/// A 3-episode move_box dataset at 64x48 with KLT flows of two cameras, made once per test binary.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    &DIR.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = tmp.path().join("ds");
+        run_ok(vip().args(["collect", "--task", "move_box", "--episodes", "3", "--image-size", "64x48", "--storage", "image", "--out"]).arg(&ds));
+        run_ok(vip().args(["flows", "--tracker", "klt", "--cameras", "front,left", "--dataset"]).arg(&ds));
+        (tmp, ds)
+    })
+    .1
+}
+
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
+
+fn mean(v: &[(u64, f64)]) -> f64 {
+    v.iter().map(|x| x.1).sum::<f64>() / v.len() as f64
+}
+
+const TINY: [&str; 10] = ["--steps", "40", "--batch-size", "8", "--checkpoint-every", "10", "--log-every", "1", "--lr", "1e-3"];
+
+#[test]
+fn pretrain_resume_and_finetune_learn_and_resume_exactly() {
+    let ds = dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, ft) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("ft"));
+
+    run_ok(vip().arg("pretrain").arg("--dataset").arg(ds).arg("--out").arg(&a).args(TINY));
+    let la = losses(&a);
+    assert_eq!(la.len(), 40);
+    assert!(mean(&la[30..]) < mean(&la[..10]), "pre-training loss did not go down: {la:?}");
+
+    // Same run stopped after 20 steps, then resumed: identical losses.
+    run_ok(vip().arg("pretrain").arg("--dataset").arg(ds).arg("--out").arg(&b).args(TINY).args(["--stop-after", "20"]));
+    assert_eq!(losses(&b).len(), 20);
+    run_ok(vip().args(["pretrain", "--resume", "--out"]).arg(&b));
+    assert_eq!(losses(&b), la, "resumed run differs from the uninterrupted one");
+
+    // Fine-tune from it with the target crop; it learns and its checkpoint carries what eval needs.
+    run_ok(vip().arg("finetune").arg("--dataset").arg(ds).arg("--from").arg(&a).arg("--out").arg(&ft).args(TINY));
+    let lf = losses(&ft);
+    assert!(mean(&lf[30..]) < mean(&lf[..10]), "fine-tuning loss did not go down: {lf:?}");
+    let ck = checkpoint::load(&ft.join("checkpoints/last/model.safetensors"), &burn::prelude::Device::flex()).unwrap();
+    let spec = ck.spec.expect("data spec saved");
+    assert_eq!(spec.task.as_deref(), Some("move_box"));
+    assert_eq!(spec.instruction, checkpoint::InstructionMode::Crop);
+    assert_eq!(spec.cameras, ["observation.images.front", "observation.images.left"]);
+
+    // A fresh run folder is never overwritten.
+    let out = vip().arg("pretrain").arg("--dataset").arg(ds).arg("--out").arg(&a).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--resume"));
+}
+
+#[test]
+fn a_crash_while_writing_a_checkpoint_leaves_the_previous_one_as_last() {
+    let ds = dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let out = vip()
+        .arg("pretrain")
+        .arg("--dataset")
+        .arg(ds)
+        .arg("--out")
+        .arg(&run)
+        .args(TINY)
+        .env(vip_train::run::ABORT_ENV, "20")
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "the process should have died");
+    assert!(run.join("checkpoints/.000020.partial/model.safetensors").exists(), "the crash happened mid-write");
+    let last = std::fs::read_link(run.join("checkpoints/last")).unwrap();
+    assert_eq!(last, PathBuf::from("000010"));
+    checkpoint::load(&run.join("checkpoints/last/model.safetensors"), &burn::prelude::Device::flex()).expect("previous last loads");
+    // Resuming cleans the partial write and finishes the run.
+    run_ok(vip().args(["pretrain", "--resume", "--out"]).arg(&run));
+    assert!(!run.join("checkpoints/.000020.partial").exists());
+    assert_eq!(std::fs::read_link(run.join("checkpoints/last")).unwrap(), PathBuf::from("000040"));
+    assert_eq!(losses(&run).len(), 40);
+}
+
+#[test]
+fn flow_masking_follows_alpha_n() {
+    use vip_train::data::TrainData;
+    use vip_train::{Stage, TrainConfig};
+    let config = TrainConfig { stage: Stage::Pretrain, steps: 100, batch_size: 16, ..Default::default() };
+    let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
+    let data = TrainData::open(&[dataset().to_path_buf()], &config, &io, 3, None).unwrap();
+    let samples: Vec<usize> = (0..data.len().min(16)).collect();
+    for (step, alpha) in [(0, 0.0), (50, 0.625), (80, 1.0), (100, 1.0)] {
+        let b = data.assemble(step, &samples).unwrap();
+        let (kept, total) = b.flows_kept;
+        assert!(total > 0, "the fixture has moving flows");
+        let masked = 1.0 - kept as f64 / total as f64;
+        assert!((masked - alpha).abs() < 0.03, "step {step}: masked {masked:.3}, alpha {alpha}");
+    }
+}
+
+#[test]
+fn bad_training_inputs_are_one_line_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["pretrain".into(), "--dataset".into(), "/nonexistent".into(), "--out".into(), tmp.path().join("x").display().to_string()], "/nonexistent"),
+        (
+            vec![
+                "finetune".into(),
+                "--dataset".into(),
+                dataset().display().to_string(),
+                "--from-scratch".into(),
+                "--cameras".into(),
+                "top".into(),
+                "--out".into(),
+                tmp.path().join("y").display().to_string(),
+            ],
+            "camera `top`",
+        ),
+        (vec!["pretrain".into(), "--resume".into(), "--out".into(), tmp.path().display().to_string()], "not a run folder"),
+    ];
+    for (args, needle) in cases {
+        let out = vip().args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+}
