@@ -83,6 +83,10 @@ pub struct DataSpec {
     pub crop_expand: f32,
     /// Frames between the current and the future instruction frame (K).
     pub future_offset: usize,
+    /// Size (width, height) of the camera images the policy was trained from, before they were
+    /// resized to the policy input (crops are taken at this size). Evaluators render at it.
+    #[serde(default)]
+    pub source_size: Option<(usize, usize)>,
 }
 
 /// Per-dimension mean and std used to normalise actions and proprioception.

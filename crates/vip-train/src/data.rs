@@ -133,6 +133,7 @@ impl TrainData {
             crop_camera,
             crop_expand: config.crop_expand,
             future_offset: config.future_offset,
+            source_size: Some(native_size(first, &cameras[0])?),
         };
 
         let mut sets = Vec::new();

@@ -27,6 +27,8 @@ enum Command {
     Pretrain(commands::train::PretrainArgs),
     /// Fine-tuning with the target crop as the instruction (from a pre-trained checkpoint or from scratch).
     Finetune(commands::train::FinetuneArgs),
+    /// Evaluate a checkpoint in the simulator: success rate, speed, robustness, videos.
+    Eval(commands::eval::EvalArgs),
     /// Neural-net tools: run the DINOv2 encoder on an image.
     Nn(commands::nn::NnArgs),
     /// Benchmarks of the models: forward and training-step time of a policy preset.
@@ -46,6 +48,7 @@ fn main() {
         Command::Flows(args) => commands::flows::run(args),
         Command::Pretrain(args) => commands::train::pretrain(args),
         Command::Finetune(args) => commands::train::finetune(args),
+        Command::Eval(args) => commands::eval::run(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
     };

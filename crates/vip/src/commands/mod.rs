@@ -3,6 +3,7 @@
 pub mod bench_model;
 pub mod collect;
 pub mod dataset;
+pub mod eval;
 pub mod flows;
 pub mod nn;
 pub mod sim;

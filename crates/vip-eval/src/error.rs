@@ -1,0 +1,35 @@
+//! The one error type of this crate.
+
+use std::path::PathBuf;
+
+/// What can go wrong while evaluating.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// A file could not be read or written.
+    #[error("{path}: {error}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        error: std::io::Error,
+    },
+    /// A user mistake (checkpoint for another task, bad option).
+    #[error("{0}")]
+    Usage(String),
+    /// From the simulator.
+    #[error(transparent)]
+    Sim(#[from] vip_sim::SimError),
+    /// From the model layer.
+    #[error(transparent)]
+    Nn(#[from] vip_nn::NnError),
+}
+
+/// Result alias for this crate.
+pub type Result<T> = std::result::Result<T, EvalError>;
+
+impl EvalError {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
+        EvalError::Io { path: path.into(), error }
+    }
+}
