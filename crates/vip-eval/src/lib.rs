@@ -3,11 +3,14 @@
 //! - [`eval`]: seeded episodes in parallel simulators, batched policy calls, success with a
 //!   Wilson interval, speed, perturbations, videos.
 //! - [`stats`]: Wilson intervals and quantiles.
+//! - [`plot`]: PNG line charts (training curves, log y for losses), grouped bar charts with
+//!   error whiskers (success rates per task), and the curves of a run's `metrics.jsonl`.
 
 #![warn(missing_docs)]
 
 pub mod error;
 pub mod eval;
+pub mod plot;
 pub mod stats;
 
 pub use error::{EvalError, Result};

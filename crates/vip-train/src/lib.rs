@@ -6,7 +6,6 @@
 //! - [`optim`]: AdamW, global-norm clipping, parameter identities for exact resume.
 //! - [`run`]: the run folder, atomic checkpoints, `last`.
 //! - [`trainer`]: the loop ([`trainer::train`], [`trainer::resume`]).
-//! - [`plot`]: loss curves of a run as PNG.
 
 #![warn(missing_docs)]
 

@@ -6,6 +6,7 @@ pub mod dataset;
 pub mod eval;
 pub mod flows;
 pub mod nn;
+pub mod plot;
 pub mod sim;
 pub mod train;
 
