@@ -557,7 +557,14 @@ fn run_episode(
             }
         }
         let a = queue.pop_front().expect("filled above");
-        let values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+        if std::env::var("VIP_EVAL_TRACE").is_ok() && t % 4 == 0 {
+            let st = env.robot_state();
+            eprintln!("t {t} ee {:.3} {:.3} {:.3} grip {:.3} | act {:.3} {:.3} {:.3} grip {:.3}", st.ee_pos[0], st.ee_pos[1], st.ee_pos[2], st.gripper, a[0], a[1], a[2], a[7]);
+        }
+        let mut values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+        if p.end_effector {
+            safe_end_effector(&mut values);
+        }
         let action = Action::from_slice(&values, p.end_effector)?;
         env.step(&action)?;
         history.remove(0);
@@ -571,6 +578,63 @@ fn run_episode(
         None => None,
     };
     Ok(EpisodeResult { episode: k, seed, success: env.success(), reward: env.reward(), length: env.steps(), inferences, stage_switches: switches, video })
+}
+
+/// Open-loop check: drives episode `seed` with the scripted expert and, every step, asks the
+/// policy for a chunk from the same observation the expert saw. Returns the mean absolute
+/// error of the first predicted action per action dimension, in robot units (what a policy
+/// that imitates well should keep small), and the number of steps compared.
+pub fn open_loop_error(backend: &dyn PolicyBackend, cfg: &EvalConfig, seed: u64) -> Result<(Vec<f64>, usize)> {
+    let p = plumbing(backend, cfg)?;
+    let (width, height) = p.size;
+    let mut env = TabletopEnv::with_offscreen(cfg.task, (width.max(640), height.max(480)))?;
+    let mut rig = CameraRig::new(&mut env, width, height, RenderOptions { depth: false, segmentation: true })?;
+    let layout = env.reset(seed);
+    let mut expert = Expert::new(&env, seed);
+    let mut history: Vec<Vec<f32>> = vec![state_vector(&env, &p.state_keys); p.history];
+    let mut err = vec![0f64; p.action_dim];
+    let mut n = 0;
+    while !env.done() {
+        let frames = p.cameras.iter().map(|&c| rig.render_camera(&mut env, c)).collect::<std::result::Result<Vec<_>, _>>()?;
+        let stage = expert.stage().min(layout.instruction.on_top.map_or(0, |_| 1));
+        let boxes = target_boxes(&env, &frames, width, height, layout.instruction.object_at_stage(stage));
+        let instruction = match vip_nn::preprocess::choose_crop(&boxes, p.crop_camera) {
+            Some((camera, bbox)) => OwnedInstruction::Crop { camera, bbox, expand: p.crop_expand },
+            None => OwnedInstruction::Image { rgb: frames[p.crop_camera].rgb.clone(), bbox: [0.0, 0.0, 1.0, 1.0] },
+        };
+        let req = Request { cameras: frames.iter().map(|f| f.rgb.clone()).collect(), size: p.size, proprio: history.concat(), instruction };
+        let out = backend.infer(&[req.input()])?.remove(0);
+        let action = expert.act(&env);
+        let target: Vec<f64> = match action {
+            Action::EndEffector { pos, quat, gripper } => pos.iter().chain(quat.iter()).copied().chain([gripper]).collect(),
+            Action::Joint { q, gripper } => q.iter().copied().chain([gripper]).collect(),
+        };
+        for d in 0..p.action_dim {
+            err[d] += (out.actions[d] as f64 - target[d]).abs();
+        }
+        n += 1;
+        env.step(&action)?;
+        history.remove(0);
+        history.push(state_vector(&env, &p.state_keys));
+    }
+    Ok((err.iter().map(|e| e / n.max(1) as f64).collect(), n))
+}
+
+/// Lowest tool-centre-point height a policy may command: the fingertips reach the table
+/// top slightly below it (a workspace limit real deployments have too).
+pub const MIN_TCP_Z: f64 = vip_sim::scene::TABLE_TOP_Z + 0.012;
+
+/// Makes a predicted end-effector action executable: unit quaternion, TCP above
+/// [`MIN_TCP_Z`], gripper opening within [0, 0.08] m.
+pub fn safe_end_effector(values: &mut [f64]) {
+    values[2] = values[2].max(MIN_TCP_Z);
+    let n = values[3..7].iter().map(|v| v * v).sum::<f64>().sqrt();
+    if n > 1e-6 {
+        for v in &mut values[3..7] {
+            *v /= n;
+        }
+    }
+    values[7] = values[7].clamp(0.0, 0.08);
 }
 
 /// ACT's temporal ensemble: the action for step `t` averaged over every stored chunk that

@@ -2,6 +2,7 @@
 //!
 //! - [`eval`]: seeded episodes in parallel simulators, batched policy calls, success with a
 //!   Wilson interval, speed, perturbations, videos.
+//! - [`experiment`]: grids that mirror the paper's tables, resumable, with `report.md` and charts.
 //! - [`stats`]: Wilson intervals and quantiles.
 //! - [`plot`]: PNG line charts (training curves, log y for losses), grouped bar charts with
 //!   error whiskers (success rates per task), and the curves of a run's `metrics.jsonl`.
@@ -10,6 +11,7 @@
 
 pub mod error;
 pub mod eval;
+pub mod experiment;
 pub mod plot;
 pub mod stats;
 

@@ -27,6 +27,8 @@ enum Command {
     Pretrain(commands::train::PretrainArgs),
     /// Fine-tuning with the target crop as the instruction (from a pre-trained checkpoint or from scratch).
     Finetune(commands::train::FinetuneArgs),
+    /// Run an experiment grid that mirrors a paper table (collect, flows, train, eval) and write its report.
+    Experiment(commands::experiment::ExperimentArgs),
     /// Plot a training run's curves (metrics.jsonl) to PNG.
     Plot(commands::plot::PlotArgs),
     /// Evaluate a checkpoint in the simulator: success rate, speed, robustness, videos.
@@ -52,6 +54,7 @@ fn main() {
         Command::Finetune(args) => commands::train::finetune(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Plot(args) => commands::plot::run(args),
+        Command::Experiment(args) => commands::experiment::run(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
     };

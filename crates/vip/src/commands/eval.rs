@@ -56,6 +56,10 @@ pub struct EvalArgs {
     /// Switch crops by the simulator's ground-truth stage instead of the predicted one.
     #[arg(long)]
     oracle_stage: bool,
+    /// Instead of closed-loop episodes: drive the first episode with the scripted expert and
+    /// print the policy's mean absolute error against the expert's actions (robot units).
+    #[arg(long)]
+    open_loop: bool,
     /// Print one JSON object last.
     #[arg(long)]
     json: bool,
@@ -84,6 +88,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     cfg.execute_steps = a.execute_steps;
     cfg.allow_task_mismatch = a.allow_task_mismatch;
     cfg.oracle_stage = a.oracle_stage;
+    if a.open_loop {
+        let (err, n) = vip_eval::eval::open_loop_error(&runner, &cfg, cfg.seed)?;
+        println!("{}", serde_json::json!({ "seed": cfg.seed, "steps": n, "mean_abs_error": err }));
+        return Ok(());
+    }
     let bar = progress_bar(a.episodes as u64, "eval");
     let report = evaluate(&runner, &cfg, &|done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();

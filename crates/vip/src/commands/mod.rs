@@ -4,6 +4,7 @@ pub mod bench_model;
 pub mod collect;
 pub mod dataset;
 pub mod eval;
+pub mod experiment;
 pub mod flows;
 pub mod nn;
 pub mod plot;

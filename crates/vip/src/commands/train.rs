@@ -65,6 +65,15 @@ pub struct CommonArgs {
     /// preset's camera count, front first.
     #[arg(long, value_delimiter = ',')]
     cameras: Option<Vec<String>>,
+    /// Override the preset's action chunk length T.
+    #[arg(long)]
+    chunk: Option<usize>,
+    /// Override the preset's policy image size, WIDTHxHEIGHT (camera frames are resized to it).
+    #[arg(long, value_parser = parse_size)]
+    image_size: Option<(usize, usize)>,
+    /// Override the preset's instruction image size, WIDTHxHEIGHT (crops are resized to it).
+    #[arg(long, value_parser = parse_size)]
+    instruction_size: Option<(usize, usize)>,
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -108,6 +117,28 @@ pub struct FinetuneArgs {
     /// Enlarge the target box by this factor about its centre before cropping.
     #[arg(long)]
     crop_expand: Option<f32>,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
+    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
+    Ok((parse(w)?, parse(h)?))
+}
+
+/// Applies --chunk / --image-size / --instruction-size to a policy config.
+fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
+    let io = config.io_mut();
+    if let Some(t) = a.chunk {
+        io.chunk = t;
+    }
+    if let Some((w, h)) = a.image_size {
+        (io.image_width, io.image_height) = (w, h);
+    }
+    if let Some((w, h)) = a.instruction_size {
+        (io.instruction_width, io.instruction_height) = (w, h);
+    }
+    config.validate()?;
+    Ok(config)
 }
 
 fn load_preset(name: &str) -> Result<PolicyConfig> {
@@ -170,7 +201,7 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
     }
     let plan = TrainPlan {
         datasets: a.common.datasets.clone(),
-        policy: policy_config(&a.common, None)?,
+        policy: override_io(policy_config(&a.common, None)?, &a.common)?,
         train,
         out: a.common.out.clone(),
         init_from: None,
@@ -196,7 +227,7 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
     train.validate()?;
     let plan = TrainPlan {
         datasets: a.common.datasets.clone(),
-        policy: policy_config(&a.common, a.from.as_ref())?,
+        policy: override_io(policy_config(&a.common, a.from.as_ref())?, &a.common)?,
         train,
         out: a.common.out.clone(),
         init_from: a.from.clone(),

@@ -1,0 +1,48 @@
+//! `vip experiment`: run a grid that mirrors one of the paper's tables and write its report.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use vip_eval::experiment::{run_experiment, ExperimentSpec};
+
+/// Arguments of `vip experiment`.
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// Spec file (experiments/<name>.toml).
+    #[arg(long)]
+    spec: PathBuf,
+    /// Size preset of the spec: cpu (finishes on a CPU) or paper (the paper's sizes, for a GPU).
+    #[arg(long, default_value = "cpu")]
+    size: String,
+    /// Output folder (data/, runs/, evals/, report.md, commands.sh); re-running resumes it.
+    #[arg(long)]
+    out: PathBuf,
+    /// Parallel simulators / data workers (default: all cores).
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
+/// Runs `vip experiment`.
+pub fn run(a: ExperimentArgs) -> Result<()> {
+    let spec = ExperimentSpec::from_file(&a.spec)?;
+    let exe = std::env::current_exe().context("locating the vip binary")?;
+    let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
+    let results = run_experiment(&exe, &spec, &a.size, &a.out, workers)?;
+    for c in &results {
+        println!(
+            "{:<10} {:<8} {:<14} {:<7} {:<11} success {:.2} [{:.2}, {:.2}]{}",
+            c.policy,
+            if c.pretrained { "VIP" } else { "scratch" },
+            c.task,
+            c.instruction,
+            c.perturbation,
+            c.success_rate,
+            c.ci95.0,
+            c.ci95.1,
+            c.paper.map_or(String::new(), |p| format!("  (paper {p:.2})"))
+        );
+    }
+    println!("report: {}", a.out.join("report.md").display());
+    Ok(())
+}
