@@ -5,6 +5,8 @@
 //! A [`CameraRig`] owns a GL context, which is bound to the thread that made it: make the
 //! rig on the worker thread that uses it.
 
+use std::sync::Arc;
+
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use serde::{Deserialize, Serialize};
@@ -135,9 +137,16 @@ fn camera_ids(model: &MjModel) -> [usize; 4] {
 /// `MjRenderer` only provides the EGL context here; drawing goes through our own scenes and
 /// rendering context so that the segmentation pass (MuJoCo's segment/id-colour flags) can
 /// share the context. Every draw selects our offscreen buffer first.
+///
+/// When the env's model changes (every `pretrain_mix` episode compiles its own scene) the
+/// rig re-creates its rendering context and scenes for the new model on the next frame.
 pub struct CameraRig {
     // Keeps the GL context alive; current on the thread that built the rig.
     gl: MjRenderer,
+    /// The model `gl` was built for: used to make its context current.
+    gl_model: Arc<MjModel>,
+    /// The model `context` and the scenes were made for.
+    model: Arc<MjModel>,
     context: MjrContext,
     scene: MjvScene,
     segmentation_scene: Option<MjvScene>,
@@ -177,38 +186,42 @@ impl CameraRig {
         gl.sync_data(env.data_mut()).map_err(err)?;
         gl.render().map_err(err)?;
         // SAFETY: the GL context was made current on this thread by render() above.
-        let mut context = unsafe { MjrContext::new(env.model()) };
-        context.offscreen();
-        let ngeom = env.model().ffi().ngeom as usize + 10;
-        let scene = MjvScene::new(env.model(), ngeom);
-        let segmentation_scene = options.segmentation.then(|| {
-            let mut s = MjvScene::new(env.model(), ngeom);
-            // SAFETY: only render flags change; all are valid indices of mjvScene.flags.
-            unsafe {
-                let ffi = s.ffi_mut();
-                ffi.flags[MjtRndFlag::mjRND_SEGMENT as usize] = 1;
-                ffi.flags[MjtRndFlag::mjRND_IDCOLOR as usize] = 1;
-                ffi.flags[MjtRndFlag::mjRND_SHADOW as usize] = 0;
-            }
-            s
-        });
-        let (vis, stat) = (env.model().vis(), env.model().stat());
-        let extent = stat.extent as f32;
-        let near_far = (vis.map.znear * extent, vis.map.zfar * extent);
+        let parts = unsafe { RenderParts::new(env.model(), options) };
         Ok(Self {
             gl,
-            context,
-            scene,
-            segmentation_scene,
+            gl_model: env.model().clone(),
+            model: env.model().clone(),
+            context: parts.context,
+            scene: parts.scene,
+            segmentation_scene: parts.segmentation_scene,
             option: MjvOption::default(),
             width,
             height,
             options,
             camera_ids,
-            near_far,
+            near_far: parts.near_far,
             rgb_buffer: vec![0; width * height * 3],
             depth_buffer: vec![0.0; width * height],
         })
+    }
+
+    /// Re-creates the rendering context and scenes when `env` holds another model than the
+    /// one they were made for.
+    fn follow_model(&mut self, env: &TabletopEnv) -> Result<(), SimError> {
+        if Arc::ptr_eq(&self.model, env.model()) {
+            return Ok(());
+        }
+        self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
+        // SAFETY: the line above made this rig's GL context current on this thread; the old
+        // context is dropped below while it still is.
+        let parts = unsafe { RenderParts::new(env.model(), self.options) };
+        self.context = parts.context;
+        self.scene = parts.scene;
+        self.segmentation_scene = parts.segmentation_scene;
+        self.near_far = parts.near_far;
+        self.camera_ids = camera_ids(env.model());
+        self.model = env.model().clone();
+        Ok(())
     }
 
     /// Image width (pixels).
@@ -232,9 +245,10 @@ impl CameraRig {
 
     /// Renders camera `index` (in [`CAMERA_NAMES`] order).
     pub fn render_camera(&mut self, env: &mut TabletopEnv, index: usize) -> Result<CameraImage, SimError> {
+        self.follow_model(env)?;
         // Make this rig's GL context current: the scene has no height fields, so this
         // "upload" does nothing else. Several rigs may then share one thread.
-        self.gl.update_hfields_from(env.model()).map_err(|e| SimError::Render(format!("{e:?}")))?;
+        self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
         let (w, h) = (self.width, self.height);
         let vp = MjrRectangle::new(0, 0, w as i32, h as i32);
         let mut cam = MjvCamera::new_fixed(self.camera_ids[index]);
@@ -267,6 +281,42 @@ impl CameraRig {
             None => None,
         };
         Ok(CameraImage { rgb, depth, segmentation })
+    }
+}
+
+/// What a rig renders one model with: MuJoCo's rendering context, the scenes and the depth
+/// range.
+struct RenderParts {
+    context: MjrContext,
+    scene: MjvScene,
+    segmentation_scene: Option<MjvScene>,
+    near_far: (f32, f32),
+}
+
+impl RenderParts {
+    /// # Safety
+    /// A GL context must be current on this thread, and stay current while the returned
+    /// context lives and is dropped (see [`MjrContext::new`]).
+    unsafe fn new(model: &MjModel, options: RenderOptions) -> Self {
+        // SAFETY: forwarded to the caller.
+        let mut context = unsafe { MjrContext::new(model) };
+        context.offscreen();
+        let ngeom = model.ffi().ngeom as usize + 10;
+        let scene = MjvScene::new(model, ngeom);
+        let segmentation_scene = options.segmentation.then(|| {
+            let mut s = MjvScene::new(model, ngeom);
+            // SAFETY: only render flags change; all are valid indices of mjvScene.flags.
+            unsafe {
+                let ffi = s.ffi_mut();
+                ffi.flags[MjtRndFlag::mjRND_SEGMENT as usize] = 1;
+                ffi.flags[MjtRndFlag::mjRND_IDCOLOR as usize] = 1;
+                ffi.flags[MjtRndFlag::mjRND_SHADOW as usize] = 0;
+            }
+            s
+        });
+        let (vis, stat) = (model.vis(), model.stat());
+        let extent = stat.extent as f32;
+        Self { context, scene, segmentation_scene, near_far: (vis.map.znear * extent, vis.map.zfar * extent) }
     }
 }
 
