@@ -16,7 +16,8 @@ use serde::{Deserialize, Serialize};
 use crate::ik::{quat_from_xmat, IkSolver};
 use crate::robot::{ARM_DOF, GRIPPER_MAX_WIDTH, HOME_QPOS};
 use crate::scene::{scene_xml, BoxColor, SceneSpec};
-use crate::task::{sample_layout, staged_reward, EpisodeLayout, Instruction, TaskKind};
+use crate::object::ObjectGeometry;
+use crate::task::{sample_layout, EpisodeLayout, Instruction, TaskKind};
 use crate::SimError;
 
 /// Physics time step (s).
@@ -116,6 +117,7 @@ pub(crate) struct SceneIds {
 /// One simulated tabletop: model, data, task and episode counters.
 pub struct TabletopEnv {
     task: TaskKind,
+    spec: SceneSpec,
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
     ik: IkSolver,
@@ -133,6 +135,42 @@ fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, SimError> 
         .ok_or_else(|| SimError::Model(format!("the scene has no {kind:?} named '{name}'")))
 }
 
+/// Compiles the scene of `spec` and looks up the indices the env needs.
+fn build_scene(spec: &SceneSpec) -> Result<(Arc<MjModel>, SceneIds), SimError> {
+    let xml = scene_xml(spec);
+    let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(e.to_string()))?);
+    let m: &MjModel = &model;
+    let mut qpos_adr = [0; ARM_DOF];
+    let mut dof_adr = [0; ARM_DOF];
+    for i in 0..ARM_DOF {
+        let j = id(m, MjtObjBase::mjOBJ_JOINT, &format!("joint{}", i + 1))?;
+        qpos_adr[i] = m.jnt_qposadr()[j] as usize;
+        dof_adr[i] = m.jnt_dofadr()[j] as usize;
+    }
+    let fl = id(m, MjtObjBase::mjOBJ_JOINT, "finger_left")?;
+    let fr = id(m, MjtObjBase::mjOBJ_JOINT, "finger_right")?;
+    let mut cube_bodies = Vec::new();
+    let mut cube_qpos_adr = Vec::new();
+    let mut cube_dof_adr = Vec::new();
+    for c in &spec.cubes {
+        cube_bodies.push((*c, id(m, MjtObjBase::mjOBJ_BODY, &c.body_name())?));
+        let j = id(m, MjtObjBase::mjOBJ_JOINT, &format!("{}_joint", c.body_name()))?;
+        cube_qpos_adr.push(m.jnt_qposadr()[j] as usize);
+        cube_dof_adr.push(m.jnt_dofadr()[j] as usize);
+    }
+    let ids = SceneIds {
+        qpos_adr,
+        dof_adr,
+        finger_qpos_adr: [m.jnt_qposadr()[fl] as usize, m.jnt_qposadr()[fr] as usize],
+        tcp_site: id(m, MjtObjBase::mjOBJ_SITE, "tcp")?,
+        cube_bodies,
+        cube_qpos_adr,
+        cube_dof_adr,
+        finger_bodies: [id(m, MjtObjBase::mjOBJ_BODY, "left_finger")?, id(m, MjtObjBase::mjOBJ_BODY, "right_finger")?],
+    };
+    Ok((model, ids))
+}
+
 impl TabletopEnv {
     /// Builds the scene for `task` with an offscreen buffer of the default size.
     pub fn new(task: TaskKind) -> Result<Self, SimError> {
@@ -141,43 +179,14 @@ impl TabletopEnv {
 
     /// Builds the scene for `task`; `offscreen` bounds the render size of any camera rig.
     pub fn with_offscreen(task: TaskKind, offscreen: (usize, usize)) -> Result<Self, SimError> {
-        let cubes = BoxColor::ALL[..task.num_cubes()].to_vec();
-        let xml = scene_xml(&SceneSpec { cubes: cubes.clone(), offscreen });
-        let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(e.to_string()))?);
-        let m: &MjModel = &model;
-        let mut qpos_adr = [0; ARM_DOF];
-        let mut dof_adr = [0; ARM_DOF];
-        for i in 0..ARM_DOF {
-            let j = id(m, MjtObjBase::mjOBJ_JOINT, &format!("joint{}", i + 1))?;
-            qpos_adr[i] = m.jnt_qposadr()[j] as usize;
-            dof_adr[i] = m.jnt_dofadr()[j] as usize;
-        }
-        let fl = id(m, MjtObjBase::mjOBJ_JOINT, "finger_left")?;
-        let fr = id(m, MjtObjBase::mjOBJ_JOINT, "finger_right")?;
-        let mut cube_bodies = Vec::new();
-        let mut cube_qpos_adr = Vec::new();
-        let mut cube_dof_adr = Vec::new();
-        for c in &cubes {
-            cube_bodies.push((*c, id(m, MjtObjBase::mjOBJ_BODY, &c.body_name())?));
-            let j = id(m, MjtObjBase::mjOBJ_JOINT, &format!("{}_joint", c.body_name()))?;
-            cube_qpos_adr.push(m.jnt_qposadr()[j] as usize);
-            cube_dof_adr.push(m.jnt_dofadr()[j] as usize);
-        }
-        let ids = SceneIds {
-            qpos_adr,
-            dof_adr,
-            finger_qpos_adr: [m.jnt_qposadr()[fl] as usize, m.jnt_qposadr()[fr] as usize],
-            tcp_site: id(m, MjtObjBase::mjOBJ_SITE, "tcp")?,
-            cube_bodies,
-            cube_qpos_adr,
-            cube_dof_adr,
-            finger_bodies: [id(m, MjtObjBase::mjOBJ_BODY, "left_finger")?, id(m, MjtObjBase::mjOBJ_BODY, "right_finger")?],
-        };
-        let data = MjData::new(model.clone());
-        let ik = IkSolver::new(model.clone(), ids.tcp_site, ids.qpos_adr, ids.dof_adr);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let layout = sample_layout(task, &mut rng);
-        let mut env = Self { task, model, data, ik, ids, layout, joint_target: HOME_QPOS, step: 0, reward: 0, success: false };
+        let spec = SceneSpec::for_layout(&layout, offscreen);
+        let (model, ids) = build_scene(&spec)?;
+        let data = MjData::new(model.clone());
+        let ik = IkSolver::new(model.clone(), ids.tcp_site, ids.qpos_adr, ids.dof_adr);
+        let mut env =
+            Self { task, spec, model, data, ik, ids, layout, joint_target: HOME_QPOS, step: 0, reward: 0, success: false };
         env.reset(0);
         Ok(env)
     }
@@ -190,8 +199,23 @@ impl TabletopEnv {
         layout
     }
 
-    /// Starts a new episode from an explicit layout.
+    /// Starts a new episode from an explicit layout. A layout whose scene differs from the
+    /// current one (every `pretrain_mix` episode) recompiles the model, so camera rigs
+    /// re-create their render contexts on their next frame.
+    ///
+    /// # Panics
+    /// When MuJoCo refuses the generated scene: a bug in the scene generator, as layouts
+    /// only hold values it was made for.
     pub fn reset_to(&mut self, layout: EpisodeLayout) {
+        let spec = SceneSpec::for_layout(&layout, self.spec.offscreen);
+        if spec != self.spec {
+            let (model, ids) = build_scene(&spec).unwrap_or_else(|e| panic!("scene of a {} layout: {e}", layout.task));
+            self.data = MjData::new(model.clone());
+            self.ik = IkSolver::new(model.clone(), ids.tcp_site, ids.qpos_adr, ids.dof_adr);
+            self.model = model;
+            self.ids = ids;
+            self.spec = spec;
+        }
         self.data.reset();
         {
             let qpos = self.data.qpos_mut();
@@ -201,10 +225,11 @@ impl TabletopEnv {
             for adr in self.ids.finger_qpos_adr {
                 qpos[adr] = GRIPPER_MAX_WIDTH / 2.0;
             }
-            for (k, (_, p)) in layout.cubes.iter().enumerate() {
+            for (k, (color, p)) in layout.cubes.iter().enumerate() {
                 let a = self.ids.cube_qpos_adr[k];
                 let half = p[2] / 2.0;
-                qpos[a..a + 7].copy_from_slice(&[p[0], p[1], crate::task::resting_z(), half.cos(), 0.0, 0.0, half.sin()]);
+                let z = layout.geometry(*color).resting_z();
+                qpos[a..a + 7].copy_from_slice(&[p[0], p[1], z, half.cos(), 0.0, 0.0, half.sin()]);
             }
         }
         self.joint_target = HOME_QPOS;
@@ -275,7 +300,7 @@ impl TabletopEnv {
             self.data.step();
         }
         self.step += 1;
-        self.reward = staged_reward(self.task, &self.layout.instruction, |c| self.cube_pos(c));
+        self.reward = self.layout.reward(|c| self.cube_pos(c));
         self.success = self.reward == self.task.max_reward() && self.placed_cubes_released();
         Ok(self.info())
     }
@@ -415,6 +440,22 @@ impl TabletopEnv {
         for _ in 0..n {
             self.data.step();
         }
+    }
+
+    /// Shape and size of object `color` (the cube for the evaluation tasks).
+    pub fn object_geometry(&self, color: BoxColor) -> ObjectGeometry {
+        self.layout.geometry(color)
+    }
+
+    /// Height of object `color`'s centre when it rests on the table.
+    pub fn resting_z(&self, color: BoxColor) -> f64 {
+        self.object_geometry(color).resting_z()
+    }
+
+    /// Is object `color` where the first stage puts it (the container, or the mark for
+    /// `pretrain_mix`)?
+    pub fn at_place_goal(&self, color: BoxColor) -> bool {
+        self.layout.at_place_goal(color, self.cube_pos(color))
     }
 
     /// Body id of cube `color`, if present.

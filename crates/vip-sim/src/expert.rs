@@ -18,7 +18,6 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::env::{Action, TabletopEnv, CONTROL_HZ};
 use crate::robot::GRIPPER_MAX_WIDTH;
 use crate::scene::{BoxColor, CONTAINER_CENTER, CONTAINER_WALL_THICKNESS, CUBE_SIZE, TABLE_TOP_Z};
-use crate::task::resting_z;
 
 /// Ranges the expert samples its style from, once per episode or per motion.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,6 +38,8 @@ pub struct ExpertConfig {
     pub tremor: [f64; 2],
     /// Largest offset of the place point from the container centre (x, y), m.
     pub place_offset: [f64; 2],
+    /// Largest offset of the place point from a goal mark's centre (x and y), m.
+    pub mark_offset: f64,
     /// Grasp attempts per cube before giving up.
     pub max_attempts: usize,
 }
@@ -54,6 +55,7 @@ impl Default for ExpertConfig {
             pause_duration: [0.15, 0.5],
             tremor: [0.0008, 0.0025],
             place_offset: [0.04, 0.02],
+            mark_offset: 0.012,
             max_attempts: 4,
         }
     }
@@ -100,6 +102,8 @@ pub struct Expert {
     /// Objects in the order they are handled (A, then B when stacking).
     objects: Vec<BoxColor>,
     stage: usize,
+    /// Width of the object across the fingers at the current grasp (m).
+    grasp_width: f64,
     speed: f64,
     tremor_sigma: f64,
     tremor: [f64; 3],
@@ -156,6 +160,7 @@ impl Expert {
             commanded,
             objects,
             stage: 0,
+            grasp_width: CUBE_SIZE,
             speed,
             tremor_sigma,
             tremor: [0.0; 3],
@@ -257,8 +262,9 @@ impl Expert {
     fn plan_pick(&mut self, env: &TabletopEnv, color: BoxColor, attempt: usize) {
         let cfg = self.config.clone();
         let cube = env.cube_pos(color);
-        let yaw = self.choose_grasp_yaw(env, color);
-        let open = (CUBE_SIZE + self.rng.gen_range(cfg.open_margin[0]..cfg.open_margin[1])).min(GRIPPER_MAX_WIDTH);
+        let (yaw, width) = self.choose_grasp(env, color);
+        self.grasp_width = width;
+        let open = (width + self.rng.gen_range(cfg.open_margin[0]..cfg.open_margin[1])).min(GRIPPER_MAX_WIDTH);
         let start = self.last_pose();
         // Lift first if the hand is low (e.g. after a failed grasp).
         let safe_z = TABLE_TOP_Z + 0.12;
@@ -270,7 +276,8 @@ impl Expert {
         let above = HandPose { pos: [cube[0], cube[1], cube[2] + h], yaw, gripper: open };
         self.push_move(above, 1.0);
         self.maybe_pause();
-        let grasp_z = cube[2] + self.rng.gen_range(-0.006..0.004);
+        // Never so low that the finger pads (1.2 cm below the TCP) touch the table.
+        let grasp_z = (cube[2] + self.rng.gen_range(-0.006..0.004)).max(TABLE_TOP_Z + 0.014);
         let at = HandPose { pos: [cube[0] + jitter(&mut self.rng), cube[1] + jitter(&mut self.rng), grasp_z], yaw, gripper: open };
         let descend_t = self.rng.gen_range(0.35..0.6) + h * 1.5;
         self.push(at, descend_t, 0.25);
@@ -289,7 +296,7 @@ impl Expert {
     fn plan_place(&mut self, env: &TabletopEnv, color: BoxColor, attempt: usize) {
         let cfg = self.config.clone();
         let cube = env.cube_pos(color);
-        let held = env.cube_touches_fingers(color) && cube[2] > resting_z() + 0.02;
+        let held = env.cube_touches_fingers(color) && cube[2] > env.resting_z(color) + 0.02;
         if !held {
             // The grasp failed: open, back off and try again from where the cube is.
             let here = self.last_pose();
@@ -299,12 +306,17 @@ impl Expert {
             return;
         }
         let here = self.last_pose();
-        // Where the cube goes: the container (box A, or the only box), or on top of box A.
+        // Where the object goes: the container (box A, or the only box) or the goal mark,
+        // or on top of box A.
         let (target_xy, cube_z) = if self.stage == 0 {
-            let ox = self.rng.gen_range(-cfg.place_offset[0]..cfg.place_offset[0]);
-            let oy = self.rng.gen_range(-cfg.place_offset[1]..cfg.place_offset[1]);
-            let floor = TABLE_TOP_Z + CONTAINER_WALL_THICKNESS;
-            ([CONTAINER_CENTER[0] + ox, CONTAINER_CENTER[1] + oy], floor + CUBE_SIZE / 2.0 + self.rng.gen_range(0.006..0.016))
+            let (centre, floor, spread) = match env.layout().mix.as_ref() {
+                Some(mix) => (mix.goal, TABLE_TOP_Z, [cfg.mark_offset; 2]),
+                None => (CONTAINER_CENTER, TABLE_TOP_Z + CONTAINER_WALL_THICKNESS, cfg.place_offset),
+            };
+            let ox = self.rng.gen_range(-spread[0]..spread[0]);
+            let oy = self.rng.gen_range(-spread[1]..spread[1]);
+            let half_height = env.object_geometry(color).half_height();
+            ([centre[0] + ox, centre[1] + oy], floor + half_height + self.rng.gen_range(0.006..0.016))
         } else {
             let a = env.cube_pos(self.objects[0]);
             ([a[0], a[1]], a[2] + CUBE_SIZE + self.rng.gen_range(0.004..0.009))
@@ -328,7 +340,7 @@ impl Expert {
         self.push(down, t, 0.2);
         let t = self.rng.gen_range(0.1..0.3);
         self.push(down, t, 0.1);
-        let open = HandPose { gripper: (CUBE_SIZE + 0.025).min(GRIPPER_MAX_WIDTH), ..down };
+        let open = HandPose { gripper: (self.grasp_width + 0.025).min(GRIPPER_MAX_WIDTH), ..down };
         let t = self.rng.gen_range(0.25..0.4);
         self.push(open, t, 0.1);
         let up = HandPose { pos: [down.pos[0], down.pos[1], down.pos[2] + self.rng.gen_range(0.06..0.1)], ..open };
@@ -339,7 +351,7 @@ impl Expert {
 
     fn plan_settle(&mut self, env: &TabletopEnv, color: BoxColor) {
         let placed = if self.stage == 0 {
-            crate::task::in_container(env.cube_pos(color))
+            env.at_place_goal(color)
         } else {
             crate::task::stacked(env.cube_pos(self.objects[0]), env.cube_pos(color))
         };
@@ -355,14 +367,16 @@ impl Expert {
         };
     }
 
-    /// Picks the hand yaw for grasping `color`: the cube allows its own yaw plus quarter
-    /// turns; choose the finger axis with room from the neighbours, at random when both fit.
-    fn choose_grasp_yaw(&mut self, env: &TabletopEnv, color: BoxColor) -> f64 {
+    /// Picks the hand yaw for grasping `color`, and the object's width across the fingers
+    /// there: among the yaws the shape allows (a cube: its own yaw plus quarter turns),
+    /// choose a finger axis with room from the neighbours, at random when several fit.
+    fn choose_grasp(&mut self, env: &TabletopEnv, color: BoxColor) -> (f64, f64) {
         let cube = env.cube_pos(color);
         let cube_yaw = env.cube_yaw(color);
-        let reach = CUBE_SIZE / 2.0 + 0.03;
+        let geometry = env.object_geometry(color);
         let others: Vec<[f64; 3]> = env.cube_colors().into_iter().filter(|c| *c != color).map(|c| env.cube_pos(c)).collect();
-        let clearance = |yaw: f64| {
+        let clearance = |yaw: f64, width: f64| {
+            let reach = width / 2.0 + 0.03;
             // Finger axis is perpendicular to the hand yaw direction: hand y in the world.
             let axis = [yaw.sin(), -yaw.cos()];
             let mut best = f64::INFINITY;
@@ -374,14 +388,19 @@ impl Expert {
             }
             best
         };
-        let options = [wrap_half_turn(cube_yaw), wrap_half_turn(cube_yaw + FRAC_PI_2)];
-        let c = [clearance(options[0]), clearance(options[1])];
-        let need = CUBE_SIZE * 0.5 * std::f64::consts::SQRT_2 + 0.012;
-        let pick = match (c[0] > need, c[1] > need) {
-            (true, true) => usize::from(self.rng.gen_bool(0.5)),
-            _ => usize::from(c[1] > c[0]),
+        let options: Vec<(f64, f64)> =
+            geometry.grasp_options().iter().map(|g| (wrap_half_turn(cube_yaw + g.yaw_offset), g.width)).collect();
+        let c: Vec<f64> = options.iter().map(|&(yaw, width)| clearance(yaw, width)).collect();
+        let need = geometry.footprint_radius() + 0.012;
+        let fitting: Vec<usize> = (0..options.len()).filter(|&i| c[i] > need).collect();
+        let pick = match fitting.len() {
+            2 => fitting[usize::from(self.rng.gen_bool(0.5))],
+            n if n > 2 => fitting[self.rng.gen_range(0..n)],
+            // None fits well: the roomiest (the first of equals).
+            _ => (1..c.len()).fold(0, |best, i| if c[i] > c[best] { i } else { best }),
         };
-        options[pick] + self.rng.gen_range(-0.03..0.03)
+        let (yaw, width) = options[pick];
+        (yaw + self.rng.gen_range(-0.03..0.03), width)
     }
 }
 

@@ -1,7 +1,9 @@
 //! `vip-sim`: the MuJoCo tabletop simulator of vip.
 //!
 //! A Panda-like 7-DoF arm ([`robot`]) on a table with a container and up to five coloured
-//! cubes ([`scene`]), three tasks with their success predicates ([`task`]), a 30 Hz
+//! cubes ([`scene`]), three tasks with their success predicates ([`task`]), a varied
+//! pre-training scenario of many shapes, colours, lights and camera poses ([`mix`],
+//! [`object`]), a 30 Hz
 //! environment with end-effector (damped-least-squares IK) or joint-position actions
 //! ([`env`]), four offscreen cameras with depth and segmentation ([`camera`]), a
 //! human-like scripted expert ([`expert`]) and the evaluation image perturbations
@@ -26,6 +28,8 @@ mod error;
 pub mod expert;
 pub mod ik;
 pub mod media;
+pub mod mix;
+pub mod object;
 pub mod perturb;
 pub mod robot;
 pub mod scene;

@@ -8,6 +8,10 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
+use crate::task::EpisodeLayout;
+
+use crate::mix::{Lighting, MixScene, MARK_RADIUS};
+use crate::object::ObjectGeometry;
 use crate::robot::{dh_body_pose, FLANGE_D, GRIPPER_MAX_WIDTH, JOINT_LIMITS, PANDA_DH, TCP_OFFSET};
 
 /// Height of the table top (m).
@@ -79,10 +83,21 @@ impl BoxColor {
 /// What the generated scene contains.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneSpec {
-    /// The cubes in the scene, one per colour listed.
+    /// The object slots in the scene, one per colour listed (cubes of that colour unless
+    /// `mix` says otherwise).
     pub cubes: Vec<BoxColor>,
     /// Size of MuJoCo's offscreen buffer (width, height): must be at least the render size.
     pub offscreen: (usize, usize),
+    /// For `pretrain_mix`: the objects' shapes and colours, lights, cameras, table colour,
+    /// container and goal mark. `None` is the evaluation tasks' fixed scene.
+    pub mix: Option<MixScene>,
+}
+
+impl SceneSpec {
+    /// The scene an episode layout needs: its object slots, and its looks for `pretrain_mix`.
+    pub fn for_layout(layout: &EpisodeLayout, offscreen: (usize, usize)) -> Self {
+        Self { cubes: layout.cubes.iter().map(|(c, _)| *c).collect(), offscreen, mix: layout.mix.clone() }
+    }
 }
 
 /// A fixed camera: where it is and what it looks at, in world coordinates.
@@ -132,9 +147,46 @@ fn v3(v: [f64; 3]) -> String {
     format!("{:.6} {:.6} {:.6}", v[0], v[1], v[2])
 }
 
+/// The numbers of the scene's looks, as MJCF attribute strings.
+struct Looks {
+    ambient: String,
+    headlight: String,
+    wood: String,
+    wood_mark: String,
+    sun_dir: String,
+    sun: String,
+}
+
+/// Space-separated colour channels (shortest exact form, as MJCF literals are written).
+fn rgb_str(c: &[f32]) -> String {
+    c.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(" ")
+}
+
+impl Looks {
+    fn new(mix: Option<&MixScene>) -> Self {
+        let l = mix.map_or(Lighting::DEFAULT, |m| m.lighting);
+        let wood = mix.map_or([0.62, 0.48, 0.34], |m| m.table_rgb);
+        // The grain marks are the wood colour, a little darker.
+        let mark = match mix {
+            None => [0.55, 0.42, 0.3],
+            Some(_) => wood.map(|c| (c * 0.88 * 100.0).round() / 100.0),
+        };
+        let round3 = |c: [f32; 3]| c.map(|v| (v * 1000.0).round() / 1000.0);
+        Looks {
+            ambient: rgb_str(&round3(l.ambient)),
+            headlight: rgb_str(&round3(l.headlight)),
+            wood: rgb_str(&round3(wood)),
+            wood_mark: rgb_str(&mark),
+            sun_dir: l.sun_dir.iter().map(|v| format!("{}", (v * 1000.0).round() / 1000.0)).collect::<Vec<_>>().join(" "),
+            sun: rgb_str(&round3(l.sun)),
+        }
+    }
+}
+
 /// Generates the complete MJCF for `spec`.
 pub fn scene_xml(spec: &SceneSpec) -> String {
     let (offw, offh) = spec.offscreen;
+    let looks = Looks::new(spec.mix.as_ref());
     let mut xml = String::with_capacity(16 * 1024);
     let _ = write!(
         xml,
@@ -144,13 +196,13 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
   <visual>
     <global offwidth="{offw}" offheight="{offh}"/>
     <quality shadowsize="512" offsamples="0"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
+    <headlight ambient="{ambient}" diffuse="{headlight}" specular="0.05 0.05 0.05"/>
   </visual>
   <asset>
     <texture name="floor_tex" type="2d" builtin="checker" rgb1="0.32 0.34 0.38" rgb2="0.26 0.28 0.31" width="256" height="256"/>
     <material name="floor" texture="floor_tex" texrepeat="6 6"/>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.78 0.8 0.84" rgb2="0.45 0.47 0.52" width="64" height="64"/>
-    <texture name="wood_tex" type="2d" builtin="flat" rgb1="0.62 0.48 0.34" width="64" height="64" random="0.08" mark="random" markrgb="0.55 0.42 0.3"/>
+    <texture name="wood_tex" type="2d" builtin="flat" rgb1="{wood}" width="64" height="64" random="0.08" mark="random" markrgb="{wood_mark}"/>
     <material name="table" texture="wood_tex" texrepeat="4 4" specular="0.1"/>
     <material name="arm" rgba="0.93 0.93 0.95 1" specular="0.3" shininess="0.4"/>
     <material name="joint" rgba="0.25 0.25 0.28 1"/>
@@ -167,7 +219,7 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
     </default>
   </default>
   <worldbody>
-    <light name="sun" pos="0.4 0.3 2.2" dir="0.05 -0.1 -1" directional="true" diffuse="0.55 0.55 0.55" castshadow="false"/>
+    <light name="sun" pos="0.4 0.3 2.2" dir="{sun_dir}" directional="true" diffuse="{sun}" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="1" conaffinity="3"/>
     <geom name="table" type="box" pos="{tx} 0 {tz}" size="0.6 0.6 0.02" material="table" contype="1" conaffinity="3"/>
 "#,
@@ -175,9 +227,28 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
         half_open = GRIPPER_MAX_WIDTH / 2.0,
         tx = TABLE_CENTER_X - 0.1,
         tz = TABLE_TOP_Z - 0.02,
+        ambient = looks.ambient,
+        headlight = looks.headlight,
+        wood = looks.wood,
+        wood_mark = looks.wood_mark,
+        sun_dir = looks.sun_dir,
+        sun = looks.sun,
     );
-    write_container(&mut xml);
-    for cam in PERIPHERAL_CAMERAS {
+    if spec.mix.as_ref().is_none_or(|m| m.container) {
+        write_container(&mut xml);
+    }
+    if let Some(mix) = &spec.mix {
+        let _ = writeln!(
+            xml,
+            r#"    <geom name="goal_mark" type="cylinder" pos="{:.5} {:.5} {:.5}" size="{MARK_RADIUS} 0.0008" rgba="{}" contype="0" conaffinity="0"/>"#,
+            mix.goal[0],
+            mix.goal[1],
+            TABLE_TOP_Z + 0.0008,
+            rgb_str(&mix.mark_rgba[..3]) + " 1",
+        );
+    }
+    let cameras = spec.mix.as_ref().map_or(PERIPHERAL_CAMERAS, MixScene::camera_placements);
+    for cam in cameras {
         let ax = look_at_xyaxes(cam.pos, cam.look_at);
         let _ = writeln!(
             xml,
@@ -193,27 +264,35 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
             cam.fovy
         );
     }
-    for color in &spec.cubes {
-        let c = color.rgba();
-        let h = CUBE_SIZE / 2.0;
-        let _ = writeln!(
-            xml,
-            r#"    <body name="{name}" pos="0 0 {z}">
-      <freejoint name="{name}_joint"/>
-      <geom name="{name}_geom" type="box" size="{h} {h} {h}" rgba="{r} {g} {b} 1" mass="0.05" friction="1.0 0.02 0.001" condim="4" contype="1" conaffinity="1"/>
-    </body>"#,
-            name = color.body_name(),
-            z = TABLE_TOP_Z + h,
-            r = c[0],
-            g = c[1],
-            b = c[2],
-        );
+    for (k, color) in spec.cubes.iter().enumerate() {
+        match spec.mix.as_ref().and_then(|m| m.objects.get(k)) {
+            Some(o) => write_object(&mut xml, &color.body_name(), &o.geometry, &o.rgba, o.mass),
+            None => write_object(&mut xml, &color.body_name(), &ObjectGeometry::CUBE, &color.rgba(), 0.05),
+        }
     }
     write_arm(&mut xml);
     xml.push_str("  </worldbody>\n");
     write_actuators(&mut xml);
     xml.push_str("</mujoco>\n");
     xml
+}
+
+/// A free-floating object: body `name` with one geom, resting on the table until placed.
+fn write_object(xml: &mut String, name: &str, geometry: &ObjectGeometry, rgba: &[f32; 4], mass: f64) {
+    let quat = geometry.mjcf_quat().map(|q| format!(r#" quat="{q}""#)).unwrap_or_default();
+    let _ = writeln!(
+        xml,
+        r#"    <body name="{name}" pos="0 0 {z}">
+      <freejoint name="{name}_joint"/>
+      <geom name="{name}_geom" type="{kind}" size="{size}"{quat} rgba="{r} {g} {b} 1" mass="{mass}" friction="1.0 0.02 0.001" condim="4" contype="1" conaffinity="1"/>
+    </body>"#,
+        z = geometry.resting_z(),
+        kind = geometry.shape.mjcf_type(),
+        size = geometry.mjcf_size(),
+        r = rgba[0],
+        g = rgba[1],
+        b = rgba[2],
+    );
 }
 
 fn write_container(xml: &mut String) {

@@ -1,6 +1,7 @@
 //! The three tasks as data: what is spawned, what the instruction says, and the success and
-//! staged-reward predicates of DESIGN.md §4. Everything here is a plain function of cube
-//! positions, so it is tested without MuJoCo.
+//! staged-reward predicates of DESIGN.md §4, plus the `pretrain_mix` scenario (sampled in
+//! [`crate::mix`]). Everything here is a plain function of object positions, so it is
+//! tested without MuJoCo.
 
 use std::fmt;
 use std::str::FromStr;
@@ -9,10 +10,12 @@ use rand::seq::SliceRandom;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::mix::{sample_mix_layout, MixScene};
+use crate::object::ObjectGeometry;
 use crate::scene::{BoxColor, CUBE_SIZE, TABLE_CENTER_X};
 use crate::SimError;
 
-/// Which of the three evaluation tasks an episode runs.
+/// Which task an episode runs: one of the three evaluation tasks, or the pre-training mix.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TaskKind {
@@ -22,11 +25,17 @@ pub enum TaskKind {
     TransportBox,
     /// Five cubes; box A into the container, then box B on top of A.
     StackBoxes,
+    /// Pre-training only: 2–5 objects of random shapes, sizes and colours under random
+    /// light and camera poses; the named one goes onto a marked spot of the table.
+    PretrainMix,
 }
 
 impl TaskKind {
-    /// All tasks, in the paper's order.
+    /// The three evaluation tasks, in the paper's order.
     pub const ALL: [TaskKind; 3] = [TaskKind::MoveBox, TaskKind::TransportBox, TaskKind::StackBoxes];
+    /// Every task, the evaluation tasks first: what the command line accepts.
+    pub const WITH_PRETRAIN: [TaskKind; 4] =
+        [TaskKind::MoveBox, TaskKind::TransportBox, TaskKind::StackBoxes, TaskKind::PretrainMix];
 
     /// The snake_case name used on the command line and in datasets.
     pub fn name(self) -> &'static str {
@@ -34,21 +43,23 @@ impl TaskKind {
             TaskKind::MoveBox => "move_box",
             TaskKind::TransportBox => "transport_box",
             TaskKind::StackBoxes => "stack_boxes",
+            TaskKind::PretrainMix => "pretrain_mix",
         }
     }
 
-    /// Number of cubes spawned.
+    /// Number of objects spawned (for `pretrain_mix`, the most: each episode draws 2–5).
     pub fn num_cubes(self) -> usize {
         match self {
             TaskKind::MoveBox => 1,
             TaskKind::TransportBox | TaskKind::StackBoxes => 5,
+            TaskKind::PretrainMix => crate::mix::MAX_OBJECTS,
         }
     }
 
     /// Episode time limit in control steps (30 Hz).
     pub fn max_steps(self) -> usize {
         match self {
-            TaskKind::MoveBox | TaskKind::TransportBox => 400,
+            TaskKind::MoveBox | TaskKind::TransportBox | TaskKind::PretrainMix => 400,
             TaskKind::StackBoxes => 700,
         }
     }
@@ -56,7 +67,7 @@ impl TaskKind {
     /// Highest staged reward; reaching it is success.
     pub fn max_reward(self) -> u32 {
         match self {
-            TaskKind::MoveBox | TaskKind::TransportBox => 1,
+            TaskKind::MoveBox | TaskKind::TransportBox | TaskKind::PretrainMix => 1,
             TaskKind::StackBoxes => 3,
         }
     }
@@ -71,7 +82,7 @@ impl fmt::Display for TaskKind {
 impl FromStr for TaskKind {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        TaskKind::ALL
+        TaskKind::WITH_PRETRAIN
             .into_iter()
             .find(|t| t.name() == s)
             .ok_or_else(|| SimError::UnknownTask(s.to_string()))
@@ -135,8 +146,9 @@ pub fn stacked(a: [f64; 3], b: [f64; 3]) -> bool {
     in_container(a) && in_container(b) && dxy < STACK_XY_TOLERANCE && b[2] - a[2] > STACK_MIN_DZ
 }
 
-/// Staged reward of a state: `pos(color)` gives a cube's centre.
+/// Staged reward of an evaluation task's state: `pos(color)` gives a cube's centre.
 /// move/transport: 1 when the target is in the container. Stacking: +1 A in, +1 B in, +1 B on A.
+/// `pretrain_mix` needs its goal mark: use [`EpisodeLayout::reward`].
 pub fn staged_reward(task: TaskKind, instruction: &Instruction, pos: impl Fn(BoxColor) -> [f64; 3]) -> u32 {
     let a = pos(instruction.target);
     match (task, instruction.on_top) {
@@ -153,15 +165,63 @@ pub fn staged_reward(task: TaskKind, instruction: &Instruction, pos: impl Fn(Box
 pub struct EpisodeLayout {
     /// The task.
     pub task: TaskKind,
-    /// Cubes as (colour, [x, y, yaw]).
+    /// Objects as (slot colour, [x, y, yaw]); for `pretrain_mix` the colour only names the
+    /// slot (see [`crate::mix`]).
     pub cubes: Vec<(BoxColor, [f64; 3])>,
-    /// The instruction.
+    /// The instruction: the target object.
     pub instruction: Instruction,
+    /// For `pretrain_mix`: objects' looks, lights, cameras and the goal mark.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mix: Option<MixScene>,
+}
+
+impl EpisodeLayout {
+    /// The natural-language task string (the LeRobot `task`).
+    pub fn text(&self) -> String {
+        match &self.mix {
+            Some(mix) => mix.text.clone(),
+            None => self.instruction.text(),
+        }
+    }
+
+    /// Slot index of object `color` in this layout.
+    pub fn slot(&self, color: BoxColor) -> Option<usize> {
+        self.cubes.iter().position(|(c, _)| *c == color)
+    }
+
+    /// Shape and size of object `color` (the cube for the evaluation tasks).
+    pub fn geometry(&self, color: BoxColor) -> ObjectGeometry {
+        match (&self.mix, self.slot(color)) {
+            (Some(mix), Some(k)) => mix.objects[k].geometry,
+            _ => ObjectGeometry::CUBE,
+        }
+    }
+
+    /// Is object `color`, centred at `p`, where stage 0 puts it: in the container for the
+    /// evaluation tasks, on the mark for `pretrain_mix`?
+    pub fn at_place_goal(&self, color: BoxColor, p: [f64; 3]) -> bool {
+        match (&self.mix, self.slot(color)) {
+            (Some(mix), Some(k)) => mix.at_goal(k, p),
+            _ => in_container(p),
+        }
+    }
+
+    /// Staged reward of a state, `pos(color)` giving object centres: [`staged_reward`] for
+    /// the evaluation tasks, 1 for `pretrain_mix` when the target is on the mark.
+    pub fn reward(&self, pos: impl Fn(BoxColor) -> [f64; 3]) -> u32 {
+        match self.mix {
+            Some(_) => u32::from(self.at_place_goal(self.instruction.target, pos(self.instruction.target))),
+            None => staged_reward(self.task, &self.instruction, pos),
+        }
+    }
 }
 
 /// Samples cube positions by rejection (centres at least [`SPAWN_MIN_DIST`] apart), random
-/// yaw, and the instruction.
+/// yaw, and the instruction; `pretrain_mix` is sampled by [`crate::mix::sample_mix_layout`].
 pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
+    if task == TaskKind::PretrainMix {
+        return sample_mix_layout(rng);
+    }
     let colors: Vec<BoxColor> = BoxColor::ALL[..task.num_cubes()].to_vec();
     let mut cubes: Vec<(BoxColor, [f64; 3])> = Vec::with_capacity(colors.len());
     'outer: loop {
@@ -195,8 +255,9 @@ pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
             pick.shuffle(rng);
             Instruction { target: pick[0], on_top: Some(pick[1]) }
         }
+        TaskKind::PretrainMix => unreachable!("sampled by sample_mix_layout above"),
     };
-    EpisodeLayout { task, cubes, instruction }
+    EpisodeLayout { task, cubes, instruction, mix: None }
 }
 
 /// Resting height of a cube centre on the table.
@@ -279,10 +340,11 @@ mod tests {
 
     #[test]
     fn task_names_round_trip_and_unknown_is_an_error() {
-        for t in TaskKind::ALL {
+        for t in TaskKind::WITH_PRETRAIN {
             assert_eq!(t.name().parse::<TaskKind>().unwrap(), t);
         }
         let err = "stack".parse::<TaskKind>().unwrap_err().to_string();
-        assert!(err.contains("move_box") && err.contains("stack"), "{err}");
+        assert!(err.contains("move_box") && err.contains("pretrain_mix") && err.contains("stack"), "{err}");
+        assert_eq!(TaskKind::ALL.len(), 3, "ALL means the evaluation tasks");
     }
 }
