@@ -6,6 +6,10 @@
 //! Besides the cameras, state and actions, every frame carries the simulator's ground
 //! truth that later stages need: the sub-task stage, the current target cube and its box in
 //! each camera (from segmentation), all cube poses and all camera poses.
+//!
+//! `pretrain_mix` goes through the same writer with the same features: its 2–5 objects fill
+//! the five cube slots (absent ones are zero poses), the target slot is `sim.target_object`
+//! and the stage is always 0.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -191,7 +195,7 @@ fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Resu
         columns.insert(k.to_string(), ColumnData::Bool(v));
     }
     let cameras = CAMERA_NAMES.iter().zip(rec.cameras).map(|(n, v)| (camera_key(n), v)).collect();
-    Ok((EpisodeRecord { task: layout.instruction.text(), length: rec.frames, columns, cameras }, env.success()))
+    Ok((EpisodeRecord { task: layout.text(), length: rec.frames, columns, cameras }, env.success()))
 }
 
 /// Collects a dataset; `progress(done, total)` is called after each episode is written.

@@ -374,22 +374,17 @@ fn loader_batches_depend_only_on_the_seed() {
     assert_eq!(b.actions.len(), 4 * 20 * 2);
 }
 
+/// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `dir/name`.
+fn collect_small(dir: &Path, name: &str, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> LeRobotDataset {
+    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: dir.join(name) };
+    collect(&cfg, |_, _| {}).unwrap();
+    LeRobotDataset::open(&dir.join(name)).unwrap()
+}
+
 #[test]
 fn collection_is_deterministic_and_carries_ground_truth() {
     let dir = tempfile::tempdir().unwrap();
-    let run = |workers: usize, name: &str| {
-        let cfg = CollectConfig {
-            task: TaskKind::MoveBox,
-            episodes: 2,
-            seed: 40,
-            image_size: (64, 48),
-            storage: Storage::Image,
-            workers,
-            out: dir.path().join(name),
-        };
-        collect(&cfg, |_, _| {}).unwrap();
-        LeRobotDataset::open(&dir.path().join(name)).unwrap()
-    };
+    let run = |workers: usize, name: &str| collect_small(dir.path(), name, TaskKind::MoveBox, 2, 40, workers);
     let a = run(1, "one");
     let b = run(2, "two");
     assert_eq!(a.num_frames(), b.num_frames());
@@ -410,4 +405,33 @@ fn collection_is_deterministic_and_carries_ground_truth() {
         assert!(done[e.to_index - 1] && success[e.to_index - 1]);
         assert!(!done[e.from_index]);
     }
+}
+
+#[test]
+fn pretrain_mix_collects_with_the_evaluation_tasks_features() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |task: TaskKind, workers: usize, name: &str| collect_small(dir.path(), name, task, 3, 10, workers);
+    let mix = run(TaskKind::PretrainMix, 1, "mix");
+    let mix2 = run(TaskKind::PretrainMix, 2, "mix2");
+    let cubes = run(TaskKind::TransportBox, 1, "cubes");
+    assert!(check(&dir.path().join("mix")).is_empty());
+    assert_eq!(mix.column_names().collect::<Vec<_>>(), cubes.column_names().collect::<Vec<_>>());
+    for key in ["observation.state", "observation.ee_pose", "action", "action.joint", "sim.target_bbox", "sim.object_poses", "sim.camera_poses"] {
+        assert_eq!(mix.vector(key).unwrap().1, cubes.vector(key).unwrap().1, "{key} has another width");
+        assert_eq!(mix.vector(key), mix2.vector(key), "{key} differs between 1 and 2 workers");
+    }
+    assert_eq!(mix.images("observation.images.front"), mix2.images("observation.images.front"));
+    assert_eq!(mix.episodes.len(), 3, "the expert solved every episode");
+    assert!(mix.tasks.iter().all(|t| t.contains("mark")), "{:?}", mix.tasks);
+    // Stage 0 throughout; the target slot is one of the five; the camera poses change
+    // between episodes (jitter) but not within one.
+    assert!(mix.ints("sim.stage").unwrap().iter().all(|&s| s == 0));
+    assert!(mix.ints("sim.target_object").unwrap().iter().all(|&t| (0..5).contains(&t)));
+    let (cams, cd) = mix.vector("sim.camera_poses").unwrap();
+    let e = &mix.episodes;
+    let row = |r: usize| &cams[r * cd..r * cd + 7];
+    assert_eq!(row(e[0].from_index), row(e[0].to_index - 1));
+    assert_ne!(row(e[0].from_index), row(e[1].from_index));
+    let (bbox, _) = mix.vector("sim.target_bbox").unwrap();
+    assert!(bbox[0] >= 0.0 && bbox[0] < bbox[2], "target visible in the front camera: {:?}", &bbox[..4]);
 }

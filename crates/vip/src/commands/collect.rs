@@ -24,7 +24,7 @@ enum StorageArg {
 /// Arguments of `vip collect`.
 #[derive(Args, Debug)]
 pub struct CollectArgs {
-    /// Task: move_box, transport_box or stack_boxes.
+    /// Task: move_box, transport_box, stack_boxes, or pretrain_mix (varied pre-training scenes).
     #[arg(long)]
     task: TaskKind,
     /// Episodes to run; episode k uses seed S + k (failed expert episodes are skipped).

@@ -37,7 +37,7 @@ enum SimCommand {
 /// Arguments of `vip sim expert`.
 #[derive(Args, Debug)]
 struct ExpertArgs {
-    /// Task: move_box, transport_box or stack_boxes.
+    /// Task: move_box, transport_box, stack_boxes, or pretrain_mix (varied pre-training scenes).
     #[arg(long)]
     task: TaskKind,
     /// Number of episodes; episode k uses seed S + k.
@@ -57,7 +57,7 @@ struct ExpertArgs {
 /// Arguments of `vip sim render`.
 #[derive(Args, Debug)]
 struct RenderArgs {
-    /// Task: move_box, transport_box or stack_boxes.
+    /// Task: move_box, transport_box, stack_boxes, or pretrain_mix (varied pre-training scenes).
     #[arg(long)]
     task: TaskKind,
     /// Episode seed.
@@ -218,7 +218,7 @@ fn render(a: RenderArgs) -> Result<()> {
         task: a.task.to_string(),
         seed: a.seed,
         image_size: format!("{w}x{h}"),
-        instruction: layout.instruction.text(),
+        instruction: layout.text(),
         contact_sheet: None,
         video: None,
         video_frames: None,
