@@ -56,6 +56,7 @@ impl SimTracker {
             .collect::<Result<Vec<_>>>()?;
         // Five cubes always; cubes a task does not use are parked out of sight.
         let mut env = TabletopEnv::with_offscreen(TaskKind::TransportBox, (width.max(640), height.max(480)))?;
+        check_fixed_cameras(&ds, &env)?;
         let rig = CameraRig::new(&mut env, width, height, RenderOptions { depth: true, segmentation: true })?;
         Ok(Self { ds, env, rig, camera_index, width, height })
     }
@@ -96,6 +97,25 @@ impl SimTracker {
         let body_pose = d.xpos().iter().zip(d.xmat().iter()).map(|(p, m)| (*p, *m)).collect();
         Ok(View { model, depth: img.depth.expect("depth on"), segmentation: img.segmentation.expect("seg on"), body_pose })
     }
+}
+
+/// The tracker rebuilds the evaluation tasks' fixed scene (cubes, fixed cameras); a dataset
+/// recorded with other camera poses (`pretrain_mix` jitters them per episode, and draws other
+/// shapes) would get wrong flows, so it is refused.
+fn check_fixed_cameras(ds: &LeRobotDataset, env: &TabletopEnv) -> Result<()> {
+    let Some((poses, dim)) = ds.vector("sim.camera_poses") else { return Ok(()) };
+    let fixed = camera_model(env, 0, 1, 1).position;
+    for e in &ds.episodes {
+        let recorded = &poses[e.from_index * dim..e.from_index * dim + 3];
+        if recorded.iter().zip(fixed).any(|(r, f)| (*r as f64 - f).abs() > 1e-3) {
+            return Err(FlowError::Usage(format!(
+                "{} episode {} was recorded with moved cameras (a pretrain_mix dataset?): the sim tracker only rebuilds the evaluation tasks' scene; use --tracker klt",
+                ds.root.display(),
+                e.episode_index
+            )));
+        }
+    }
+    Ok(())
 }
 
 fn mat_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {

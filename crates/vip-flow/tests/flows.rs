@@ -186,13 +186,18 @@ fn static_clips_are_unusable_and_moving_ones_yield_flows() {
     }
 }
 
+/// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `root`.
+fn collect_small(root: &std::path::Path, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> Arc<LeRobotDataset> {
+    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: root.to_path_buf() };
+    collect(&cfg, |_, _| {}).unwrap();
+    Arc::new(LeRobotDataset::open(root).unwrap())
+}
+
 #[test]
 fn sim_flows_sidecar_resume_and_settings() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
-    let cfg = CollectConfig { task: TaskKind::MoveBox, episodes: 2, seed: 3, image_size: (64, 48), storage: Storage::Image, workers: 2, out: root.clone() };
-    collect(&cfg, |_, _| {}).unwrap();
-    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let ds = collect_small(&root, TaskKind::MoveBox, 2, 3, 2);
     let cams = vec!["observation.images.front".to_string(), "observation.images.hand".to_string()];
     let frames = Arc::new(FrameStore::build(&ds, &cams, 64, 48, None).unwrap());
     let flow_cfg = FlowConfig { clip_stride: 30, ..FlowConfig::default() };
@@ -214,4 +219,13 @@ fn sim_flows_sidecar_resume_and_settings() {
     let e = extract_dataset(ds.clone(), frames.clone(), "sim", &other, (0, 1), 1, &make, &|_, _| {}).err().unwrap().to_string();
     assert!(e.contains("other settings"), "{e}");
     assert!(extract_dataset(ds.clone(), frames, "sim", &flow_cfg, (2, 2), 1, &make, &|_, _| {}).is_err(), "bad shard");
+}
+
+#[test]
+fn sim_tracker_refuses_pretrain_mix_datasets() {
+    // Their shapes and moved cameras are not in the tracker's fixed scene: exact flows would be wrong.
+    let dir = tempfile::tempdir().unwrap();
+    let ds = collect_small(&dir.path().join("mix"), TaskKind::PretrainMix, 1, 0, 1);
+    let err = SimTracker::new(ds, &["observation.images.front".to_string()], 64, 48).err().expect("refused").to_string();
+    assert!(err.contains("--tracker klt") && err.contains("pretrain_mix"), "{err}");
 }
