@@ -62,6 +62,9 @@ pub struct EvalConfig {
     pub allow_task_mismatch: bool,
     /// Switch crops by the simulator's ground-truth stage even when the policy predicts one.
     pub oracle_stage: bool,
+    /// Execute the predicted gripper opening as is instead of open/closed at
+    /// [`GRIPPER_THRESHOLD`].
+    pub continuous_gripper: bool,
 }
 
 impl EvalConfig {
@@ -80,6 +83,7 @@ impl EvalConfig {
             execute_steps: None,
             allow_task_mismatch: false,
             oracle_stage: false,
+            continuous_gripper: false,
         }
     }
 }
@@ -559,11 +563,12 @@ fn run_episode(
         let a = queue.pop_front().expect("filled above");
         if std::env::var("VIP_EVAL_TRACE").is_ok() && t % 4 == 0 {
             let st = env.robot_state();
-            eprintln!("t {t} ee {:.3} {:.3} {:.3} grip {:.3} | act {:.3} {:.3} {:.3} grip {:.3}", st.ee_pos[0], st.ee_pos[1], st.ee_pos[2], st.gripper, a[0], a[1], a[2], a[7]);
+            let c = env.cube_pos(layout.instruction.target);
+            eprintln!("t {t} cube {:.3} {:.3} {:.3} ee {:.3} {:.3} {:.3} grip {:.3} | act {:.3} {:.3} {:.3} grip {:.3}", c[0], c[1], c[2], st.ee_pos[0], st.ee_pos[1], st.ee_pos[2], st.gripper, a[0], a[1], a[2], a[7]);
         }
         let mut values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
         if p.end_effector {
-            safe_end_effector(&mut values);
+            safe_end_effector(&mut values, !cfg.continuous_gripper);
         }
         let action = Action::from_slice(&values, p.end_effector)?;
         env.step(&action)?;
@@ -624,9 +629,17 @@ pub fn open_loop_error(backend: &dyn PolicyBackend, cfg: &EvalConfig, seed: u64)
 /// top slightly below it (a workspace limit real deployments have too).
 pub const MIN_TCP_Z: f64 = vip_sim::scene::TABLE_TOP_Z + 0.012;
 
+/// Predicted gripper openings above this (m) open the gripper fully, below it close it: a
+/// binary gripper, as most deployed policies use, so small regression errors in the opening
+/// cannot feed back through the gripper state.
+pub const GRIPPER_THRESHOLD: f64 = 0.025;
+
 /// Makes a predicted end-effector action executable: unit quaternion, TCP above
-/// [`MIN_TCP_Z`], gripper opening within [0, 0.08] m.
-pub fn safe_end_effector(values: &mut [f64]) {
+/// [`MIN_TCP_Z`], gripper opening within [0, 0.08] m (binary when `binary_gripper`).
+pub fn safe_end_effector(values: &mut [f64], binary_gripper: bool) {
+    if binary_gripper {
+        values[7] = if values[7] > GRIPPER_THRESHOLD { 0.08 } else { 0.0 };
+    }
     values[2] = values[2].max(MIN_TCP_Z);
     let n = values[3..7].iter().map(|v| v * v).sum::<f64>().sqrt();
     if n > 1e-6 {

@@ -87,6 +87,11 @@ pub struct DataSpec {
     /// resized to the policy input (crops are taken at this size). Evaluators render at it.
     #[serde(default)]
     pub source_size: Option<(usize, usize)>,
+    /// Offset of the end-effector position (x, y, z) within one proprioception step, when the
+    /// first three action values are relative to it (`action − ee_position(t)`); `None` for
+    /// absolute actions.
+    #[serde(default)]
+    pub relative_position_offset: Option<usize>,
 }
 
 /// Per-dimension mean and std used to normalise actions and proprioception.

@@ -114,6 +114,18 @@ impl PolicyRunner {
         let sigma = pred.sigma.map(|s| host_vec(s.into_data())).transpose()?;
         let stage: Option<Vec<i64>> = pred.stage_logits.map(|l| host_vec(l.argmax(1).into_data())).transpose()?;
         let per = io.chunk * io.action_dim;
+        let mut actions = actions;
+        if let Some(off) = self.checkpoint.spec.as_ref().and_then(|s| s.relative_position_offset) {
+            // Relative positions: add the current end-effector position (last proprio step).
+            for (i, input) in inputs.iter().enumerate() {
+                let last = &input.proprio[(io.history - 1) * io.proprio_dim..];
+                for t in 0..io.chunk {
+                    for d in 0..3 {
+                        actions[i * per + t * io.action_dim + d] += last[off + d];
+                    }
+                }
+            }
+        }
         Ok((0..inputs.len())
             .map(|i| RunnerOutput {
                 actions: actions[i * per..(i + 1) * per].to_vec(),

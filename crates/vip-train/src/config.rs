@@ -97,6 +97,9 @@ pub struct TrainConfig {
     pub stage_key: String,
     /// Use the point flows in pre-training (false: future frame only — the "F" ablation).
     pub use_flows: bool,
+    /// Predict end-effector positions relative to the current one (`action[0..3] −
+    /// observation.ee_pose[0..3]` at t); needs `observation.ee_pose` among the state features.
+    pub relative_actions: bool,
     /// Scale of the flow-masking schedule: α_n = min(flow_mask_rate · n / N, 1) (paper: 1.25,
     /// so flows are gone by 80 % of training).
     pub flow_mask_rate: f64,
@@ -133,6 +136,7 @@ impl Default for TrainConfig {
             stage_key: "sim.stage".into(),
             use_flows: true,
             flow_mask_rate: 1.25,
+            relative_actions: false,
         }
     }
 }

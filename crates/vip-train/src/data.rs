@@ -109,7 +109,24 @@ impl TrainData {
         };
         let probe = WindowSampler::new(first, window.clone())?;
         let (action_dim, proprio_dim) = (probe.action_dim(), probe.state_dim());
-        let stats = norm_stats(first, &window)?;
+        let mut stats = norm_stats(first, &window)?;
+        let relative = if config.relative_actions {
+            let mut off = 0;
+            let mut found = None;
+            for k in &state_keys {
+                if k == "observation.ee_pose" {
+                    found = Some(off);
+                }
+                off += first.vector(k).map_or(0, |v| v.1);
+            }
+            let off = found.ok_or_else(|| {
+                TrainError::Usage("relative actions need `observation.ee_pose` among the state features (--config state_keys)".into())
+            })?;
+            relative_stats(first, &window, &mut stats)?;
+            Some(off)
+        } else {
+            None
+        };
         drop(probe);
         let crop_camera = if config.crop_camera.is_empty() {
             0
@@ -134,6 +151,7 @@ impl TrainData {
             crop_expand: config.crop_expand,
             future_offset: config.future_offset,
             source_size: Some(native_size(first, &cameras[0])?),
+            relative_position_offset: relative,
         };
 
         let mut sets = Vec::new();
@@ -245,6 +263,10 @@ impl TrainData {
             let frame = |cam: usize, r: usize| ImageRef { rgb: src.frames.frame(cam, r), width: src.frames.width, height: src.frames.height };
             let cameras: Vec<ImageRef> = (0..io.cameras).map(|c| frame(c, row)).collect();
             let mut proprio = w.proprio.clone();
+            let ee: Option<[f32; 3]> = self.spec.relative_position_offset.map(|off| {
+                let last = &w.proprio[(io.history - 1) * io.proprio_dim..];
+                [last[off], last[off + 1], last[off + 2]]
+            });
             self.stats.normalize_proprio(&mut proprio)?;
             match self.spec.instruction {
                 InstructionMode::Future => {
@@ -288,6 +310,11 @@ impl TrainData {
             }
             for (t, pad) in w.action_pad.iter().enumerate() {
                 let mut a = w.actions[t * io.action_dim..(t + 1) * io.action_dim].to_vec();
+                if let Some(ee) = ee {
+                    for d in 0..3 {
+                        a[d] -= ee[d];
+                    }
+                }
                 normalize(&mut a, &self.stats.action_mean, &self.stats.action_std);
                 actions.extend(a);
                 action_valid.push(if *pad { 0.0 } else { 1.0 });
@@ -407,6 +434,34 @@ fn norm_stats(ds: &LeRobotDataset, window: &WindowConfig) -> Result<NormStats> {
         stats.proprio_std.extend(n.scale);
     }
     Ok(stats)
+}
+
+/// Replaces the position part of the action statistics by that of `action(t+k) − ee(t)` over
+/// the chunk (every 3rd row of the first dataset).
+fn relative_stats(ds: &LeRobotDataset, window: &WindowConfig, stats: &mut NormStats) -> Result<()> {
+    let (a, ad) = ds.vector(&window.action_key).ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
+    let (ee, ed) = ds.vector("observation.ee_pose").ok_or_else(|| TrainError::Usage("no feature `observation.ee_pose`".into()))?;
+    let (mut sum, mut sq, mut n) = ([0f64; 3], [0f64; 3], 0usize);
+    for e in &ds.episodes {
+        for r in (e.from_index..e.to_index).step_by(3) {
+            for k in 0..window.chunk {
+                let t = (r + k).min(e.to_index - 1);
+                for d in 0..3 {
+                    let v = (a[t * ad + d] - ee[r * ed + d]) as f64;
+                    sum[d] += v;
+                    sq[d] += v * v;
+                }
+                n += 1;
+            }
+        }
+    }
+    for d in 0..3 {
+        let mean = sum[d] / n.max(1) as f64;
+        let std = (sq[d] / n.max(1) as f64 - mean * mean).max(0.0).sqrt();
+        stats.action_mean[d] = mean as f32;
+        stats.action_std[d] = if std > 1e-6 { std as f32 } else { 1.0 };
+    }
+    Ok(())
 }
 
 /// Background threads assembling the batches of steps `start, start + 1, …` in order.

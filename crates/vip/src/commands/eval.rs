@@ -56,6 +56,9 @@ pub struct EvalArgs {
     /// Switch crops by the simulator's ground-truth stage instead of the predicted one.
     #[arg(long)]
     oracle_stage: bool,
+    /// Execute the predicted gripper opening as is (default: open/closed at 2.5 cm).
+    #[arg(long)]
+    continuous_gripper: bool,
     /// Instead of closed-loop episodes: drive the first episode with the scripted expert and
     /// print the policy's mean absolute error against the expert's actions (robot units).
     #[arg(long)]
@@ -88,6 +91,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     cfg.execute_steps = a.execute_steps;
     cfg.allow_task_mismatch = a.allow_task_mismatch;
     cfg.oracle_stage = a.oracle_stage;
+    cfg.continuous_gripper = a.continuous_gripper;
     if a.open_loop {
         let (err, n) = vip_eval::eval::open_loop_error(&runner, &cfg, cfg.seed)?;
         println!("{}", serde_json::json!({ "seed": cfg.seed, "steps": n, "mean_abs_error": err }));

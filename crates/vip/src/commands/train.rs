@@ -68,12 +68,18 @@ pub struct CommonArgs {
     /// Override the preset's action chunk length T.
     #[arg(long)]
     chunk: Option<usize>,
+    /// Override the preset's proprioception history length (1 = the current state only).
+    #[arg(long)]
+    history: Option<usize>,
     /// Override the preset's policy image size, WIDTHxHEIGHT (camera frames are resized to it).
     #[arg(long, value_parser = parse_size)]
     image_size: Option<(usize, usize)>,
     /// Override the preset's instruction image size, WIDTHxHEIGHT (crops are resized to it).
     #[arg(long, value_parser = parse_size)]
     instruction_size: Option<(usize, usize)>,
+    /// Predict end-effector positions relative to the current one (needs observation.ee_pose).
+    #[arg(long)]
+    relative_actions: bool,
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -131,6 +137,9 @@ fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig>
     if let Some(t) = a.chunk {
         io.chunk = t;
     }
+    if let Some(h) = a.history {
+        io.history = h;
+    }
     if let Some((w, h)) = a.image_size {
         (io.image_width, io.image_height) = (w, h);
     }
@@ -182,6 +191,9 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
         None => TrainConfig::default(),
     };
     c.stage = stage;
+    if a.relative_actions {
+        c.relative_actions = true;
+    }
     macro_rules! set {
         ($($f:ident),*) => { $( if let Some(v) = a.$f.clone() { c.$f = v; } )* };
     }
