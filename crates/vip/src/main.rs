@@ -35,8 +35,10 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Neural-net tools: run the DINOv2 encoder on an image.
     Nn(commands::nn::NnArgs),
-    /// Benchmarks of the models: forward and training-step time of a policy preset.
+    /// Benchmarks: a policy preset's forward and training-step time; a policy server under load.
     Bench(commands::bench_model::BenchArgs),
+    /// Serve a policy checkpoint to robots over openpi's WebSocket protocol (openpi-client works as is).
+    Serve(commands::serve::ServeArgs),
 }
 
 fn main() {
@@ -57,6 +59,7 @@ fn main() {
         Command::Experiment(args) => commands::experiment::run(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
+        Command::Serve(args) => commands::serve::run(args),
     };
     if let Err(err) = result {
         // One line a user can act on: the outermost context, then its causes.

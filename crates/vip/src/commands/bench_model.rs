@@ -23,6 +23,8 @@ pub struct BenchArgs {
 enum BenchCommand {
     /// Time a policy's forward pass (batch 1) and training step (batch 8).
     Model(ModelArgs),
+    /// Load-test a policy server: N concurrent clients on loopback, p50/p99 latency and throughput.
+    Serve(super::serve::ServeBenchArgs),
 }
 
 /// Arguments of `vip bench model`.
@@ -75,6 +77,7 @@ struct ModelReport {
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.command {
         BenchCommand::Model(a) => model(a),
+        BenchCommand::Serve(a) => super::serve::bench(a),
     }
 }
 

@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
+use vip_nn::checkpoint::{self, DataSpec, InstructionMode, NormStats};
 use vip_nn::import::{self, RawTensor, TensorMap, VitFormat};
+use vip_nn::preprocess::DEFAULT_CROP_EXPAND;
 use vip_nn::policy::{normalize_rgb, resize_bilinear_rgb};
 
 /// Arguments of `vip nn`.
@@ -20,6 +22,24 @@ pub struct NnArgs {
 enum NnCommand {
     /// Run a DINOv2 encoder on one image and write its final-norm tokens (cls + patches).
     Features(FeaturesArgs),
+    /// Write a checkpoint of a preset with fresh random weights and a simulator data spec
+    /// (to try `vip serve` and its clients before a trained checkpoint exists).
+    Init(InitArgs),
+}
+
+/// Arguments of `vip nn init`.
+#[derive(Args, Debug)]
+struct InitArgs {
+    /// Preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny, convmlp,
+    /// convmlp-tiny).
+    #[arg(long)]
+    preset: String,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output checkpoint (.safetensors); an existing file is not overwritten.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// Arguments of `vip nn features`.
@@ -65,6 +85,7 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 pub fn run(args: NnArgs) -> Result<()> {
     match args.command {
         NnCommand::Features(a) => features(a),
+        NnCommand::Init(a) => init(a),
     }
 }
 
@@ -104,5 +125,39 @@ fn features(a: FeaturesArgs) -> Result<()> {
     out.insert("tokens".to_string(), RawTensor { shape: shape.clone(), data });
     import::write_safetensors(&a.out, &out, Default::default())?;
     eprintln!("wrote tokens {shape:?} to {}", a.out.display());
+    Ok(())
+}
+
+/// The simulator's cameras in the order `vip collect` writes them.
+const SIM_CAMERAS: [&str; 4] = ["front", "left", "right", "hand"];
+
+fn init(a: InitArgs) -> Result<()> {
+    let config = vip_nn::policies::preset(&a.preset)
+        .with_context(|| format!("unknown preset `{}` (known: {})", a.preset, vip_nn::policies::PRESETS.join(", ")))?;
+    if a.out.exists() {
+        bail!("{} exists; choose another --out or remove it", a.out.display());
+    }
+    let io = config.io().clone();
+    if io.cameras > SIM_CAMERAS.len() {
+        bail!("preset `{}` takes {} cameras; the simulator has {}", a.preset, io.cameras, SIM_CAMERAS.len());
+    }
+    let spec = DataSpec {
+        cameras: SIM_CAMERAS[..io.cameras].iter().map(|c| format!("observation.images.{c}")).collect(),
+        state_keys: vec!["observation.state".into()],
+        action_key: "action".into(),
+        fps: vip_sim::env::CONTROL_HZ,
+        task: None,
+        instruction: InstructionMode::Crop,
+        crop_camera: 0,
+        crop_expand: DEFAULT_CROP_EXPAND,
+        future_offset: 30,
+    };
+    let device = Device::flex();
+    device.seed(a.seed);
+    let policy = config.init(&device)?;
+    let stats = NormStats::identity(io.action_dim, io.proprio_dim);
+    checkpoint::save_with_spec(&a.out, &policy, &config, &stats, Some(&spec))
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    eprintln!("wrote random-weight {} ({}) to {}", a.preset, config.kind(), a.out.display());
     Ok(())
 }
