@@ -16,7 +16,9 @@
 //!   frame of an episode);
 //! - the instruction, one of: `instruction.box` float `[4]` (normalised `x1, y1, x2, y2` on the
 //!   crop camera) or `[cameras, 4]` (one box per camera in metadata order, as `sim.target_bbox`
-//!   stores them; the crop camera's row is used), with an optional `instruction.expand`; or
+//!   stores them; the crop camera's row is used, or the first camera that sees the target
+//!   when the crop camera does not, as the evaluator does), with optional `instruction.camera`
+//!   (the camera name a `[4]` box is on, default the crop camera) and `instruction.expand`; or
 //!   `instruction.image` uint8 `[height, width, 3]` (a crop the client made, or a future frame)
 //!   with an optional `instruction.image_box` float `[4]` (its box in the source frame,
 //!   default `0, 0, 1, 1`); or `instruction.blank` = true (no instruction). A policy trained
@@ -25,7 +27,7 @@
 use rmpv::{Value, ValueRef};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::policy::PolicyIo;
-use vip_nn::preprocess::{box_is_visible, crop_resize, expand_box, ImageRef, InstructionInput};
+use vip_nn::preprocess::{box_is_visible, choose_crop, crop_resize, expand_box, ImageRef, InstructionInput};
 use vip_nn::runner::{RunnerInput, RunnerOutput};
 
 use crate::error::{Result, ServeError};
@@ -35,6 +37,8 @@ use crate::msgpack::{self, f32_array, get, map, numbers, text_of, u8_array, DTyp
 pub const STATE_KEY: &str = "state";
 /// Key of the target box.
 pub const BOX_KEY: &str = "instruction.box";
+/// Key of the optional camera a `[4]` box is on (default: the crop camera).
+pub const CAMERA_KEY: &str = "instruction.camera";
 /// Key of the optional crop enlargement factor.
 pub const EXPAND_KEY: &str = "instruction.expand";
 /// Key of an instruction image.
@@ -81,6 +85,7 @@ pub fn metadata(info: &PolicyInfo) -> Value {
     let mut keys: Vec<(&str, Value)> = Vec::new();
     if spec.instruction != InstructionMode::None {
         keys.push((BOX_KEY, shape_entry(&[4], "float32")));
+        keys.push((CAMERA_KEY, map(vec![("shape", Value::Array(vec![])), ("dtype", "str".into())])));
         keys.push((EXPAND_KEY, shape_entry(&[], "float32")));
         keys.push((IMAGE_KEY, shape_entry(&[-1, -1, 3], "uint8")));
         keys.push((IMAGE_BOX_KEY, shape_entry(&[4], "float32")));
@@ -104,6 +109,10 @@ pub fn metadata(info: &PolicyInfo) -> Value {
         ("observation", map(observation)),
         ("cameras", Value::Array(spec.cameras.iter().map(|c| Value::from(c.as_str())).collect())),
         ("image_size", map(vec![("height", (io.image_height as u64).into()), ("width", (io.image_width as u64).into())])),
+        (
+            "source_image_size",
+            spec.source_size.map_or(Value::Nil, |(w, h)| map(vec![("height", (h as u64).into()), ("width", (w as u64).into())])),
+        ),
         (
             "state",
             map(vec![
@@ -184,8 +193,10 @@ impl OwnedImage {
 /// The instruction of a parsed request.
 #[derive(Debug, Clone, PartialEq)]
 pub enum OwnedInstruction {
-    /// Crop this box (before expansion) out of the crop camera's image.
+    /// Crop this box (before expansion) out of camera `camera`'s image.
     Crop {
+        /// Index into the cameras of the request.
+        camera: usize,
         /// Normalised target box.
         bbox: [f32; 4],
         /// Enlargement about the centre.
@@ -214,11 +225,11 @@ pub struct Request {
 }
 
 impl Request {
-    /// The request as the runner takes it; `crop_camera` indexes [`Request::cameras`].
-    pub fn runner_input(&self, crop_camera: usize) -> RunnerInput<'_> {
+    /// The request as the runner takes it.
+    pub fn runner_input(&self) -> RunnerInput<'_> {
         let instruction = match &self.instruction {
-            OwnedInstruction::Crop { bbox, expand } => {
-                InstructionInput::Crop { image: self.cameras[crop_camera].as_ref(), bbox: *bbox, expand: *expand }
+            OwnedInstruction::Crop { camera, bbox, expand } => {
+                InstructionInput::Crop { image: self.cameras[*camera].as_ref(), bbox: *bbox, expand: *expand }
             }
             OwnedInstruction::Image { image, bbox } => InstructionInput::Image { image: image.as_ref(), bbox: *bbox },
             OwnedInstruction::Blank => InstructionInput::Blank,
@@ -249,15 +260,17 @@ fn finite(values: &[f32], key: &str) -> Result<()> {
     }
 }
 
-fn box4(value: &ValueRef, key: &str, cameras: usize, row: usize) -> Result<[f32; 4]> {
+/// One box `[4]`, or one per camera `[cameras, 4]` when `cameras > 0`.
+fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
     let (values, shape) = numbers(value, key)?;
-    let picked = match shape.as_slice() {
-        [4] => &values[..],
-        [n, 4] if *n == cameras => &values[row * 4..row * 4 + 4],
-        _ => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised) or [{cameras}, 4]"))),
-    };
-    finite(picked, key)?;
-    Ok([picked[0], picked[1], picked[2], picked[3]])
+    match shape.as_slice() {
+        [4] => {}
+        [n, 4] if *n == cameras && cameras > 0 => {}
+        _ if cameras > 0 => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised) or [{cameras}, 4]"))),
+        _ => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised)"))),
+    }
+    finite(&values, key)?;
+    Ok(values.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect())
 }
 
 /// Parses and checks an observation message against the policy's shapes. Every mistake is
@@ -269,6 +282,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
     };
     let mut cameras: Vec<Option<OwnedImage>> = vec![None; spec.cameras.len()];
     let (mut state, mut bbox, mut expand, mut instr_image, mut image_box, mut blank) = (None, None, None, None, None, false);
+    let mut box_camera = None;
     let allow_instruction = spec.instruction != InstructionMode::None;
     for (k, v) in entries {
         let key = text_of(k).ok_or_else(|| bad("observation keys must be strings".into()))?;
@@ -278,10 +292,15 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
         }
         match key {
             STATE_KEY => state = Some(numbers(v, key)?),
-            BOX_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY if !allow_instruction => {
+            BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY if !allow_instruction => {
                 return Err(bad(format!("`{key}`: this policy was trained without an instruction (mode none); send no instruction keys")));
             }
-            BOX_KEY => bbox = Some(box4(v, key, spec.cameras.len(), spec.crop_camera)?),
+            BOX_KEY => bbox = Some(boxes(v, key, spec.cameras.len())?),
+            CAMERA_KEY => {
+                let name = text_of(v).ok_or_else(|| bad(format!("`{key}` must be a camera name")))?;
+                let index = spec.cameras.iter().position(|c| c == name);
+                box_camera = Some(index.ok_or_else(|| bad(format!("`{key}`: unknown camera `{name}`; this policy takes {}", spec.cameras.join(", "))))?);
+            }
             EXPAND_KEY => {
                 let (values, _) = numbers(v, key)?;
                 match values.as_slice() {
@@ -290,7 +309,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
                 }
             }
             IMAGE_KEY => instr_image = Some(image(v, key)?),
-            IMAGE_BOX_KEY => image_box = Some(box4(v, key, spec.cameras.len(), spec.crop_camera)?),
+            IMAGE_BOX_KEY => image_box = Some(boxes(v, key, 0)?[0]),
             BLANK_KEY => blank = matches!(v, ValueRef::Boolean(true)),
             _ if key.starts_with("observation.images.") => {
                 return Err(bad(format!("unknown camera `{key}`; this policy takes {}", spec.cameras.join(", "))));
@@ -324,11 +343,22 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
     if given > 1 {
         return Err(bad(format!("give one instruction: `{BOX_KEY}`, `{IMAGE_KEY}` or `{BLANK_KEY}`")));
     }
-    let instruction = if let Some(b) = bbox {
-        if !box_is_visible(&b) {
-            return Err(bad(format!("`{BOX_KEY}` {b:?} is not a visible box (x1 < x2, y1 < y2, all >= 0)")));
+    let instruction = if let Some(given) = bbox {
+        let expand = expand.unwrap_or(spec.crop_expand);
+        if given.len() == 1 {
+            let b = given[0];
+            if !box_is_visible(&b) {
+                return Err(bad(format!("`{BOX_KEY}` {b:?} is not a visible box (x1 < x2, y1 < y2, all >= 0)")));
+            }
+            OwnedInstruction::Crop { camera: box_camera.unwrap_or(spec.crop_camera), bbox: b, expand }
+        } else {
+            if box_camera.is_some() {
+                return Err(bad(format!("`{CAMERA_KEY}` goes with a [4] box; a [cameras, 4] box names its camera by row")));
+            }
+            let (camera, b) = choose_crop(&given, spec.crop_camera)
+                .ok_or_else(|| bad(format!("`{BOX_KEY}`: the target is visible in no camera (every row has -1 or an empty box)")))?;
+            OwnedInstruction::Crop { camera, bbox: b, expand }
         }
-        OwnedInstruction::Crop { bbox: b, expand: expand.unwrap_or(spec.crop_expand) }
     } else if let Some(image) = instr_image {
         OwnedInstruction::Image { image, bbox: image_box.unwrap_or([0.0, 0.0, 1.0, 1.0]) }
     } else if blank || !allow_instruction {
@@ -414,8 +444,8 @@ fn camera_value(image: ImageRef) -> Value {
 }
 
 /// Encodes a [`RunnerInput`] as an observation message, so that the server feeds the policy
-/// exactly what a local runner would. A crop of the crop camera's own image is sent as a box
-/// (the server crops); a crop of any other image is made here and sent as an image with its box.
+/// exactly what a local runner would. A crop of one of the cameras is sent as a box with its
+/// camera (the server crops); a crop of any other image is made here and sent as an image with its box.
 pub fn encode_request(input: &RunnerInput, io: &PolicyIo, spec: &DataSpec) -> Result<Vec<u8>> {
     if input.cameras.len() != spec.cameras.len() {
         return Err(ServeError::Request(format!("{} camera images given, the policy takes {}", input.cameras.len(), spec.cameras.len())));
@@ -427,10 +457,12 @@ pub fn encode_request(input: &RunnerInput, io: &PolicyIo, spec: &DataSpec) -> Re
     entries.push((STATE_KEY, f32_array(&[io.history, io.proprio_dim], &input.proprio)));
     match input.instruction {
         InstructionInput::Crop { image, bbox, expand } => {
-            let source = input.cameras.get(spec.crop_camera);
-            let same = source.is_some_and(|s| s.width == image.width && s.height == image.height && s.rgb == image.rgb);
-            if same {
+            let same = |s: &ImageRef| s.width == image.width && s.height == image.height && (std::ptr::eq(s.rgb, image.rgb) || s.rgb == image.rgb);
+            // The crop camera first, so identical frames on two cameras still name the usual one.
+            let source = std::iter::once(spec.crop_camera).chain(0..input.cameras.len()).find(|&i| input.cameras.get(i).is_some_and(same));
+            if let Some(camera) = source {
                 entries.push((BOX_KEY, f32_array(&[4], &bbox)));
+                entries.push((CAMERA_KEY, Value::from(spec.cameras[camera].as_str())));
                 entries.push((EXPAND_KEY, f32_array(&[], &[expand])));
             } else {
                 let b = expand_box(bbox, expand);

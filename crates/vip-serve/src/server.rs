@@ -135,7 +135,7 @@ fn warm_up_request(info: &PolicyInfo) -> Request {
         proprio: vec![0.0; io.history * io.proprio_dim],
         instruction: match info.spec.instruction {
             InstructionMode::None => OwnedInstruction::Blank,
-            _ => OwnedInstruction::Crop { bbox: [0.25, 0.25, 0.75, 0.75], expand: info.spec.crop_expand },
+            _ => OwnedInstruction::Crop { camera: info.spec.crop_camera, bbox: [0.25, 0.25, 0.75, 0.75], expand: info.spec.crop_expand },
         },
     }
 }
@@ -165,18 +165,17 @@ impl Server {
             max_message_bytes: config.max_message_bytes,
         };
         let warm = warm_up_request(&info);
-        let out = backend.infer(&[warm.runner_input(info.spec.crop_camera)])?;
+        let out = backend.infer(&[warm.runner_input()])?;
         let first = out.first().ok_or_else(|| ServeError::Protocol("the policy answered the warm-up with nothing".into()))?;
         info.has_sigma = first.sigma.is_some();
         info.has_stage = first.stage.is_some();
         let listener = TcpListener::bind(addr).map_err(|e| ServeError::Config(format!("cannot listen: {e}")))?;
         let counters = Arc::new(Counters::default());
         let (jobs, queue) = bounded(config.queue);
-        let crop_camera = info.spec.crop_camera;
         let (policy_counters, max_batch, batch_wait) = (counters.clone(), config.max_batch, config.batch_wait);
         std::thread::Builder::new()
             .name("vip-serve-policy".into())
-            .spawn(move || run_policy(backend, queue, policy_counters, max_batch, batch_wait, crop_camera))
+            .spawn(move || run_policy(backend, queue, policy_counters, max_batch, batch_wait))
             .map_err(|e| ServeError::Config(format!("cannot start the policy thread: {e}")))?;
         let metadata = msgpack::encode(&protocol::metadata(&info));
         Ok(Server { listener, shared: Arc::new(Shared { info, metadata, config, counters, jobs, stop: AtomicBool::new(false) }) })
@@ -450,8 +449,8 @@ fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message 
     }
 }
 
-fn infer_guarded(backend: &dyn PolicyBackend, jobs: &[Job], crop_camera: usize) -> std::result::Result<Vec<RunnerOutput>, String> {
-    let inputs: Vec<_> = jobs.iter().map(|j| j.request.runner_input(crop_camera)).collect();
+fn infer_guarded(backend: &dyn PolicyBackend, jobs: &[Job]) -> std::result::Result<Vec<RunnerOutput>, String> {
+    let inputs: Vec<_> = jobs.iter().map(|j| j.request.runner_input()).collect();
     match catch_unwind(AssertUnwindSafe(|| backend.infer(&inputs))) {
         Ok(Ok(out)) if out.len() == jobs.len() => Ok(out),
         Ok(Ok(out)) => Err(format!("server error: the policy gave {} answers for {} requests", out.len(), jobs.len())),
@@ -460,7 +459,7 @@ fn infer_guarded(backend: &dyn PolicyBackend, jobs: &[Job], crop_camera: usize) 
     }
 }
 
-fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: Arc<Counters>, max_batch: usize, batch_wait: Duration, crop_camera: usize) {
+fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: Arc<Counters>, max_batch: usize, batch_wait: Duration) {
     while let Ok(first) = queue.recv() {
         let mut batch = vec![first];
         let deadline = Instant::now() + batch_wait;
@@ -472,7 +471,7 @@ fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: A
             }
         }
         let start = Instant::now();
-        let result = infer_guarded(backend.as_ref(), &batch, crop_camera);
+        let result = infer_guarded(backend.as_ref(), &batch);
         let infer_ms = start.elapsed().as_secs_f64() * 1e3;
         counters.batches.fetch_add(1, Ordering::Relaxed);
         counters.largest_batch.fetch_max(batch.len(), Ordering::Relaxed);
@@ -489,7 +488,7 @@ fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: A
             Err(_) if batch.len() > 1 => {
                 for job in batch {
                     let start = Instant::now();
-                    let one = infer_guarded(backend.as_ref(), std::slice::from_ref(&job), crop_camera);
+                    let one = infer_guarded(backend.as_ref(), std::slice::from_ref(&job));
                     let timing = ServerTiming {
                         infer_ms: start.elapsed().as_secs_f64() * 1e3,
                         queue_ms: start.duration_since(job.enqueued).as_secs_f64() * 1e3,

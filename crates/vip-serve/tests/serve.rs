@@ -22,8 +22,10 @@ fn inputs<'a>(front: &'a [u8], hand: &'a [u8], small: &'a [u8], runner: &PolicyR
     vec![
         // The crop camera's own image: sent as a box, cropped on the server.
         RunnerInput { cameras: vec![f, h], proprio: proprio(io, 0.0), instruction: InstructionInput::Crop { image: f, bbox: [0.3, 0.2, 0.5, 0.6], expand: 1.5 } },
-        // Another image: cropped by the client, sent as an image.
+        // Another camera: sent as a box with `instruction.camera`.
         RunnerInput { cameras: vec![f, h], proprio: proprio(io, 1.0), instruction: InstructionInput::Crop { image: h, bbox: [0.1, 0.1, 0.4, 0.5], expand: 2.0 } },
+        // An image that is no camera: cropped by the client, sent as an image with its box.
+        RunnerInput { cameras: vec![f, h], proprio: proprio(io, 0.5), instruction: InstructionInput::Crop { image: s, bbox: [0.2, 0.3, 0.6, 0.9], expand: 1.2 } },
         RunnerInput { cameras: vec![h, f], proprio: proprio(io, -1.0), instruction: InstructionInput::Image { image: s, bbox: [0.0, 0.0, 1.0, 1.0] } },
         RunnerInput { cameras: vec![f, f], proprio: proprio(io, 2.0), instruction: InstructionInput::Blank },
     ]
@@ -38,6 +40,7 @@ fn remote_answers_match_the_local_runner() {
     assert_eq!(remote.io(), runner.io());
     assert_eq!(remote.spec(), runner.spec());
     let (front, hand, small) = (frame(64, 48, 1), frame(42, 28, 2), frame(20, 20, 3));
+    assert_eq!(remote.spec().source_size, Some((64, 48)));
     let batch = inputs(&front, &hand, &small, &runner);
     let remote_out = remote.infer(&batch).unwrap();
     for (input, got) in batch.iter().zip(&remote_out) {
@@ -47,7 +50,7 @@ fn remote_answers_match_the_local_runner() {
     }
     // Different inputs give different actions (the comparison above is not vacuous).
     assert_ne!(remote_out[0].actions, remote_out[1].actions);
-    assert_eq!(server.stats().requests, 4);
+    assert_eq!(server.stats().requests, 5);
 }
 
 #[test]
@@ -122,6 +125,30 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
     let actions = get(&value, "actions").unwrap();
     assert!(msgpack::entries(actions).unwrap().iter().any(|(k, _)| matches!(k, ValueRef::Binary(b) if *b == b"__ndarray__")));
     assert!(get(&value, "server_timing").and_then(|t| get(t, "infer_ms")).is_some());
+
+    // Per-camera boxes where the crop camera does not see the target: the first camera that
+    // does is cropped (as the evaluator's `choose_crop`).
+    let mut entries = vec![
+        ("observation.images.front", u8_array(&[48, 64, 3], &front)),
+        ("observation.images.hand", u8_array(&[28, 42, 3], &hand)),
+        ("state", f32_array(&[io.proprio_dim], &current)),
+        ("instruction.box", f32_array(&[2, 4], &[-1.0, -1.0, -1.0, -1.0, 0.5, 0.4, 0.8, 0.9])),
+    ];
+    let (got, _) = vip_serve::protocol::parse_reply(&connection.call_raw(msgpack::encode(&map(entries.clone()))).unwrap(), io).unwrap();
+    let h = ImageRef::new(&hand, 42, 28).unwrap();
+    let local = runner
+        .infer(&[RunnerInput {
+            cameras: vec![f, h],
+            proprio: current.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
+            instruction: InstructionInput::Crop { image: h, bbox: [0.5, 0.4, 0.8, 0.9], expand: 1.5 },
+        }])
+        .unwrap();
+    assert_close(&got, &local[0]);
+    entries[3] = ("instruction.box", f32_array(&[2, 4], &[-1.0; 8]));
+    match connection.call_raw(msgpack::encode(&map(entries))) {
+        Err(ServeError::Remote(text)) => assert!(text.contains("visible in no camera"), "{text}"),
+        other => panic!("expected an error, got {:?}", other.map(|b| b.len())),
+    }
 }
 
 #[test]
@@ -198,6 +225,7 @@ fn bad_input_gets_an_error_and_the_server_keeps_serving() {
     expect_error(&mut c, good(vec![], &["instruction.box"]), "missing instruction");
     expect_error(&mut c, good(vec![("instruction.box", f32_array(&[4], &[0.5, 0.5, 0.2, 0.2]))], &[]), "not a visible box");
     expect_error(&mut c, good(vec![("instruction.box", f32_array(&[3], &[0.5, 0.5, 0.2]))], &[]), "expected [4]");
+    expect_error(&mut c, good(vec![("instruction.camera", Value::from("left"))], &[]), "unknown camera `left`");
     let lying = msgpack::ndarray_value(msgpack::DType::U8, &[100, 100, 3], vec![0; 10]);
     expect_error(&mut c, good(vec![("observation.images.front", lying)], &[]), "needs 30000 bytes");
     assert!(c.call_raw(good(vec![], &[])).is_ok(), "the connection stays usable after bad requests");

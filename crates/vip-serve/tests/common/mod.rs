@@ -23,6 +23,7 @@ pub fn spec() -> DataSpec {
         crop_camera: 0,
         crop_expand: 1.5,
         future_offset: 30,
+        source_size: Some((64, 48)),
     }
 }
 

@@ -151,6 +151,7 @@ fn init(a: InitArgs) -> Result<()> {
         crop_camera: 0,
         crop_expand: DEFAULT_CROP_EXPAND,
         future_offset: 30,
+        source_size: None,
     };
     let device = Device::flex();
     device.seed(a.seed);
