@@ -24,6 +24,7 @@ pub fn spec() -> DataSpec {
         crop_expand: 1.5,
         future_offset: 30,
         source_size: Some((64, 48)),
+        relative_position_offset: None,
     }
 }
 

@@ -152,6 +152,7 @@ fn init(a: InitArgs) -> Result<()> {
         crop_expand: DEFAULT_CROP_EXPAND,
         future_offset: 30,
         source_size: None,
+        relative_position_offset: None,
     };
     let device = Device::flex();
     device.seed(a.seed);
