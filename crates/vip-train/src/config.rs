@@ -100,6 +100,9 @@ pub struct TrainConfig {
     /// Predict end-effector positions relative to the current one (`action[0..3] −
     /// observation.ee_pose[0..3]` at t); needs `observation.ee_pose` among the state features.
     pub relative_actions: bool,
+    /// Standard deviation of Gaussian noise added to the normalised proprioception of training
+    /// samples (0: none); keeps the policy from reading the episode off the robot state alone.
+    pub proprio_noise: f32,
     /// Scale of the flow-masking schedule: α_n = min(flow_mask_rate · n / N, 1) (paper: 1.25,
     /// so flows are gone by 80 % of training).
     pub flow_mask_rate: f64,
@@ -137,6 +140,7 @@ impl Default for TrainConfig {
             use_flows: true,
             flow_mask_rate: 1.25,
             relative_actions: false,
+            proprio_noise: 0.0,
         }
     }
 }

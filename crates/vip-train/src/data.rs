@@ -268,6 +268,12 @@ impl TrainData {
                 [last[off], last[off + 1], last[off + 2]]
             });
             self.stats.normalize_proprio(&mut proprio)?;
+            if cfg.proprio_noise > 0.0 {
+                let normal = rand_distr::Normal::new(0.0f32, cfg.proprio_noise).expect("positive std");
+                for v in proprio.iter_mut() {
+                    *v += rand_distr::Distribution::sample(&normal, &mut rng);
+                }
+            }
             match self.spec.instruction {
                 InstructionMode::Future => {
                     let cam = self.instruction_camera(src, row, &mut rng);

@@ -77,6 +77,9 @@ pub struct CommonArgs {
     /// Override the preset's instruction image size, WIDTHxHEIGHT (crops are resized to it).
     #[arg(long, value_parser = parse_size)]
     instruction_size: Option<(usize, usize)>,
+    /// Gaussian noise (std, in normalised units) added to the proprioception of training samples.
+    #[arg(long)]
+    proprio_noise: Option<f32>,
     /// Predict end-effector positions relative to the current one (needs observation.ee_pose).
     #[arg(long)]
     relative_actions: bool,
@@ -197,7 +200,7 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
     macro_rules! set {
         ($($f:ident),*) => { $( if let Some(v) = a.$f.clone() { c.$f = v; } )* };
     }
-    set!(steps, batch_size, lr, warmup_steps, seed, checkpoint_every, log_every, workers, cameras);
+    set!(proprio_noise, steps, batch_size, lr, warmup_steps, seed, checkpoint_every, log_every, workers, cameras);
     c.validate()?;
     Ok(c)
 }
