@@ -105,6 +105,8 @@ pub struct EpisodeResult {
     pub inferences: usize,
     /// Times the instruction crop moved to another object.
     pub stage_switches: usize,
+    /// Final position of the (first) target object: a fingerprint of the whole trajectory.
+    pub final_target_pos: [f64; 3],
     /// Video of the episode, if recorded.
     pub video: Option<String>,
 }
@@ -582,7 +584,17 @@ fn run_episode(
         }
         None => None,
     };
-    Ok(EpisodeResult { episode: k, seed, success: env.success(), reward: env.reward(), length: env.steps(), inferences, stage_switches: switches, video })
+    Ok(EpisodeResult {
+        episode: k,
+        seed,
+        success: env.success(),
+        reward: env.reward(),
+        length: env.steps(),
+        inferences,
+        stage_switches: switches,
+        final_target_pos: env.cube_pos(layout.instruction.target),
+        video,
+    })
 }
 
 /// Open-loop check: drives episode `seed` with the scripted expert and, every step, asks the

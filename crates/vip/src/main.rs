@@ -39,6 +39,8 @@ enum Command {
     Bench(commands::bench_model::BenchArgs),
     /// Serve a policy checkpoint to robots over openpi's WebSocket protocol (openpi-client works as is).
     Serve(commands::serve::ServeArgs),
+    /// Drive the simulator through a running `vip serve`: success like `vip eval`, round-trip latency.
+    Rollout(commands::rollout::RolloutArgs),
 }
 
 fn main() {
@@ -60,6 +62,7 @@ fn main() {
         Command::Nn(args) => commands::nn::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::Rollout(args) => commands::rollout::run(args),
     };
     if let Err(err) = result {
         // One line a user can act on: the outermost context, then its causes.

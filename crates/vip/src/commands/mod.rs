@@ -8,6 +8,7 @@ pub mod experiment;
 pub mod flows;
 pub mod nn;
 pub mod plot;
+pub mod rollout;
 pub mod serve;
 pub mod sim;
 pub mod train;

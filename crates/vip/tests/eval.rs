@@ -1,0 +1,106 @@
+//! Evaluation through the binary: determinism, refusing a checkpoint for another task, and the
+//! deployment path (`vip serve` + `vip rollout`) reproducing `vip eval` episode for episode.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn vip() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_vip"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("vip runs");
+    assert!(out.status.success(), "{cmd:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+/// A briefly trained move_box checkpoint (one 64x48 episode, a few steps), made once.
+fn checkpoint() -> &'static Path {
+    static CK: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    &CK.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = tmp.path().join("ds");
+        let run = tmp.path().join("run");
+        run_ok(vip().args(["collect", "--task", "move_box", "--episodes", "1", "--image-size", "64x48", "--storage", "image", "--out"]).arg(&ds));
+        run_ok(
+            vip()
+                .args(["finetune", "--from-scratch", "--steps", "5", "--batch-size", "4", "--history", "1", "--chunk", "16", "--dataset"])
+                .arg(&ds)
+                .arg("--out")
+                .arg(&run),
+        );
+        (tmp, run)
+    })
+    .1
+}
+
+fn episodes(json: &str) -> serde_json::Value {
+    let v: serde_json::Value = serde_json::from_str(json.lines().last().unwrap()).unwrap();
+    let mut r = v["results"].clone();
+    for e in r.as_array_mut().unwrap() {
+        e.as_object_mut().unwrap().remove("video");
+    }
+    r
+}
+
+fn eval_json(extra: &[&str], out: &Path) -> String {
+    run_ok(vip().arg("eval").arg("--checkpoint").arg(checkpoint()).args(["--episodes", "3", "--json"]).args(extra).arg("--out").arg(out))
+}
+
+#[test]
+fn eval_is_deterministic_for_a_seed_and_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = episodes(&eval_json(&["--workers", "2"], &tmp.path().join("a")));
+    let b = episodes(&eval_json(&["--workers", "2"], &tmp.path().join("b")));
+    let c = episodes(&eval_json(&["--workers", "1"], &tmp.path().join("c")));
+    assert_eq!(a, b);
+    assert_eq!(a, c, "the worker count changed the episodes");
+    assert_eq!(a.as_array().unwrap().len(), 3);
+    let other_seed = episodes(&eval_json(&["--workers", "2", "--seed", "7"], &tmp.path().join("d")));
+    assert_ne!(a, other_seed, "different seeds, same episodes?");
+    assert!(tmp.path().join("a/eval.md").exists());
+}
+
+#[test]
+fn a_checkpoint_for_another_task_or_camera_set_is_refused() {
+    let out = vip().arg("eval").arg("--checkpoint").arg(checkpoint()).args(["--task", "stack_boxes", "--episodes", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("trained on `move_box`"), "{err}");
+    let out = vip().args(["eval", "--checkpoint", "/nonexistent/model.safetensors"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a checkpoint"));
+}
+
+#[test]
+fn rollout_through_the_server_reproduces_eval() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let ck = checkpoint().join("checkpoints/last/model.safetensors");
+    let mut server = vip()
+        .arg("serve")
+        .arg("--checkpoint")
+        .arg(&ck)
+        .args(["--port", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "server did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let url = format!("ws://127.0.0.1:{port}");
+    let remote = vip().args(["rollout", "--server", &url, "--episodes", "3", "--json", "--out"]).arg(tmp.path().join("r")).output().unwrap();
+    let _ = server.kill();
+    let _ = server.wait();
+    assert!(remote.status.success(), "{}", String::from_utf8_lossy(&remote.stderr));
+    let remote = String::from_utf8_lossy(&remote.stdout).to_string();
+    let local = eval_json(&["--workers", "1"], &tmp.path().join("l"));
+    assert_eq!(episodes(&remote), episodes(&local), "the server path changed the episodes");
+    let v: serde_json::Value = serde_json::from_str(remote.lines().last().unwrap()).unwrap();
+    assert!(v["latency"]["requests"].as_u64().unwrap() > 0);
+    assert!(v["latency"]["p99_ms"].as_f64().unwrap() >= v["latency"]["p50_ms"].as_f64().unwrap());
+}
