@@ -140,13 +140,16 @@ struct Runner {
 impl Runner {
     fn run(&mut self, args: &[String]) -> Result<String> {
         let line = std::iter::once("vip".to_string()).chain(args.iter().map(|a| shell_quote(a))).collect::<Vec<_>>().join(" ");
-        writeln!(self.log, "{line}").map_err(|e| EvalError::Usage(format!("commands.sh: {e}")))?;
         eprintln!("+ {line}");
+        let t0 = std::time::Instant::now();
         let out = Command::new(&self.exe)
             .args(args)
             .stderr(std::process::Stdio::inherit())
             .output()
             .map_err(|e| EvalError::Usage(format!("running {}: {e}", self.exe.display())))?;
+        let secs = t0.elapsed().as_secs_f64();
+        writeln!(self.log, "{line}  # {secs:.0} s{}", if out.status.success() { "" } else { ", failed" })
+            .map_err(|e| EvalError::Usage(format!("commands.sh: {e}")))?;
         if !out.status.success() {
             return Err(EvalError::Usage(format!("`{line}` failed ({})", out.status)));
         }

@@ -1,15 +1,15 @@
 //! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8:
 //! loss, backward, AdamW step) of a policy preset on burn's flex CPU backend.
 
-use std::path::PathBuf;
+use super::{load_preset, parse_size};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use burn::module::Module;
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use serde::Serialize;
-use vip_nn::policies::{PRESETS, PolicyConfig, preset};
+use vip_nn::policies::PolicyConfig;
 use vip_nn::policy::{Batch, Policy, adamw, train_step};
 
 /// Arguments of `vip bench`.
@@ -51,11 +51,6 @@ struct ModelArgs {
     json: bool,
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
-    Ok((parse(w)?, parse(h)?))
-}
 
 /// What `vip bench model --json` prints.
 #[derive(Serialize, Debug)]
@@ -81,16 +76,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 }
 
-fn load_preset(name: &str) -> Result<PolicyConfig> {
-    if let Some(config) = preset(name) {
-        return Ok(config);
-    }
-    let path = PathBuf::from(name);
-    if path.exists() {
-        return PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
-    }
-    bail!("unknown preset `{name}` (known: {}; or give a TOML file)", PRESETS.join(", "))
-}
 
 /// Applies `--cameras` / `--size` to the preset.
 fn override_shapes(config: &mut PolicyConfig, cameras: Option<usize>, size: Option<(usize, usize)>) {

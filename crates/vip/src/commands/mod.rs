@@ -29,3 +29,23 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     bar.set_prefix(what.to_string());
     bar
 }
+
+/// Parses `WIDTHxHEIGHT` (both positive) for clap.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
+    let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT (positive integers)"));
+    Ok((parse(w)?, parse(h)?))
+}
+
+/// A policy preset by name (`configs/<name>.toml` as built in code) or a preset TOML file.
+pub fn load_preset(name: &str) -> anyhow::Result<vip_nn::policies::PolicyConfig> {
+    use anyhow::Context;
+    if let Some(config) = vip_nn::policies::preset(name) {
+        return Ok(config);
+    }
+    let path = std::path::PathBuf::from(name);
+    if path.exists() {
+        return vip_nn::policies::PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
+    }
+    anyhow::bail!("unknown preset `{name}` (known: {}; or give a TOML file)", vip_nn::policies::PRESETS.join(", "))
+}

@@ -1,6 +1,7 @@
 //! `vip nn …`: the neural-net pieces on their own, e.g. the bare DINOv2 encoder on one image
 //! so that parity with a reference implementation can be checked from outside the tests.
 
+use super::parse_size;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -71,15 +72,6 @@ struct FeaturesArgs {
 }
 
 /// Parses `WIDTHxHEIGHT`.
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
-    let (w, h) = (parse(w)?, parse(h)?);
-    if w == 0 || h == 0 {
-        return Err(format!("size `{s}` must be positive"));
-    }
-    Ok((w, h))
-}
 
 /// Runs `vip nn`.
 pub fn run(args: NnArgs) -> Result<()> {

@@ -1,6 +1,7 @@
 //! `vip serve`: serve a policy checkpoint to robots over openpi's WebSocket protocol, and
 //! `vip bench serve`: load-test such a server with concurrent clients on loopback.
 
+use super::parse_size;
 use std::net::IpAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -157,11 +158,6 @@ pub struct ServeBenchArgs {
     json: bool,
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"));
-    Ok((parse(w)?, parse(h)?))
-}
 
 /// What `vip bench serve --json` prints.
 #[derive(Serialize, Debug)]

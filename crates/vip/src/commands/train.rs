@@ -6,12 +6,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use vip_nn::checkpoint::{self, InstructionMode};
-use vip_nn::policies::{preset, PolicyConfig, PRESETS};
+use vip_nn::policies::PolicyConfig;
 use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
 
-use super::progress_bar;
+use super::{load_preset, parse_size, progress_bar};
 
 /// Options both stages share.
 #[derive(Args, Debug)]
@@ -128,11 +128,6 @@ pub struct FinetuneArgs {
     crop_expand: Option<f32>,
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("size `{s}` is not WIDTHxHEIGHT"));
-    Ok((parse(w)?, parse(h)?))
-}
 
 /// Applies --chunk / --image-size / --instruction-size to a policy config.
 fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
@@ -153,16 +148,6 @@ fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig>
     Ok(config)
 }
 
-fn load_preset(name: &str) -> Result<PolicyConfig> {
-    if let Some(config) = preset(name) {
-        return Ok(config);
-    }
-    let path = PathBuf::from(name);
-    if path.exists() {
-        return PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
-    }
-    bail!("unknown preset `{name}` (known: {}; or give a TOML file)", PRESETS.join(", "))
-}
 
 fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig> {
     if let Some(kind) = &a.policy {
