@@ -445,7 +445,7 @@ fn target_boxes(env: &TabletopEnv, frames: &[vip_sim::camera::CameraImage], widt
 }
 
 /// Frames of the crop camera along the expert's episode of this seed (the "future" oracle).
-fn expert_future_frames(cfg: &EvalConfig, p: &Plumbing, env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Result<Vec<Vec<u8>>> {
+fn expert_future_frames(p: &Plumbing, env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Result<Vec<Vec<u8>>> {
     env.reset(seed);
     let mut expert = Expert::new(env, seed);
     let cam = p.cameras[p.crop_camera];
@@ -456,7 +456,6 @@ fn expert_future_frames(cfg: &EvalConfig, p: &Plumbing, env: &mut TabletopEnv, r
         env.step(&a)?;
     }
     frames.push(rig.render_camera(env, cam)?.rgb);
-    let _ = cfg;
     Ok(frames)
 }
 
@@ -473,7 +472,7 @@ fn run_episode(
 ) -> Result<EpisodeResult> {
     let seed = cfg.seed + k as u64;
     let future = match p.instruction {
-        InstructionMode::Future => Some(expert_future_frames(cfg, p, env, rig, seed)?),
+        InstructionMode::Future => Some(expert_future_frames(p, env, rig, seed)?),
         _ => None,
     };
     let layout = env.reset(seed);
@@ -563,11 +562,6 @@ fn run_episode(
             }
         }
         let a = queue.pop_front().expect("filled above");
-        if std::env::var("VIP_EVAL_TRACE").is_ok() && t % 4 == 0 {
-            let st = env.robot_state();
-            let c = env.cube_pos(layout.instruction.target);
-            eprintln!("t {t} cube {:.3} {:.3} {:.3} ee {:.3} {:.3} {:.3} grip {:.3} | act {:.3} {:.3} {:.3} grip {:.3}", c[0], c[1], c[2], st.ee_pos[0], st.ee_pos[1], st.ee_pos[2], st.gripper, a[0], a[1], a[2], a[7]);
-        }
         let mut values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
         if p.end_effector {
             safe_end_effector(&mut values, !cfg.continuous_gripper);

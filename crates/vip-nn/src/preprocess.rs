@@ -222,8 +222,13 @@ impl InputBatch {
         Ok(())
     }
 
-    /// The batch as tensors on `device`.
+    /// The batch as tensors on `device` (copies the host buffers; see [`InputBatch::into_tensors`]).
     pub fn to_tensors(&self, device: &Device) -> Result<(Observation, Instruction)> {
+        self.clone().into_tensors(device)
+    }
+
+    /// The batch as tensors on `device`, moving the host buffers into them.
+    pub fn into_tensors(self, device: &Device) -> Result<(Observation, Instruction)> {
         let io = &self.io;
         let b = self.len;
         let flows = match self.flow_points {
@@ -232,20 +237,14 @@ impl InputBatch {
             None => None,
         };
         let observation = Observation {
-            images: Tensor::from_data(
-                TensorData::new(self.images.clone(), [b, io.cameras, 3, io.image_height, io.image_width]),
-                device,
-            ),
-            proprio: Tensor::from_data(TensorData::new(self.proprio.clone(), [b, io.history, io.proprio_dim]), device),
+            images: Tensor::from_data(TensorData::new(self.images, [b, io.cameras, 3, io.image_height, io.image_width]), device),
+            proprio: Tensor::from_data(TensorData::new(self.proprio, [b, io.history, io.proprio_dim]), device),
         };
         let instruction = Instruction {
-            image: Tensor::from_data(
-                TensorData::new(self.instruction.clone(), [b, 3, io.instruction_height, io.instruction_width]),
-                device,
-            ),
-            boxes: Tensor::from_data(TensorData::new(self.boxes.clone(), [b, 4]), device),
-            flows: flows.map(|n| Tensor::from_data(TensorData::new(self.flows.clone(), [b, n, io.flow_frames, 3]), device)),
-            flow_valid: flows.map(|n| Tensor::from_data(TensorData::new(self.flow_valid.clone(), [b, n]), device)),
+            image: Tensor::from_data(TensorData::new(self.instruction, [b, 3, io.instruction_height, io.instruction_width]), device),
+            boxes: Tensor::from_data(TensorData::new(self.boxes, [b, 4]), device),
+            flows: flows.map(|n| Tensor::from_data(TensorData::new(self.flows, [b, n, io.flow_frames, 3]), device)),
+            flow_valid: flows.map(|n| Tensor::from_data(TensorData::new(self.flow_valid, [b, n]), device)),
         };
         Ok((observation, instruction))
     }

@@ -107,7 +107,7 @@ impl PolicyRunner {
             stats.normalize_proprio(&mut proprio)?;
             boxes.push(batch.push(&input.cameras, &proprio, input.instruction)?);
         }
-        let (observation, instruction) = batch.to_tensors(&self.device)?;
+        let (observation, instruction) = batch.into_tensors(&self.device)?;
         let pred = self.checkpoint.policy.predict(&observation, &instruction);
         let actions = stats.denormalize_actions(pred.actions);
         let actions = host_vec(actions.into_data())?;

@@ -369,18 +369,18 @@ impl TrainData {
 }
 
 impl HostBatch {
-    /// The batch as tensors on `device`.
-    pub fn to_batch(&self, device: &Device) -> Result<Batch> {
-        let (observation, instruction) = self.inputs.to_tensors(device)?;
+    /// The batch as tensors on `device` (host buffers move into the tensors, no copy).
+    pub fn into_batch(self, device: &Device) -> Result<Batch> {
         let b = self.inputs.len();
+        let (observation, instruction) = self.inputs.into_tensors(device)?;
         let chunk = self.action_valid.len() / b.max(1);
         let action_dim = self.actions.len() / (b * chunk).max(1);
         Ok(Batch {
             observation,
             instruction,
-            actions: Tensor::from_data(TensorData::new(self.actions.clone(), [b, chunk, action_dim]), device),
-            action_valid: Tensor::from_data(TensorData::new(self.action_valid.clone(), [b, chunk]), device),
-            stage: self.stage.as_ref().map(|s| Tensor::from_data(TensorData::new(s.clone(), [b]), device)),
+            actions: Tensor::from_data(TensorData::new(self.actions, [b, chunk, action_dim]), device),
+            action_valid: Tensor::from_data(TensorData::new(self.action_valid, [b, chunk]), device),
+            stage: self.stage.map(|s| Tensor::from_data(TensorData::new(s, [b]), device)),
         })
     }
 }

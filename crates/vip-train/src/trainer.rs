@@ -212,7 +212,7 @@ fn run_loop(
     for n in start..end {
         device.seed(step_seed(cfg.seed, n));
         let host = loader.next_batch()?;
-        let batch = host.to_batch(&device)?;
+        let batch = host.into_batch(&device)?;
         let lr = cfg.lr_at(n);
         let out = policy.loss(&batch);
         let mut grads = GradientsParams::from_grads(out.total.backward(), &policy);

@@ -107,6 +107,5 @@ pub fn run(a: EvalArgs) -> Result<()> {
         print!("{}", markdown(&report, &path.display().to_string()));
         println!("\nreport: {}", out.join("eval.md").display());
     }
-    let _ = runner.kind();
     Ok(())
 }
