@@ -1,5 +1,5 @@
 # vip: the two commands of the README, and the set-up both depend on.
-#   make demo   the main job (what exists so far), sized for 2 CPU cores
+#   make demo   the main job (collect, flows, pre-train, fine-tune, evaluate, report), sized for 2 CPU cores
 #   make test   set-up, then every test
 SHELL := /bin/bash
 CARGO ?= cargo
