@@ -119,6 +119,42 @@ fn f32s(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
 
+/// Robot-state features the simulator records (and evaluation can rebuild).
+pub const STATE_FEATURES: [&str; 2] = ["observation.state", "observation.ee_pose"];
+
+/// The value of a robot-state feature as `vip collect` records it: `observation.state` (7
+/// joints + gripper opening) or `observation.ee_pose` (position + wxyz quaternion); `None` for
+/// other names. Evaluation builds the policy's proprioception with the same function.
+pub fn state_feature(s: &vip_sim::env::RobotState, key: &str) -> Option<Vec<f32>> {
+    match key {
+        "observation.state" => {
+            let mut v = f32s(&s.joint_pos);
+            v.push(s.gripper as f32);
+            Some(v)
+        }
+        "observation.ee_pose" => {
+            let mut v = f32s(&s.ee_pos);
+            v.extend(f32s(&s.ee_quat));
+            Some(v)
+        }
+        _ => None,
+    }
+}
+
+/// Normalised box `x1, y1, x2, y2` of cube `target` in each camera image (from its
+/// segmentation; `-1`s where it is not visible or the image has no segmentation), as
+/// `sim.target_bbox` stores them.
+pub fn target_boxes(env: &TabletopEnv, cameras: &[vip_sim::camera::CameraImage], w: usize, h: usize, target: BoxColor) -> Vec<[f32; 4]> {
+    let body = env.cube_body_id(target).map(|b| b as i32);
+    cameras
+        .iter()
+        .map(|cam| match cam.segmentation.as_ref().zip(body).and_then(|(seg, b)| body_bbox(seg, w, b)) {
+            Some([x1, y1, x2, y2]) => [x1 as f32 / w as f32, y1 as f32 / h as f32, x2 as f32 / w as f32, y2 as f32 / h as f32],
+            None => [-1.0; 4],
+        })
+        .collect()
+}
+
 /// Runs one expert episode with cameras, returning its record and whether it succeeded.
 fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Result<(EpisodeRecord, bool)> {
     let layout = env.reset(seed);
@@ -135,21 +171,10 @@ fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Resu
         for (ci, cam) in frames.cameras.iter().enumerate() {
             rec.cameras[ci].extend_from_slice(&cam.rgb);
         }
-        let mut state = f32s(&s.joint_pos);
-        state.push(s.gripper as f32);
-        rec.push("observation.state", &state);
-        let mut ee = f32s(&s.ee_pos);
-        ee.extend(f32s(&s.ee_quat));
-        rec.push("observation.ee_pose", &ee);
-        let mut bbox = Vec::with_capacity(16);
-        let body = env.cube_body_id(target).map(|b| b as i32);
-        for cam in &frames.cameras {
-            let seg = cam.segmentation.as_ref().expect("rig renders segmentation");
-            match body.and_then(|b| body_bbox(seg, w, b)) {
-                Some([x1, y1, x2, y2]) => bbox.extend([x1 as f32 / w as f32, y1 as f32 / h as f32, x2 as f32 / w as f32, y2 as f32 / h as f32]),
-                None => bbox.extend([-1.0; 4]),
-            }
+        for key in STATE_FEATURES {
+            rec.push(key, &state_feature(&s, key).expect("known feature"));
         }
+        let bbox: Vec<f32> = target_boxes(env, &frames.cameras, w, h, target).concat();
         rec.push("sim.target_bbox", &bbox);
         rec.ints.entry("sim.stage").or_default().push(stage as i64);
         rec.ints.entry("sim.target_object").or_default().push(BoxColor::ALL.iter().position(|c| *c == target).unwrap_or(0) as i64);

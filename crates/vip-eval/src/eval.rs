@@ -21,12 +21,13 @@ use serde::Serialize;
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::preprocess::{expand_box, ImageRef, InstructionInput};
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
-use vip_sim::camera::{body_bbox, CameraRig, RenderOptions};
+use vip_data::collect::{state_feature, target_boxes, STATE_FEATURES};
+use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::Expert;
 use vip_sim::media::{Mp4Writer, RgbImage};
 use vip_sim::perturb::Perturbation;
-use vip_sim::scene::{BoxColor, CAMERA_NAMES};
+use vip_sim::scene::CAMERA_NAMES;
 use vip_sim::task::{in_container, TaskKind};
 
 use crate::error::{EvalError, Result};
@@ -229,7 +230,7 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
         return Err(EvalError::Usage(format!("checkpoint lists {} cameras but the policy takes {}", cameras.len(), io.cameras)));
     }
     for k in &spec.state_keys {
-        if !matches!(k.as_str(), "observation.state" | "observation.ee_pose") {
+        if !STATE_FEATURES.contains(&k.as_str()) {
             return Err(EvalError::Usage(format!(
                 "the checkpoint's state feature `{k}` is not one the simulator provides (observation.state, observation.ee_pose)"
             )));
@@ -413,35 +414,7 @@ fn worker(
 
 fn state_vector(env: &TabletopEnv, keys: &[String]) -> Vec<f32> {
     let s = env.robot_state();
-    let mut out = Vec::new();
-    for k in keys {
-        match k.as_str() {
-            "observation.state" => {
-                out.extend(s.joint_pos.iter().map(|&v| v as f32));
-                out.push(s.gripper as f32);
-            }
-            _ => {
-                out.extend(s.ee_pos.iter().map(|&v| v as f32));
-                out.extend(s.ee_quat.iter().map(|&v| v as f32));
-            }
-        }
-    }
-    out
-}
-
-/// Normalised boxes of `target` in each policy camera (`-1` when not visible).
-fn target_boxes(env: &TabletopEnv, frames: &[vip_sim::camera::CameraImage], width: usize, height: usize, target: BoxColor) -> Vec<[f32; 4]> {
-    let body = env.cube_body_id(target).map(|b| b as i32);
-    frames
-        .iter()
-        .map(|cam| match (body, cam.segmentation.as_ref()) {
-            (Some(b), Some(seg)) => match body_bbox(seg, width, b) {
-                Some([x1, y1, x2, y2]) => [x1 as f32 / width as f32, y1 as f32 / height as f32, x2 as f32 / width as f32, y2 as f32 / height as f32],
-                None => [-1.0; 4],
-            },
-            _ => [-1.0; 4],
-        })
-        .collect()
+    keys.iter().flat_map(|k| state_feature(&s, k).expect("checked in plumbing")).collect()
 }
 
 /// Frames of the crop camera along the expert's episode of this seed (the "future" oracle).

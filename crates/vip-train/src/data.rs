@@ -57,6 +57,7 @@ pub struct TrainData {
     /// Stages of the policy's stage head (0: none).
     pub stages: usize,
     config: TrainConfig,
+    window: WindowConfig,
 }
 
 /// A batch in host memory, ready to become tensors.
@@ -221,7 +222,7 @@ impl TrainData {
         if let Some(k) = flow_frames {
             io.flow_frames = k;
         }
-        Ok(Self { sets, items, io, spec, stats, stages, config: config.clone() })
+        Ok(Self { sets, items, io, spec, stats, stages, config: config.clone(), window })
     }
 
     /// Samples in one epoch.
@@ -238,25 +239,18 @@ impl TrainData {
     pub fn assemble(&self, step: usize, samples: &[usize]) -> Result<HostBatch> {
         let io = &self.io;
         let cfg = &self.config;
-        let window = WindowConfig {
-            future_offset: cfg.future_offset,
-            chunk: io.chunk,
-            history: io.history,
-            action_key: self.spec.action_key.clone(),
-            state_keys: self.spec.state_keys.clone(),
-            norm: NormMode::Identity,
-        };
         let mut inputs = InputBatch::new(io);
         let mut actions = Vec::with_capacity(samples.len() * io.chunk * io.action_dim);
         let mut action_valid = Vec::with_capacity(samples.len() * io.chunk);
         let mut stage = (self.stages > 0).then(Vec::new);
         let mut flows_kept = (0, 0);
         let drop = self.config.flow_mask_at(step);
+        // One sampler per dataset for the whole batch (features and normalisers looked up once).
+        let samplers = self.sets.iter().map(|s| WindowSampler::new(&s.ds, self.window.clone())).collect::<std::result::Result<Vec<_>, _>>()?;
         for (k, &item) in samples.iter().enumerate() {
             let (set, row) = self.items[item];
             let src = &self.sets[set];
-            let sampler = WindowSampler::new(&src.ds, window.clone())?;
-            let w = sampler.window(row);
+            let w = samplers[set].window(row);
             let mut rng = ChaCha8Rng::seed_from_u64(
                 self.config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (k as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9),
             );
