@@ -6,13 +6,13 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The OS error.
-        #[source]
-        source: std::io::Error,
+        /// The OS error (shown in the message, so not chained as a source: one-line errors
+        /// would print it twice).
+        error: std::io::Error,
     },
     /// A parquet file is unreadable or has an unexpected schema.
     #[error("{path}: {msg}")]
@@ -56,8 +56,8 @@ pub enum DataError {
 
 impl DataError {
     /// An I/O error on `path`.
-    pub fn io(path: &Path, source: std::io::Error) -> Self {
-        DataError::Io { path: path.to_path_buf(), source }
+    pub fn io(path: &Path, error: std::io::Error) -> Self {
+        DataError::Io { path: path.to_path_buf(), error }
     }
 
     /// A problem with the contents of `path`.

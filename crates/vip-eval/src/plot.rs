@@ -48,12 +48,12 @@ pub enum PlotError {
     #[error("invalid chart: {0}")]
     Invalid(String),
     /// Reading the metrics or writing the picture failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
+        /// What the OS said (shown in the message, so not chained as a source).
+        error: std::io::Error,
     },
     /// A metrics file is malformed or holds none of the requested values.
     #[error("{path}: {reason}")]
@@ -252,7 +252,7 @@ type MetricsLine = (i64, BTreeMap<String, f64>);
 
 /// The lines of a metrics file that have a numeric `step` and at least one numeric field.
 fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
-    let text = std::fs::read_to_string(file).map_err(|source| PlotError::Io { path: file.to_path_buf(), source })?;
+    let text = std::fs::read_to_string(file).map_err(|error| PlotError::Io { path: file.to_path_buf(), error })?;
     let lines: Vec<(usize, &str)> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
     let mut rows = Vec::with_capacity(lines.len());
     for (i, &(number, line)) in lines.iter().enumerate() {
@@ -350,7 +350,7 @@ fn render(path: &Path, width: u32, height: u32, paint: impl FnOnce(&Area) -> Dra
 
 fn write_png_atomic(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), PlotError> {
     fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> PlotError + '_ {
-        move |source| PlotError::Io { path: path.to_path_buf(), source }
+        move |error| PlotError::Io { path: path.to_path_buf(), error }
     }
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
