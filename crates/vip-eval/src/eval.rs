@@ -63,9 +63,67 @@ pub struct EvalConfig {
     pub allow_task_mismatch: bool,
     /// Switch crops by the simulator's ground-truth stage even when the policy predicts one.
     pub oracle_stage: bool,
-    /// Execute the predicted gripper opening as is instead of open/closed at
-    /// [`GRIPPER_THRESHOLD`].
-    pub continuous_gripper: bool,
+    /// How predicted gripper openings become commands.
+    pub gripper: GripperMode,
+}
+
+/// How predicted gripper openings become commands (end-effector policies).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GripperMode {
+    /// [`GripperLatch`]: close when the prediction falls clearly below the fingers' measured
+    /// opening, open when it rises clearly above; closed is a firm 0, open follows the
+    /// prediction.
+    #[default]
+    Latch,
+    /// Open fully above [`GRIPPER_THRESHOLD`], close below it.
+    Binary,
+    /// The predicted opening as is.
+    Continuous,
+}
+
+impl std::str::FromStr for GripperMode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "latch" => Ok(Self::Latch),
+            "binary" => Ok(Self::Binary),
+            "continuous" => Ok(Self::Continuous),
+            other => Err(format!("unknown gripper mode `{other}`: expected latch, binary or continuous")),
+        }
+    }
+}
+
+/// A prediction this far (m) below / above the measured finger opening is an intent to close /
+/// open. Larger than the policies' gripper error on held-out demonstrations (about 4 mm),
+/// smaller than the first steps of the expert's closing and opening ramps.
+pub const GRIPPER_INTENT_MARGIN: f64 = 0.008;
+
+/// Open/closed state of [`GripperMode::Latch`].
+///
+/// A demonstration closes the gripper with a ramp, so its first commanded steps are only a
+/// little below the current opening. A fixed threshold (binary mode) turns those steps back
+/// into "open", the fingers do not move, the policy sees the same state and predicts the
+/// same start of the ramp: it waits at the cube forever. Comparing the prediction with the
+/// measured opening reads the ramp's direction instead, and latching keeps the grasp firm.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GripperLatch {
+    closed: bool,
+}
+
+impl GripperLatch {
+    /// The command for a predicted opening given the measured one (both m).
+    pub fn command(&mut self, predicted: f64, measured: f64) -> f64 {
+        if predicted < measured - GRIPPER_INTENT_MARGIN {
+            self.closed = true;
+        } else if predicted > measured + GRIPPER_INTENT_MARGIN {
+            self.closed = false;
+        }
+        if self.closed {
+            0.0
+        } else {
+            predicted.max(measured)
+        }
+    }
 }
 
 impl EvalConfig {
@@ -84,7 +142,7 @@ impl EvalConfig {
             execute_steps: None,
             allow_task_mismatch: false,
             oracle_stage: false,
-            continuous_gripper: false,
+            gripper: GripperMode::default(),
         }
     }
 }
@@ -462,6 +520,7 @@ fn run_episode(
     let execute = if cfg.ensemble { 1 } else { cfg.execute_steps.unwrap_or(p.chunk).clamp(1, p.chunk) };
     let mut queue: std::collections::VecDeque<Vec<f32>> = Default::default();
     let mut ensemble: Vec<(usize, Vec<f32>)> = Vec::new();
+    let mut latch = GripperLatch::default();
     let mut last_box = [0.0f32; 4];
     let stages = if layout.instruction.on_top.is_some() { 2 } else { 1 };
     while !env.done() {
@@ -537,7 +596,12 @@ fn run_episode(
         let a = queue.pop_front().expect("filled above");
         let mut values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
         if p.end_effector {
-            safe_end_effector(&mut values, !cfg.continuous_gripper);
+            match cfg.gripper {
+                GripperMode::Latch => values[7] = latch.command(values[7], env.robot_state().gripper),
+                GripperMode::Binary => values[7] = if values[7] > GRIPPER_THRESHOLD { 0.08 } else { 0.0 },
+                GripperMode::Continuous => {}
+            }
+            safe_end_effector(&mut values);
         }
         let action = Action::from_slice(&values, p.end_effector)?;
         env.step(&action)?;
@@ -608,17 +672,13 @@ pub fn open_loop_error(backend: &dyn PolicyBackend, cfg: &EvalConfig, seed: u64)
 /// top slightly below it (a workspace limit real deployments have too).
 pub const MIN_TCP_Z: f64 = vip_sim::scene::TABLE_TOP_Z + 0.012;
 
-/// Predicted gripper openings above this (m) open the gripper fully, below it close it: a
-/// binary gripper, as most deployed policies use, so small regression errors in the opening
-/// cannot feed back through the gripper state.
+/// [`GripperMode::Binary`]: predicted gripper openings above this (m) open the gripper fully,
+/// below it close it.
 pub const GRIPPER_THRESHOLD: f64 = 0.025;
 
 /// Makes a predicted end-effector action executable: unit quaternion, TCP above
-/// [`MIN_TCP_Z`], gripper opening within [0, 0.08] m (binary when `binary_gripper`).
-pub fn safe_end_effector(values: &mut [f64], binary_gripper: bool) {
-    if binary_gripper {
-        values[7] = if values[7] > GRIPPER_THRESHOLD { 0.08 } else { 0.0 };
-    }
+/// [`MIN_TCP_Z`], gripper opening within [0, 0.08] m.
+pub fn safe_end_effector(values: &mut [f64]) {
     values[2] = values[2].max(MIN_TCP_Z);
     let n = values[3..7].iter().map(|v| v * v).sum::<f64>().sqrt();
     if n > 1e-6 {

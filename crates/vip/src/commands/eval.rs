@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use vip_eval::eval::{evaluate, markdown, write_report, EvalConfig, DEFAULT_EVAL_SEED};
+use vip_eval::eval::{evaluate, markdown, write_report, EvalConfig, GripperMode, DEFAULT_EVAL_SEED};
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::{PolicyBackend, PolicyRunner};
 use vip_sim::perturb::Perturbation;
@@ -56,9 +56,11 @@ pub struct EvalArgs {
     /// Switch crops by the simulator's ground-truth stage instead of the predicted one.
     #[arg(long)]
     oracle_stage: bool,
-    /// Execute the predicted gripper opening as is (default: open/closed at 2.5 cm).
-    #[arg(long)]
-    continuous_gripper: bool,
+    /// How predicted gripper openings become commands: latch (close when the prediction falls
+    /// 8 mm below the measured opening, open when it rises 8 mm above), binary (open/closed at
+    /// 2.5 cm) or continuous (as predicted).
+    #[arg(long, default_value = "latch")]
+    gripper: GripperMode,
     /// Instead of closed-loop episodes: drive the first episode with the scripted expert and
     /// print the policy's mean absolute error against the expert's actions (robot units).
     #[arg(long)]
@@ -91,7 +93,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     cfg.execute_steps = a.execute_steps;
     cfg.allow_task_mismatch = a.allow_task_mismatch;
     cfg.oracle_stage = a.oracle_stage;
-    cfg.continuous_gripper = a.continuous_gripper;
+    cfg.gripper = a.gripper;
     if a.open_loop {
         let (err, n) = vip_eval::eval::open_loop_error(&runner, &cfg, cfg.seed)?;
         println!("{}", serde_json::json!({ "seed": cfg.seed, "steps": n, "mean_abs_error": err }));
