@@ -26,8 +26,9 @@ demo: build
 test: setup
 	$(CARGO) test --release --locked --workspace -- --test-threads=1
 
+# The ONNX tracker and detector against hand-made models (tests/fixtures/gen_*_onnx.py).
 test-onnx: setup-onnx
-	$(CARGO) test --release --locked -p vip-flow --features onnx
+	$(CARGO) test --release --locked --workspace --features vip/onnx --test onnx --test detect_onnx
 
 bench: build
 	$(VIP) sim bench --json

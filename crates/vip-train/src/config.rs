@@ -93,6 +93,9 @@ pub struct TrainConfig {
     /// Feature holding per-camera target boxes (`x1, y1, x2, y2` per camera, normalised; `-1`
     /// when not visible), written by `vip collect`.
     pub box_key: String,
+    /// Box files with the target boxes (one per dataset, in the datasets' order; see
+    /// [`crate::boxes`]). Empty: the boxes come from `box_key`.
+    pub boxes: Vec<std::path::PathBuf>,
     /// Feature holding the sub-task stage per frame (for the stage head).
     pub stage_key: String,
     /// Use the point flows in pre-training (false: future frame only — the "F" ablation).
@@ -103,10 +106,21 @@ pub struct TrainConfig {
     /// Standard deviation of Gaussian noise added to the normalised proprioception of training
     /// samples (0: none); keeps the policy from reading the episode off the robot state alone.
     pub proprio_noise: f32,
+    /// Leave out samples where the demonstrator holds still (the action stays within 1 mm /
+    /// 1 mrad for the next [`IDLE_LOOKAHEAD`] steps): from the robot state alone a policy
+    /// cannot tell how long a pause has lasted, and learning "wait" there makes it wait forever.
+    pub skip_idle: bool,
     /// Scale of the flow-masking schedule: α_n = min(flow_mask_rate · n / N, 1) (paper: 1.25,
     /// so flows are gone by 80 % of training).
     pub flow_mask_rate: f64,
 }
+
+/// Steps ahead an action must stay put for its row to count as idle ([`TrainConfig::skip_idle`]).
+pub const IDLE_LOOKAHEAD: usize = 4;
+
+/// Largest change of any action dimension (robot units: m, rad, m of gripper opening) over
+/// [`IDLE_LOOKAHEAD`] steps for a row to count as idle.
+pub const IDLE_TOLERANCE: f32 = 1e-3;
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -136,11 +150,13 @@ impl Default for TrainConfig {
             crop_camera: String::new(),
             crop_expand: vip_nn::preprocess::DEFAULT_CROP_EXPAND,
             box_key: "sim.target_bbox".into(),
+            boxes: Vec::new(),
             stage_key: "sim.stage".into(),
             use_flows: true,
             flow_mask_rate: 1.25,
             relative_actions: false,
             proprio_noise: 0.0,
+            skip_idle: false,
         }
     }
 }

@@ -25,7 +25,8 @@ use vip_nn::checkpoint::{DataSpec, InstructionMode, NormStats};
 use vip_nn::policy::{Batch, PolicyIo};
 use vip_nn::preprocess::{choose_crop, ImageRef, InputBatch, InstructionInput};
 
-use crate::config::{Stage, TrainConfig};
+use crate::boxes::{camera_size, read_box_file, BoxTable};
+use crate::config::{Stage, TrainConfig, IDLE_LOOKAHEAD, IDLE_TOLERANCE};
 use crate::error::{Result, TrainError};
 
 /// One dataset of the training mix with its decoded frames and (pre-training) flows.
@@ -40,6 +41,8 @@ pub struct SourceDataset {
     flow_camera: Vec<Option<usize>>,
     /// For each policy camera, its index in the dataset's per-camera target boxes.
     box_camera: Vec<usize>,
+    /// Target boxes from a box file (instead of the dataset's `box_key` feature).
+    box_table: Option<BoxTable>,
 }
 
 /// Everything the loader threads share: datasets, the sample list, shapes and settings.
@@ -151,10 +154,18 @@ impl TrainData {
             crop_camera,
             crop_expand: config.crop_expand,
             future_offset: config.future_offset,
-            source_size: Some(native_size(first, &cameras[0])?),
+            source_size: Some(camera_size(first, &cameras[0])?),
             relative_position_offset: relative,
         };
 
+        let crop = instruction == InstructionMode::Crop;
+        if crop && !config.boxes.is_empty() && config.boxes.len() != paths.len() {
+            return Err(TrainError::Usage(format!(
+                "{} box files for {} datasets: give one --boxes per --dataset, in the same order",
+                config.boxes.len(),
+                paths.len()
+            )));
+        }
         let mut sets = Vec::new();
         let mut items = Vec::new();
         let mut flow_frames = None;
@@ -204,16 +215,28 @@ impl TrainData {
                     .collect(),
                 None => (0..ds.num_frames()).collect(),
             };
+            let rows = if config.skip_idle { drop_idle_rows(&ds, &config.action_key, rows) } else { rows };
             if rows.is_empty() {
                 return Err(TrainError::Usage(format!(
                     "{}: no usable training rows (every flow clip of the policy cameras is static or unusable)",
                     path.display()
                 )));
             }
-            let (w, h) = native_size(&ds, &cameras[0])?;
+            let box_table = match config.boxes.get(i) {
+                Some(file) if crop => Some(BoxTable::build(&ds, &cameras, &read_box_file(file)?, file)?),
+                _ => None,
+            };
+            if crop && box_table.is_none() && ds.vector(&config.box_key).is_none() {
+                return Err(TrainError::Usage(format!(
+                    "{}: no `{}` feature with target boxes for the crop instruction: pass a box file (--boxes, e.g. from `vip boxes --detector`), or use --instruction future|none",
+                    path.display(),
+                    config.box_key
+                )));
+            }
+            let (w, h) = camera_size(&ds, &cameras[0])?;
             let frames = FrameStore::build(&ds, &cameras, w, h, cache_dir)?;
             items.extend(rows.into_iter().map(|r| (i, r)));
-            sets.push(SourceDataset { ds, frames, flows, flow_camera, box_camera });
+            sets.push(SourceDataset { ds, frames, flows, flow_camera, box_camera, box_table });
         }
         let mut io = io.clone();
         io.cameras = cameras.len();
@@ -346,6 +369,9 @@ impl TrainData {
 
     /// Target boxes of the policy cameras at `row`.
     fn boxes(&self, src: &SourceDataset, row: usize) -> Result<Vec<[f32; 4]>> {
+        if let Some(table) = &src.box_table {
+            return Ok(table.row(row).to_vec());
+        }
         let key = &self.config.box_key;
         let (values, dim) = src.ds.vector(key).ok_or_else(|| {
             TrainError::Usage(format!(
@@ -385,6 +411,22 @@ fn normalize(v: &mut [f32], mean: &[f32], std: &[f32]) {
     }
 }
 
+/// `rows` without the idle ones: rows whose action stays within [`IDLE_TOLERANCE`] for the
+/// next [`IDLE_LOOKAHEAD`] steps of the same episode.
+fn drop_idle_rows(ds: &LeRobotDataset, action_key: &str, rows: Vec<usize>) -> Vec<usize> {
+    let Some((actions, dim)) = ds.vector(action_key) else { return rows };
+    let n = ds.num_frames();
+    let idle = |r: usize| {
+        let end = r + IDLE_LOOKAHEAD;
+        if end >= n || ds.episode_of(end) != ds.episode_of(r) {
+            return false;
+        }
+        let a0 = &actions[r * dim..(r + 1) * dim];
+        (r + 1..=end).all(|k| actions[k * dim..(k + 1) * dim].iter().zip(a0).all(|(a, b)| (a - b).abs() < IDLE_TOLERANCE))
+    };
+    rows.into_iter().filter(|&r| !idle(r)).collect()
+}
+
 /// Policy cameras: the configured ones, or the first `n` camera features (front first).
 fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<Vec<String>> {
     let all = camera_features(ds);
@@ -409,13 +451,6 @@ fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<V
     Ok(ordered)
 }
 
-fn native_size(ds: &LeRobotDataset, camera: &str) -> Result<(usize, usize)> {
-    let spec = ds.info.features.get(camera).ok_or_else(|| TrainError::Usage(format!("no camera `{camera}`")))?;
-    match spec.shape.as_slice() {
-        [h, w, 3] => Ok((*w, *h)),
-        other => Err(TrainError::Usage(format!("{}: camera `{camera}` has shape {other:?}, expected [H, W, 3]", ds.root.display()))),
-    }
-}
 
 /// The simulator task of a dataset collected by `vip collect` (`vip_task` in `meta/info.json`).
 fn sim_task(ds: &LeRobotDataset) -> Option<String> {

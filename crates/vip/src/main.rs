@@ -23,6 +23,8 @@ enum Command {
     Dataset(commands::dataset::DatasetArgs),
     /// Sparse point flows: extract into a dataset's flows/ sidecar, draw, benchmark.
     Flows(commands::flows::FlowsArgs),
+    /// Target boxes of a dataset from an ONNX object detector (YOLOv8/v10), as a box file for `vip finetune --boxes`.
+    Boxes(commands::boxes::BoxesArgs),
     /// VIP pre-training: future frame + progressively masked point flows as the instruction.
     Pretrain(commands::train::PretrainArgs),
     /// Fine-tuning with the target crop as the instruction (from a pre-trained checkpoint or from scratch).
@@ -54,6 +56,7 @@ fn main() {
         Command::Collect(args) => commands::collect::run(args),
         Command::Dataset(args) => commands::dataset::run(args),
         Command::Flows(args) => commands::flows::run(args),
+        Command::Boxes(args) => commands::boxes::run(args),
         Command::Pretrain(args) => commands::train::pretrain(args),
         Command::Finetune(args) => commands::train::finetune(args),
         Command::Eval(args) => commands::eval::run(args),

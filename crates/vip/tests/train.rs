@@ -157,3 +157,126 @@ fn bad_training_inputs_are_one_line_errors() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
 }
+
+/// Writes the dataset's own `sim.target_bbox` as a box file in pixels (only the visible boxes
+/// of `cameras`, short names), as a user's labelling tool would.
+fn ground_truth_box_file(ds: &Path, cameras: &[&str], out: &Path) {
+    let d = vip_data::LeRobotDataset::open(ds).unwrap();
+    let (boxes, dim) = d.vector("sim.target_bbox").unwrap();
+    let frames = d.ints("frame_index").unwrap();
+    let mut records = Vec::new();
+    for row in 0..d.num_frames() {
+        for cam in cameras {
+            let c = vip_sim::scene::CAMERA_NAMES.iter().position(|n| n == cam).unwrap();
+            let b = &boxes[row * dim + 4 * c..row * dim + 4 * c + 4];
+            if b[0] >= 0.0 {
+                records.push(vip_train::boxes::BoxRecord {
+                    episode_index: d.episodes[d.episode_of(row)].episode_index,
+                    frame_index: frames[row],
+                    camera: cam.to_string(),
+                    x1: (b[0] * 64.0).round(),
+                    y1: (b[1] * 48.0).round(),
+                    x2: (b[2] * 64.0).round(),
+                    y2: (b[3] * 48.0).round(),
+                    score: None,
+                });
+            }
+        }
+    }
+    vip_train::boxes::write_box_file(out, &records).unwrap();
+}
+
+#[test]
+fn a_box_file_gives_the_same_crops_as_the_dataset_boxes() {
+    use vip_train::data::TrainData;
+    use vip_train::TrainConfig;
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("boxes.csv");
+    ground_truth_box_file(dataset(), &["front", "left"], &file);
+    let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
+    let plain = TrainConfig { steps: 10, batch_size: 8, ..Default::default() };
+    let from_file = TrainConfig { boxes: vec![file.clone()], box_key: "no.such.feature".into(), ..plain.clone() };
+    let a = TrainData::open(&[dataset().to_path_buf()], &plain, &io, 3, None).unwrap();
+    let b = TrainData::open(&[dataset().to_path_buf()], &from_file, &io, 3, None).unwrap();
+    assert_eq!(a.len(), b.len());
+    let samples: Vec<usize> = (0..a.len()).step_by(7).collect();
+    let device = burn::prelude::Device::flex();
+    let (_, ia) = a.assemble(3, &samples).unwrap().inputs.into_tensors(&device).unwrap();
+    let (_, ib) = b.assemble(3, &samples).unwrap().inputs.into_tensors(&device).unwrap();
+    assert_eq!(ia.image.into_data().try_to_vec::<f32>().unwrap(), ib.image.into_data().try_to_vec::<f32>().unwrap());
+    assert_eq!(ia.boxes.into_data().try_to_vec::<f32>().unwrap(), ib.boxes.into_data().try_to_vec::<f32>().unwrap());
+
+    // Fine-tuning reads it from the command line too.
+    let run = tmp.path().join("ft");
+    run_ok(vip().args(["finetune", "--from-scratch", "--preset", "virt-tiny", "--steps", "2", "--batch-size", "4", "--log-every", "1", "--dataset"]).arg(dataset()).arg("--boxes").arg(&file).arg("--out").arg(&run));
+    assert_eq!(losses(&run).len(), 2);
+}
+
+#[test]
+fn bad_box_files_are_refused_with_the_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let header = "episode_index,frame_index,camera,x1,y1,x2,y2\n";
+    let cases = [
+        (format!("{header}0,0,front,10,10,20,20\n0,1,front,10,x,20,20\n"), "line 3"),
+        (format!("{header}0,0,front,20,10,10,20\n"), "line 2: box [20, 10, 10, 20] is empty"),
+        (format!("{header}0,0,top,10,10,20,20\n"), "no camera `top`"),
+        (format!("{header}0,99999,front,10,10,20,20\n"), "no frame 99999 in episode 0"),
+        (format!("{header}0,0,front,70,50,80,60\n"), "outside the 64x48 image"),
+        (format!("{header}0,0,right,10,10,20,20\n"), "no box for the policy cameras"),
+        ("episode_index,frame\n0,0\n".to_string(), "line 2"),
+    ];
+    for (i, (text, needle)) in cases.iter().enumerate() {
+        let file = tmp.path().join(format!("bad{i}.csv"));
+        std::fs::write(&file, text).unwrap();
+        let out = vip()
+            .args(["finetune", "--from-scratch", "--preset", "virt-tiny", "--steps", "1", "--dataset"])
+            .arg(dataset())
+            .arg("--boxes")
+            .arg(&file)
+            .arg("--out")
+            .arg(tmp.path().join(format!("run{i}")))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "case {i}: want `{needle}`, got: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "case {i}: {err}");
+    }
+    // One box file per dataset.
+    let file = tmp.path().join("bad0.csv");
+    let out = vip()
+        .args(["finetune", "--from-scratch", "--steps", "1", "--dataset"])
+        .arg(dataset())
+        .arg("--dataset")
+        .arg(dataset())
+        .arg("--boxes")
+        .arg(&file)
+        .arg("--out")
+        .arg(tmp.path().join("two"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 box files for 2 datasets"));
+}
+
+#[test]
+fn skip_idle_leaves_out_exactly_the_rows_where_the_demonstrator_holds_still() {
+    use vip_train::config::{IDLE_LOOKAHEAD, IDLE_TOLERANCE};
+    use vip_train::data::TrainData;
+    use vip_train::TrainConfig;
+    let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
+    let all = TrainData::open(&[dataset().to_path_buf()], &TrainConfig::default(), &io, 3, None).unwrap();
+    let busy = TrainData::open(&[dataset().to_path_buf()], &TrainConfig { skip_idle: true, ..Default::default() }, &io, 3, None).unwrap();
+    let kept: std::collections::HashSet<usize> = busy.items.iter().map(|&(_, r)| r).collect();
+    let d = vip_data::LeRobotDataset::open(dataset()).unwrap();
+    let (a, dim) = d.vector("action").unwrap();
+    let mut dropped = 0;
+    for &(_, r) in &all.items {
+        let end = r + IDLE_LOOKAHEAD;
+        let idle = end < d.num_frames()
+            && d.episode_of(end) == d.episode_of(r)
+            && (r..=end).all(|k| (0..dim).all(|j| (a[k * dim + j] - a[r * dim + j]).abs() < IDLE_TOLERANCE));
+        assert_eq!(!kept.contains(&r), idle, "row {r}");
+        dropped += idle as usize;
+    }
+    // The expert pauses now and then and holds still after closing and before opening.
+    assert!(dropped > 0 && dropped * 5 < all.len(), "{dropped} of {} rows idle", all.len());
+}

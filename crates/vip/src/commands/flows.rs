@@ -148,7 +148,7 @@ fn tracker_factory(name: &str, ds: &Arc<LeRobotDataset>, cameras: &[String], w: 
 
 /// ONNX Runtime: `ORT_DYLIB_PATH`, else what `make setup-onnx` fetched into this checkout.
 #[cfg(feature = "onnx")]
-fn onnx_library() -> PathBuf {
+pub(crate) fn onnx_library() -> PathBuf {
     std::env::var_os("ORT_DYLIB_PATH")
         .map(PathBuf::from)
         .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so"))

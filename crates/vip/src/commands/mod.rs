@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod bench_model;
+pub mod boxes;
 pub mod collect;
 pub mod dataset;
 pub mod eval;

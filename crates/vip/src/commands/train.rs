@@ -83,6 +83,11 @@ pub struct CommonArgs {
     /// Predict end-effector positions relative to the current one (needs observation.ee_pose).
     #[arg(long)]
     relative_actions: bool,
+    /// Leave out the samples where the demonstrator holds still (the action stays within 1 mm
+    /// for 4 steps): a policy that sees only the current state cannot tell how long a pause has
+    /// lasted.
+    #[arg(long)]
+    skip_idle: bool,
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -126,6 +131,12 @@ pub struct FinetuneArgs {
     /// Enlarge the target box by this factor about its centre before cropping.
     #[arg(long)]
     crop_expand: Option<f32>,
+    /// Target boxes from a box file instead of the dataset's `sim.target_bbox`: CSV with the
+    /// header `episode_index,frame_index,camera,x1,y1,x2,y2` (pixels of that camera's images;
+    /// more columns are ignored), e.g. your labels or `vip boxes --detector` output. Give one
+    /// per --dataset, in the same order.
+    #[arg(long)]
+    boxes: Vec<PathBuf>,
 }
 
 
@@ -182,6 +193,9 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
     if a.relative_actions {
         c.relative_actions = true;
     }
+    if a.skip_idle {
+        c.skip_idle = true;
+    }
     macro_rules! set {
         ($($f:ident),*) => { $( if let Some(v) = a.$f.clone() { c.$f = v; } )* };
     }
@@ -223,6 +237,12 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
     }
     if let Some(e) = a.crop_expand {
         train.crop_expand = e;
+    }
+    if !a.boxes.is_empty() {
+        if train.instruction != InstructionMode::Crop {
+            bail!("--boxes gives crop boxes: it needs --instruction crop");
+        }
+        train.boxes = a.boxes.iter().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone())).collect();
     }
     train.validate()?;
     let plan = TrainPlan {
