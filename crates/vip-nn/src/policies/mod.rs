@@ -31,13 +31,14 @@ pub enum PolicyConfig {
 }
 
 /// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
-pub const PRESETS: &[&str] = &["virt-tiny", "virt-s14", "act", "act-tiny", "diffusion", "diffusion-tiny", "convmlp", "convmlp-tiny"];
+pub const PRESETS: &[&str] = &["virt-tiny", "virt-small", "virt-s14", "act", "act-tiny", "diffusion", "diffusion-tiny", "convmlp", "convmlp-tiny"];
 
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
     Some(match name {
         "virt-tiny" => PolicyConfig::Virt(VirtConfig::tiny()),
+        "virt-small" => PolicyConfig::Virt(VirtConfig::small()),
         "virt-s14" => PolicyConfig::Virt(VirtConfig::paper()),
         "act" => PolicyConfig::Act(ActConfig::new()),
         "act-tiny" => PolicyConfig::Act(ActConfig::tiny()),

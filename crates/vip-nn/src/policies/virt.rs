@@ -87,6 +87,20 @@ impl VirtConfig {
             .with_grid_mask_cell(8)
     }
 
+    /// The CPU model: virt-tiny about 4x wider (ViT 64-d, d_model 96, 3 decoder layers), at
+    /// 56x42 with chunk 16 and the current state only; what `make demo` trains on 2 cores.
+    pub fn small() -> Self {
+        Self::new(VitConfig::new(64, 2, 4).with_pretrain_image_size(56))
+            .with_io(PolicyIo::tiny().with_image_height(42).with_image_width(56).with_chunk(16).with_history(1))
+            .with_d_model(96)
+            .with_n_heads(4)
+            .with_d_ffn(256)
+            .with_decoder_layers(3)
+            .with_dropout(0.0)
+            .with_stages(3)
+            .with_grid_mask_cell(8)
+    }
+
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
         self.encoder.validate()?;
