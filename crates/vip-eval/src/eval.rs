@@ -778,3 +778,28 @@ pub fn perturbation_name(p: &Perturbation) -> String {
         Perturbation::Blur => "blur".into(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_latch_follows_the_ramps_and_ignores_small_errors() {
+        let mut g = GripperLatch::default();
+        // Approach: predictions a few mm around the measured opening keep it open and follow.
+        for (pred, meas) in [(0.066, 0.068), (0.072, 0.068), (0.063, 0.068)] {
+            assert_eq!(g.command(pred, meas), pred.max(meas));
+        }
+        // The expert's closing ramp starts ~6 mm/step down from 7 cm: the ensemble's average of
+        // it is well below the opening, where the binary threshold would still say "open".
+        let first = 0.055;
+        assert!(first > GRIPPER_THRESHOLD);
+        assert_eq!(g.command(first, 0.07), 0.0);
+        // Closed on the cube (4.5 cm) with predictions near 0, or even near the cube: stays shut.
+        assert_eq!(g.command(0.002, 0.045), 0.0);
+        assert_eq!(g.command(0.05, 0.045), 0.0);
+        // The release ramp rises above the fingers: open, following the prediction.
+        assert_eq!(g.command(0.058, 0.045), 0.058);
+        assert_eq!(g.command(0.07, 0.05), 0.07);
+    }
+}

@@ -4,8 +4,14 @@
 //!
 //! A [`CameraRig`] owns a GL context, which is bound to the thread that made it: make the
 //! rig on the worker thread that uses it.
+//!
+//! Rigs on different threads render in parallel, but making or freeing a MuJoCo rendering
+//! context waits until no other thread renders ([`GL_LOCK`]): with two workers collecting
+//! `pretrain_mix` (a new context every episode) the process now and then crashed inside
+//! Mesa's software renderer (`swrast_dri.so`).
 
-use std::sync::Arc;
+use std::mem::ManuallyDrop;
+use std::sync::{Arc, RwLock};
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
@@ -141,13 +147,14 @@ fn camera_ids(model: &MjModel) -> [usize; 4] {
 /// When the env's model changes (every `pretrain_mix` episode compiles its own scene) the
 /// rig re-creates its rendering context and scenes for the new model on the next frame.
 pub struct CameraRig {
-    // Keeps the GL context alive; current on the thread that built the rig.
-    gl: MjRenderer,
+    // Keeps the GL context alive; current on the thread that built the rig. Dropped after
+    // `context`, which must be freed while it is current (see `Drop`).
+    gl: ManuallyDrop<MjRenderer>,
     /// The model `gl` was built for: used to make its context current.
     gl_model: Arc<MjModel>,
     /// The model `context` and the scenes were made for.
     model: Arc<MjModel>,
-    context: MjrContext,
+    context: ManuallyDrop<MjrContext>,
     scene: MjvScene,
     segmentation_scene: Option<MjvScene>,
     option: MjvOption,
@@ -175,6 +182,7 @@ impl CameraRig {
         }
         let err = |e: mujoco_rs::renderer::RendererError| SimError::Render(format!("{e:?}"));
         let camera_ids = camera_ids(env.model());
+        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
         let mut gl = MjRenderer::builder()
             .width(width as u32)
             .height(height as u32)
@@ -188,10 +196,10 @@ impl CameraRig {
         // SAFETY: the GL context was made current on this thread by render() above.
         let parts = unsafe { RenderParts::new(env.model(), options) };
         Ok(Self {
-            gl,
+            gl: ManuallyDrop::new(gl),
             gl_model: env.model().clone(),
             model: env.model().clone(),
-            context: parts.context,
+            context: ManuallyDrop::new(parts.context),
             scene: parts.scene,
             segmentation_scene: parts.segmentation_scene,
             option: MjvOption::default(),
@@ -211,11 +219,12 @@ impl CameraRig {
         if Arc::ptr_eq(&self.model, env.model()) {
             return Ok(());
         }
+        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
         self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
         // SAFETY: the line above made this rig's GL context current on this thread; the old
         // context is dropped below while it still is.
         let parts = unsafe { RenderParts::new(env.model(), self.options) };
-        self.context = parts.context;
+        *self.context = parts.context;
         self.scene = parts.scene;
         self.segmentation_scene = parts.segmentation_scene;
         self.near_far = parts.near_far;
@@ -246,6 +255,7 @@ impl CameraRig {
     /// Renders camera `index` (in [`CAMERA_NAMES`] order).
     pub fn render_camera(&mut self, env: &mut TabletopEnv, index: usize) -> Result<CameraImage, SimError> {
         self.follow_model(env)?;
+        let _shared = GL_LOCK.read().unwrap_or_else(|e| e.into_inner());
         // Make this rig's GL context current: the scene has no height fields, so this
         // "upload" does nothing else. Several rigs may then share one thread.
         self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
@@ -281,6 +291,22 @@ impl CameraRig {
             None => None,
         };
         Ok(CameraImage { rgb, depth, segmentation })
+    }
+}
+
+/// Held shared while a rig renders, exclusively while a rendering context is made or freed.
+static GL_LOCK: RwLock<()> = RwLock::new(());
+
+impl Drop for CameraRig {
+    fn drop(&mut self) {
+        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
+        // Make this rig's context current so MuJoCo frees its GL objects there, then end it.
+        let _ = self.gl.update_hfields_from(&self.gl_model);
+        // SAFETY: each field is dropped exactly once, here, and never used afterwards.
+        unsafe {
+            ManuallyDrop::drop(&mut self.context);
+            ManuallyDrop::drop(&mut self.gl);
+        }
     }
 }
 
