@@ -84,23 +84,36 @@ pub fn pooled_flows(encoder: &FlowEncoder, flows: &Option<Tensor<4>>, valid: &Op
     }
 }
 
-/// Embeds a normalised crop box `x1, y1, x2, y2` as one token.
+/// Sine/cosine frequencies of [`BoxEmbed`]: `2^k · π` for k = 0..6, so the finest one
+/// resolves about 1/64 of the image.
+pub const BOX_FREQUENCIES: usize = 6;
+
+/// Embeds a normalised crop box `x1, y1, x2, y2` as one token: the coordinates and their
+/// sines and cosines at [`BOX_FREQUENCIES`] octaves (the positional encoding DETR and NeRF
+/// use), then a linear map. Where the target is changes a few hundredths of the image between
+/// episodes; a linear map of the raw coordinates alone turned that into a token change too
+/// small for the decoder to read, and the policy reached for the wrong place.
 #[derive(Module, Debug)]
 pub struct BoxEmbed {
-    /// `4 → d_model`.
+    /// `4 · (1 + 2 · BOX_FREQUENCIES) → d_model`.
     pub proj: Linear,
 }
 
 impl BoxEmbed {
     /// Builds the embedding.
     pub fn new(d_model: usize, device: &Device) -> Self {
-        Self { proj: LinearConfig::new(4, d_model).init(device) }
+        Self { proj: LinearConfig::new(4 * (1 + 2 * BOX_FREQUENCIES), d_model).init(device) }
     }
 
     /// # Shapes
     /// - `boxes`: `[batch, 4]` → `[batch, 1, d_model]`.
     pub fn forward(&self, boxes: Tensor<2>) -> Tensor<3> {
-        self.proj.forward(boxes).unsqueeze_dim(1)
+        let [b, _] = boxes.dims();
+        let freqs: Vec<f32> = (0..BOX_FREQUENCIES).map(|k| (1u32 << k) as f32 * std::f32::consts::PI).collect();
+        let freqs = Tensor::<1>::from_data(TensorData::new(freqs, [BOX_FREQUENCIES]), &boxes.device()).reshape([1, 1, BOX_FREQUENCIES]);
+        let angles = boxes.clone().unsqueeze_dim::<3>(2) * freqs; // [b, 4, F]
+        let features = Tensor::cat(vec![boxes, angles.clone().sin().reshape([b, 4 * BOX_FREQUENCIES]), angles.cos().reshape([b, 4 * BOX_FREQUENCIES])], 1);
+        self.proj.forward(features).unsqueeze_dim(1)
     }
 }
 
