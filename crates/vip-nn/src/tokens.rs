@@ -90,9 +90,8 @@ pub const BOX_FREQUENCIES: usize = 6;
 
 /// Embeds a normalised crop box `x1, y1, x2, y2` as one token: the coordinates and their
 /// sines and cosines at [`BOX_FREQUENCIES`] octaves (the positional encoding DETR and NeRF
-/// use), then a linear map. Where the target is changes a few hundredths of the image between
-/// episodes; a linear map of the raw coordinates alone turned that into a token change too
-/// small for the decoder to read, and the policy reached for the wrong place.
+/// use), then a linear map. Where the target is changes only a few hundredths of the image
+/// between episodes; the octaves make that a large change of the token.
 #[derive(Module, Debug)]
 pub struct BoxEmbed {
     /// `4 · (1 + 2 · BOX_FREQUENCIES) → d_model`.
