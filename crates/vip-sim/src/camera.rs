@@ -5,13 +5,14 @@
 //! A [`CameraRig`] owns a GL context, which is bound to the thread that made it: make the
 //! rig on the worker thread that uses it.
 //!
-//! Rigs on different threads render in parallel, but making or freeing a MuJoCo rendering
-//! context waits until no other thread renders ([`GL_LOCK`]): with two workers collecting
-//! `pretrain_mix` (a new context every episode) the process now and then crashed inside
-//! Mesa's software renderer (`swrast_dri.so`).
+//! Only one thread at a time does GL work ([`GL_LOCK`]): with two workers collecting
+//! `pretrain_mix` (a new rendering context every episode) the process now and then crashed
+//! inside Mesa's software renderer (`swrast_dri.so`, always at the same instruction), also
+//! when only the making and freeing of contexts was serialised. Physics, the expert and the
+//! image post-processing still run in parallel.
 
 use std::mem::ManuallyDrop;
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Mutex};
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
@@ -182,7 +183,7 @@ impl CameraRig {
         }
         let err = |e: mujoco_rs::renderer::RendererError| SimError::Render(format!("{e:?}"));
         let camera_ids = camera_ids(env.model());
-        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
+        let _gl = GL_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         let mut gl = MjRenderer::builder()
             .width(width as u32)
             .height(height as u32)
@@ -215,11 +216,11 @@ impl CameraRig {
 
     /// Re-creates the rendering context and scenes when `env` holds another model than the
     /// one they were made for.
-    fn follow_model(&mut self, env: &TabletopEnv) -> Result<(), SimError> {
+    /// Call with [`GL_LOCK`] held.
+    fn follow_model_locked(&mut self, env: &TabletopEnv) -> Result<(), SimError> {
         if Arc::ptr_eq(&self.model, env.model()) {
             return Ok(());
         }
-        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
         self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
         // SAFETY: the line above made this rig's GL context current on this thread; the old
         // context is dropped below while it still is.
@@ -254,8 +255,8 @@ impl CameraRig {
 
     /// Renders camera `index` (in [`CAMERA_NAMES`] order).
     pub fn render_camera(&mut self, env: &mut TabletopEnv, index: usize) -> Result<CameraImage, SimError> {
-        self.follow_model(env)?;
-        let _shared = GL_LOCK.read().unwrap_or_else(|e| e.into_inner());
+        let _gl = GL_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+        self.follow_model_locked(env)?;
         // Make this rig's GL context current: the scene has no height fields, so this
         // "upload" does nothing else. Several rigs may then share one thread.
         self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
@@ -294,12 +295,12 @@ impl CameraRig {
     }
 }
 
-/// Held shared while a rig renders, exclusively while a rendering context is made or freed.
-static GL_LOCK: RwLock<()> = RwLock::new(());
+/// Held by the one thread doing GL work (rendering, making or freeing a context).
+static GL_LOCK: Mutex<()> = Mutex::new(());
 
 impl Drop for CameraRig {
     fn drop(&mut self) {
-        let _exclusive = GL_LOCK.write().unwrap_or_else(|e| e.into_inner());
+        let _gl = GL_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         // Make this rig's context current so MuJoCo frees its GL objects there, then end it.
         let _ = self.gl.update_hfields_from(&self.gl_model);
         // SAFETY: each field is dropped exactly once, here, and never used afterwards.
