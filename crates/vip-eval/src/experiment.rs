@@ -311,8 +311,15 @@ pub fn write_report(out: &Path, spec: &ExperimentSpec, size: &str, results: &[Ce
         let name = format!("success_{ins}_{per}.png");
         let cells: Vec<&CellResult> = results.iter().filter(|c| c.instruction == ins && c.perturbation == per).collect();
         let mut series = Vec::new();
-        let mut keys: Vec<(String, bool)> = cells.iter().map(|c| (c.policy.clone(), c.pretrained)).collect();
-        keys.dedup();
+        // One series per (policy, pre-training), in first-seen order: cells come task by task,
+        // so the same key recurs non-adjacently (dedup alone left one series per cell).
+        let mut keys: Vec<(String, bool)> = Vec::new();
+        for c in &cells {
+            let k = (c.policy.clone(), c.pretrained);
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
         for (policy, pt) in keys {
             let label = format!("{policy} {}", if pt { "VIP" } else { "scratch" });
             let find = |t: &str| cells.iter().find(|c| c.task == *t && c.policy == policy && c.pretrained == pt);
