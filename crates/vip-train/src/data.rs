@@ -451,7 +451,6 @@ fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<V
     Ok(ordered)
 }
 
-
 /// The simulator task of a dataset collected by `vip collect` (`vip_task` in `meta/info.json`).
 fn sim_task(ds: &LeRobotDataset) -> Option<String> {
     ds.info.extra.get(vip_data::info::SIM_TASK_KEY).and_then(|v| v.as_str()).map(str::to_string)
