@@ -33,6 +33,14 @@ fn err(e: impl std::fmt::Display) -> FlowError {
 
 static ENVIRONMENT: OnceLock<Environment> = OnceLock::new();
 
+/// Where ONNX Runtime is looked for: `ORT_DYLIB_PATH`, else what `make setup-onnx` fetched
+/// into this checkout (`third_party/onnxruntime/lib/libonnxruntime.so`).
+pub fn default_library() -> std::path::PathBuf {
+    std::env::var_os("ORT_DYLIB_PATH")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so"))
+}
+
 /// ONNX Runtime loaded from `library`, once per process.
 pub fn runtime(library: &Path) -> Result<Environment> {
     if let Some(env) = ENVIRONMENT.get() {

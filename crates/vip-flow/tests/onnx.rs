@@ -8,19 +8,13 @@ use std::path::{Path, PathBuf};
 use vip_flow::onnx::OnnxTracker;
 use vip_flow::tracker::{Clip, Query, Tracker};
 
-fn library() -> PathBuf {
-    std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from).unwrap_or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so")
-    })
-}
-
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
 }
 
 #[test]
 fn onnx_tracker_follows_the_export_contract() {
-    let lib = library();
+    let lib = vip_flow::onnx::default_library();
     assert!(lib.is_file(), "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH", lib.display());
     let mut tracker = OnnxTracker::load(&lib, &fixture("tiny_tracker.onnx")).unwrap();
     let (w, h) = (48, 32);
@@ -41,7 +35,7 @@ fn onnx_tracker_follows_the_export_contract() {
 
 #[test]
 fn bad_models_are_refused_with_a_reason() {
-    let lib = library();
+    let lib = vip_flow::onnx::default_library();
     let e = OnnxTracker::load(&lib, &fixture("bad_signature.onnx")).err().unwrap().to_string();
     assert!(e.contains("input 'video' missing") && e.contains("frames"), "{e}");
     let e = OnnxTracker::load(&lib, &fixture("nope.onnx")).err().unwrap().to_string();

@@ -180,11 +180,6 @@ impl BoxTable {
     pub fn row(&self, row: usize) -> &[[f32; 4]] {
         &self.boxes[row * self.cameras..(row + 1) * self.cameras]
     }
-
-    /// Rows of the dataset.
-    pub fn rows(&self) -> usize {
-        self.boxes.len() / self.cameras.max(1)
-    }
 }
 
 /// `(width, height)` of a camera feature's images.

@@ -42,6 +42,17 @@ pub enum YoloLayout {
     V10,
 }
 
+impl YoloLayout {
+    /// The layout of an output of `shape`: [`YoloLayout::Auto`] decided, the others as given.
+    pub fn resolve(self, shape: &[usize]) -> Self {
+        match (self, shape) {
+            (Self::Auto, [1, a, 6] | [a, 6]) if *a > 6 => Self::V10,
+            (Self::Auto, _) => Self::V8,
+            (other, _) => other,
+        }
+    }
+}
+
 impl std::str::FromStr for YoloLayout {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
@@ -157,13 +168,8 @@ pub fn decode(shape: &[usize], data: &[f32], layout: YoloLayout, confidence: f32
     if data.len() != a * b {
         return Err(bad(&format!("{} values for {a}x{b}", data.len())));
     }
-    let layout = match layout {
-        YoloLayout::Auto if b == 6 && a > 6 => YoloLayout::V10,
-        YoloLayout::Auto => YoloLayout::V8,
-        other => other,
-    };
     let mut out = Vec::new();
-    match layout {
+    match layout.resolve(shape) {
         YoloLayout::V10 => {
             if b != 6 {
                 return Err(bad("YOLOv10 rows are x1, y1, x2, y2, score, class (6 values)"));
@@ -208,12 +214,7 @@ pub fn nms(mut dets: Vec<Detection>, iou_threshold: f32) -> Vec<Detection> {
 /// Post-processing of one output: decode, NMS (YOLOv8), back to frame pixels.
 pub fn postprocess(shape: &[usize], data: &[f32], letterbox: &Letterbox, config: &DetectorConfig) -> Result<Vec<Detection>> {
     let mut dets = decode(shape, data, config.layout, config.confidence)?;
-    let v10 = match config.layout {
-        YoloLayout::V10 => true,
-        YoloLayout::V8 => false,
-        YoloLayout::Auto => matches!(shape, [1, a, 6] if *a > 6),
-    };
-    if !v10 {
+    if config.layout.resolve(shape) == YoloLayout::V8 {
         dets = nms(dets, config.iou);
     }
     for d in dets.iter_mut() {

@@ -12,19 +12,13 @@ use vip_data::LeRobotDataset;
 use vip_train::boxes::{read_box_file, write_box_file, BoxTable};
 use vip_train::detect::{detect_dataset, iou, DetectorConfig, OnnxDetector};
 
-fn library() -> PathBuf {
-    std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from).unwrap_or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so")
-    })
-}
-
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
 }
 
 #[test]
 fn detector_boxes_match_the_simulator_boxes() {
-    let lib = library();
+    let lib = vip_flow::onnx::default_library();
     assert!(lib.is_file(), "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH", lib.display());
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("ds");
@@ -80,7 +74,7 @@ fn detector_boxes_match_the_simulator_boxes() {
 
 #[test]
 fn a_model_with_the_wrong_input_is_refused() {
-    let lib = library();
+    let lib = vip_flow::onnx::default_library();
     // The point tracker fixture has two inputs: not a detector.
     let tracker = Path::new(env!("CARGO_MANIFEST_DIR")).join("../vip-flow/tests/fixtures/tiny_tracker.onnx");
     let err = OnnxDetector::load(&lib, &tracker, DetectorConfig::default(), None).err().expect("refused").to_string();

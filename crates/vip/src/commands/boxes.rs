@@ -88,7 +88,7 @@ pub fn run(a: BoxesArgs) -> Result<()> {
 
 #[cfg(feature = "onnx")]
 fn load(model: PathBuf, config: DetectorConfig, input_size: Option<(usize, usize)>) -> Result<Box<dyn vip_train::detect::Detector>> {
-    let lib = super::flows::onnx_library();
+    let lib = vip_flow::onnx::default_library();
     Ok(Box::new(vip_train::detect::OnnxDetector::load(&lib, &model, config, input_size)?))
 }
 

@@ -146,17 +146,9 @@ fn tracker_factory(name: &str, ds: &Arc<LeRobotDataset>, cameras: &[String], w: 
     }
 }
 
-/// ONNX Runtime: `ORT_DYLIB_PATH`, else what `make setup-onnx` fetched into this checkout.
-#[cfg(feature = "onnx")]
-pub(crate) fn onnx_library() -> PathBuf {
-    std::env::var_os("ORT_DYLIB_PATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so"))
-}
-
 #[cfg(feature = "onnx")]
 fn onnx_factory(model: PathBuf) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
-    let lib = onnx_library();
+    let lib = vip_flow::onnx::default_library();
     vip_flow::onnx::OnnxTracker::load(&lib, &model)?; // check the model once, with a clear error
     Ok(Box::new(move || Ok(Box::new(vip_flow::onnx::OnnxTracker::load(&lib, &model)?) as Box<dyn Tracker>)))
 }
