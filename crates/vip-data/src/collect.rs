@@ -56,7 +56,15 @@ pub struct CollectConfig {
     pub workers: usize,
     /// Output dataset folder (must not exist).
     pub out: PathBuf,
+    /// Seconds the expert keeps going after the task succeeds (within the task's step
+    /// limit), so that demonstrations show the whole release and retreat and not only its
+    /// first steps: success is declared the moment the fingers let go.
+    pub tail_seconds: f64,
 }
+
+/// Default [`CollectConfig::tail_seconds`]: covers the expert's opening ramp (at most 0.4 s)
+/// and the start of its retreat, so action chunks at the release are complete.
+pub const DEFAULT_TAIL_SECONDS: f64 = 0.5;
 
 /// What a collection produced.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -156,12 +164,20 @@ pub fn target_boxes(env: &TabletopEnv, cameras: &[vip_sim::camera::CameraImage],
 }
 
 /// Runs one expert episode with cameras, returning its record and whether it succeeded.
-fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Result<(EpisodeRecord, bool)> {
+fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64, tail_steps: usize) -> Result<(EpisodeRecord, bool)> {
     let layout = env.reset(seed);
     let mut expert = Expert::new(env, seed);
     let (w, h) = (rig.width(), rig.height());
     let mut rec = Recorder { cameras: vec![Vec::new(); CAMERA_NAMES.len()], ..Default::default() };
-    while !env.done() {
+    let mut tail_left = tail_steps;
+    loop {
+        if env.done() {
+            // After success the expert keeps going for the tail, within the step limit.
+            if !env.success() || tail_left == 0 || env.steps() >= env.task().max_steps() {
+                break;
+            }
+            tail_left -= 1;
+        }
         let frames = rig.render(env)?;
         let action = expert.act(env);
         let s = env.robot_state();
@@ -206,8 +222,11 @@ fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Resu
         rec.push("action.joint", &aj);
         rec.push("next.reward", &[info.reward as f32]);
         rec.flags.entry("next.success").or_default().push(info.success);
-        rec.flags.entry("next.done").or_default().push(info.done);
+        rec.flags.entry("next.done").or_default().push(false);
         rec.frames += 1;
+    }
+    if let Some(last) = rec.flags.entry("next.done").or_default().last_mut() {
+        *last = true;
     }
     let mut columns: BTreeMap<String, ColumnData> = BTreeMap::new();
     for (k, v) in rec.cols {
@@ -230,6 +249,9 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
     vip_sim::camera::validate_image_size(w, h)?;
     if cfg.episodes == 0 {
         return Err(DataError::Usage("--episodes must be at least 1".into()));
+    }
+    if !(cfg.tail_seconds.is_finite() && cfg.tail_seconds >= 0.0) {
+        return Err(DataError::Usage(format!("--tail-seconds must be a number of seconds, 0 or more (got {})", cfg.tail_seconds)));
     }
     let mut options = WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
     options.extra_info.insert(crate::info::SIM_TASK_KEY.into(), cfg.task.name().into());
@@ -259,7 +281,7 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
                 if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
                     break;
                 }
-                let r = record_episode(&mut env, &mut rig, cfg.seed + k as u64).map(|(rec, ok)| (k, rec, ok));
+                let r = record_episode(&mut env, &mut rig, cfg.seed + k as u64, (cfg.tail_seconds * CONTROL_HZ).round() as usize).map(|(rec, ok)| (k, rec, ok));
                 if tx.send(r).is_err() {
                     break;
                 }

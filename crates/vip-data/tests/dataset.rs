@@ -376,7 +376,7 @@ fn loader_batches_depend_only_on_the_seed() {
 
 /// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `dir/name`.
 fn collect_small(dir: &Path, name: &str, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> LeRobotDataset {
-    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: dir.join(name) };
+    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: dir.join(name), tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS };
     collect(&cfg, |_, _| {}).unwrap();
     LeRobotDataset::open(&dir.join(name)).unwrap()
 }
@@ -404,6 +404,21 @@ fn collection_is_deterministic_and_carries_ground_truth() {
     for e in &a.episodes {
         assert!(done[e.to_index - 1] && success[e.to_index - 1]);
         assert!(!done[e.from_index]);
+    }
+    // The expert keeps going for the tail after the first success, so the release is
+    // recorded whole: the fingers finish opening and the hand starts to rise.
+    let tail = (vip_data::collect::DEFAULT_TAIL_SECONDS * vip_sim::env::CONTROL_HZ).round() as usize;
+    let (state, sd) = a.vector("observation.state").unwrap();
+    let (ee, ed) = a.vector("observation.ee_pose").unwrap();
+    for e in &a.episodes {
+        let first = (e.from_index..e.to_index).find(|&r| success[r]).unwrap();
+        assert_eq!(e.to_index - 1 - first, tail, "rows after the first success");
+        assert!(done[e.from_index..e.to_index - 1].iter().all(|d| !d), "only the last row is done");
+        let opening = |r: usize| state[r * sd + 7];
+        let z = |r: usize| ee[r * ed + 2];
+        let last = e.to_index - 1;
+        assert!(opening(last) >= opening(first), "opening {} -> {}", opening(first), opening(last));
+        assert!(z(last) > z(first) + 0.005, "hand height {} -> {}", z(first), z(last));
     }
 }
 

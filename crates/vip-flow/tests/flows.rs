@@ -188,7 +188,7 @@ fn static_clips_are_unusable_and_moving_ones_yield_flows() {
 
 /// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `root`.
 fn collect_small(root: &std::path::Path, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> Arc<LeRobotDataset> {
-    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: root.to_path_buf() };
+    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: root.to_path_buf(), tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS };
     collect(&cfg, |_, _| {}).unwrap();
     Arc::new(LeRobotDataset::open(root).unwrap())
 }

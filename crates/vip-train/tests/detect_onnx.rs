@@ -31,6 +31,7 @@ fn detector_boxes_match_the_simulator_boxes() {
         storage: vip_data::writer::Storage::Image,
         workers: 1,
         out: out.clone(),
+        tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
     };
     collect(&cfg, |_, _| {}).unwrap();
     let ds = LeRobotDataset::open(&out).unwrap();

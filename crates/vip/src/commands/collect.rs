@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
-use vip_data::collect::{collect, default_workers, CollectConfig};
+use vip_data::collect::{collect, default_workers, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::Storage;
 use vip_sim::camera::parse_image_size;
 use vip_sim::media::VideoCodec;
@@ -45,6 +45,10 @@ pub struct CollectArgs {
     /// Parallel simulators (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
+    /// Seconds the expert keeps acting after success (the release and retreat), within the
+    /// task's time limit; 0 ends each episode at the first successful step.
+    #[arg(long, default_value_t = DEFAULT_TAIL_SECONDS)]
+    tail_seconds: f64,
     /// Print one JSON object last.
     #[arg(long)]
     json: bool,
@@ -63,6 +67,7 @@ pub fn run(a: CollectArgs) -> Result<()> {
         },
         workers: a.workers.unwrap_or_else(default_workers).max(1),
         out: a.out,
+        tail_seconds: a.tail_seconds,
     };
     let bar = progress_bar(cfg.episodes as u64, &format!("collect {}", cfg.task));
     let summary = collect(&cfg, |done, _| bar.set_position(done as u64))?;

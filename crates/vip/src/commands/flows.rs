@@ -276,6 +276,7 @@ fn bench(a: FlowBenchArgs) -> Result<()> {
                 storage: vip_data::Storage::Image,
                 workers: vip_data::collect::default_workers(),
                 out: tmp.join("ds"),
+                tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
             };
             vip_data::collect::collect(&cfg, |_, _| {})?;
             tmp.join("ds")
