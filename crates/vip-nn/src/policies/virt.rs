@@ -89,6 +89,8 @@ impl VirtConfig {
 
     /// The CPU model: virt-tiny about 4x wider (ViT 64-d, d_model 96, 3 decoder layers), at
     /// 56x42 with chunk 16 and the current state only; what `make demo` trains on 2 cores.
+    /// No pixel masking: at 56x42 the grid mask hides most of a 3-pixel cube (with it, one
+    /// move_box fine-tuning reached the container in 25 of 40 episodes; without, in 37).
     pub fn small() -> Self {
         Self::new(VitConfig::new(64, 2, 4).with_pretrain_image_size(56))
             .with_io(PolicyIo::tiny().with_image_height(42).with_image_width(56).with_chunk(16).with_history(1))
@@ -98,6 +100,7 @@ impl VirtConfig {
             .with_decoder_layers(3)
             .with_dropout(0.0)
             .with_stages(3)
+            .with_pixel_mask(PixelMaskKind::None)
             .with_grid_mask_cell(8)
     }
 
