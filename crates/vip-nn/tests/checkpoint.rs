@@ -21,15 +21,15 @@ fn setup(dir: &std::path::Path) -> (PolicyConfig, std::path::PathBuf, Batch, Ten
     (config, path, batch, pred)
 }
 
-fn tmpdir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("vip-nn-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A fresh folder for one test, removed when the test ends.
+fn tmpdir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("vip-nn-{name}-")).tempdir().unwrap()
 }
 
 #[test]
 fn round_trip_gives_identical_predictions() {
-    let dir = tmpdir("roundtrip");
+    let tmp = tmpdir("roundtrip");
+    let dir = tmp.path();
     let (config, path, batch, pred) = setup(&dir);
     let ck = checkpoint::load(&path, &Device::flex()).unwrap();
     assert_eq!(ck.config, config);
@@ -52,7 +52,8 @@ fn tamper(path: &std::path::Path, edit: impl FnOnce(&mut vip_nn::import::TensorM
 
 #[test]
 fn missing_tensor_is_refused_with_its_name() {
-    let dir = tmpdir("missing");
+    let tmp = tmpdir("missing");
+    let dir = tmp.path();
     let (_, path, _, _) = setup(&dir);
     tamper(&path, |t| {
         t.remove("decoder.1.cross_attn.value.weight");
@@ -63,7 +64,8 @@ fn missing_tensor_is_refused_with_its_name() {
 
 #[test]
 fn wrong_shape_is_refused_with_its_name_and_shapes() {
-    let dir = tmpdir("shape");
+    let tmp = tmpdir("shape");
+    let dir = tmp.path();
     let (_, path, _, _) = setup(&dir);
     tamper(&path, |t| {
         let x = t.get_mut("action_head.weight").unwrap();
@@ -76,7 +78,8 @@ fn wrong_shape_is_refused_with_its_name_and_shapes() {
 
 #[test]
 fn partial_load_takes_only_the_selected_prefixes() {
-    let dir = tmpdir("partial");
+    let tmp = tmpdir("partial");
+    let dir = tmp.path();
     let (config, path, batch, _) = setup(&dir);
     let d = Device::flex();
     d.seed(99);
@@ -101,7 +104,8 @@ fn non_checkpoint_file_is_refused() {
 #[test]
 fn batchnorm_running_stats_survive_the_round_trip() {
     use vip_nn::policies::ConvMlpConfig;
-    let dir = tmpdir("bn");
+    let tmp = tmpdir("bn");
+    let dir = tmp.path();
     let d = Device::flex().autodiff();
     d.seed(5);
     let config = PolicyConfig::Convmlp(ConvMlpConfig::tiny());
