@@ -44,7 +44,8 @@ pub struct EvalArgs {
     /// Folder for eval.json, eval.md and videos (default: an `eval-<task>` folder next to the checkpoint).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// ACT-style temporal ensembling (a policy call every step).
+    /// ACT-style temporal ensembling (a policy call every step). Smoother, but an event each new
+    /// chunk puts a few steps ahead (virt-small's release of the cube) is averaged away.
     #[arg(long)]
     ensemble: bool,
     /// Steps of each predicted chunk to execute before re-planning (default: the whole chunk).
