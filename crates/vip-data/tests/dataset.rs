@@ -450,3 +450,15 @@ fn pretrain_mix_collects_with_the_evaluation_tasks_features() {
     let (bbox, _) = mix.vector("sim.target_bbox").unwrap();
     assert!(bbox[0] >= 0.0 && bbox[0] < bbox[2], "target visible in the front camera: {:?}", &bbox[..4]);
 }
+
+#[test]
+fn a_negative_or_nan_tail_is_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ds");
+    for tail in [-1.0, f64::NAN] {
+        let cfg = CollectConfig { task: TaskKind::MoveBox, episodes: 1, seed: 0, image_size: (64, 48), storage: Storage::Image, workers: 1, out: out.clone(), tail_seconds: tail };
+        let err = collect(&cfg, |_, _| {}).unwrap_err().to_string();
+        assert!(err.contains("--tail-seconds"), "{err}");
+        assert!(!out.exists() && std::fs::read_dir(dir.path()).unwrap().count() == 0, "nothing written");
+    }
+}

@@ -30,7 +30,7 @@ fn tmpdir(name: &str) -> tempfile::TempDir {
 fn round_trip_gives_identical_predictions() {
     let tmp = tmpdir("roundtrip");
     let dir = tmp.path();
-    let (config, path, batch, pred) = setup(&dir);
+    let (config, path, batch, pred) = setup(dir);
     let ck = checkpoint::load(&path, &Device::flex()).unwrap();
     assert_eq!(ck.config, config);
     assert_eq!(ck.stats, NormStats::identity(4, 6));
@@ -54,7 +54,7 @@ fn tamper(path: &std::path::Path, edit: impl FnOnce(&mut vip_nn::import::TensorM
 fn missing_tensor_is_refused_with_its_name() {
     let tmp = tmpdir("missing");
     let dir = tmp.path();
-    let (_, path, _, _) = setup(&dir);
+    let (_, path, _, _) = setup(dir);
     tamper(&path, |t| {
         t.remove("decoder.1.cross_attn.value.weight");
     });
@@ -66,7 +66,7 @@ fn missing_tensor_is_refused_with_its_name() {
 fn wrong_shape_is_refused_with_its_name_and_shapes() {
     let tmp = tmpdir("shape");
     let dir = tmp.path();
-    let (_, path, _, _) = setup(&dir);
+    let (_, path, _, _) = setup(dir);
     tamper(&path, |t| {
         let x = t.get_mut("action_head.weight").unwrap();
         x.shape = vec![5, 32];
@@ -80,7 +80,7 @@ fn wrong_shape_is_refused_with_its_name_and_shapes() {
 fn partial_load_takes_only_the_selected_prefixes() {
     let tmp = tmpdir("partial");
     let dir = tmp.path();
-    let (config, path, batch, _) = setup(&dir);
+    let (config, path, batch, _) = setup(dir);
     let d = Device::flex();
     d.seed(99);
     let fresh = config.init(&d).unwrap();
