@@ -47,7 +47,7 @@ pub struct CollectArgs {
     workers: Option<usize>,
     /// Seconds the expert keeps acting after success (the release and retreat), within the
     /// task's time limit; 0 ends each episode at the first successful step.
-    #[arg(long, default_value_t = DEFAULT_TAIL_SECONDS)]
+    #[arg(long, default_value_t = DEFAULT_TAIL_SECONDS, allow_negative_numbers = true)]
     tail_seconds: f64,
     /// Print one JSON object last.
     #[arg(long)]
