@@ -9,8 +9,8 @@ use std::sync::Arc;
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
 use arrow_array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch,
-    StringArray, StructArray,
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array,
+    Int64Array, ListArray, RecordBatch, StringArray, StructArray,
 };
 use arrow_buffer::OffsetBuffer;
 use arrow_schema::{DataType, Field, Fields, Schema};
@@ -41,14 +41,20 @@ pub fn arrow_type(spec: &FeatureSpec) -> std::result::Result<DataType, String> {
     if spec.shape == [1] {
         Ok(scalar)
     } else if spec.shape.len() == 1 {
-        Ok(DataType::FixedSizeList(Arc::new(Field::new("item", scalar, true)), spec.shape[0] as i32))
+        Ok(DataType::FixedSizeList(
+            Arc::new(Field::new("item", scalar, true)),
+            spec.shape[0] as i32,
+        ))
     } else {
         Err(format!("cannot write {}-D features; flatten them to one dimension", spec.shape.len()))
     }
 }
 
 fn image_struct_type() -> DataType {
-    DataType::Struct(Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]))
+    DataType::Struct(Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]))
 }
 
 /// A float32 column.
@@ -64,7 +70,12 @@ pub fn f64_array(v: &[f64]) -> ArrayRef {
 /// A `fixed_size_list<float32>[dim]` column from `[rows, dim]` values.
 pub fn f32_vector_array(v: &[f32], dim: usize) -> ArrayRef {
     let values = Arc::new(Float32Array::from(v.to_vec()));
-    Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, true)), dim as i32, values, None))
+    Arc::new(FixedSizeListArray::new(
+        Arc::new(Field::new("item", DataType::Float32, true)),
+        dim as i32,
+        values,
+        None,
+    ))
 }
 
 /// An int64 column.
@@ -81,14 +92,27 @@ pub fn bool_array(v: &[bool]) -> ArrayRef {
 pub fn string_list_array(rows: &[Vec<String>]) -> ArrayRef {
     let flat: Vec<&str> = rows.iter().flat_map(|r| r.iter().map(String::as_str)).collect();
     let offsets = OffsetBuffer::from_lengths(rows.iter().map(Vec::len));
-    Arc::new(ListArray::new(Arc::new(Field::new("item", DataType::Utf8, true)), offsets, Arc::new(StringArray::from(flat)), None))
+    Arc::new(ListArray::new(
+        Arc::new(Field::new("item", DataType::Utf8, true)),
+        offsets,
+        Arc::new(StringArray::from(flat)),
+        None,
+    ))
 }
 
 /// `struct<bytes: binary, path: string>` of PNG-encoded frames (`frames` = n * h * w * 3).
-pub fn image_struct_array(frames: &[u8], width: usize, height: usize, n: usize) -> Result<ArrayRef> {
+pub fn image_struct_array(
+    frames: &[u8],
+    width: usize,
+    height: usize,
+    n: usize,
+) -> Result<ArrayRef> {
     let frame_bytes = width * height * 3;
     if frames.len() != n * frame_bytes {
-        return Err(DataError::Usage(format!("{} image bytes for {n} frames of {width}x{height}", frames.len())));
+        return Err(DataError::Usage(format!(
+            "{} image bytes for {n} frames of {width}x{height}",
+            frames.len()
+        )));
     }
     let mut pngs: Vec<Vec<u8>> = Vec::with_capacity(n);
     for f in frames.chunks_exact(frame_bytes) {
@@ -126,19 +150,28 @@ pub fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), 
         png::ColorType::Rgb => data.to_vec(),
         png::ColorType::Rgba => data.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
         png::ColorType::Grayscale => data.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => data.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        png::ColorType::GrayscaleAlpha => {
+            data.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect()
+        }
         png::ColorType::Indexed => return Err("indexed PNG after expansion".into()),
     };
     Ok((rgb, w, h))
 }
 
 /// Writes named columns to a parquet file, with optional schema metadata.
-pub fn write_columns(path: &Path, cols: Vec<(String, ArrayRef)>, metadata: HashMap<String, String>) -> Result<()> {
-    let fields: Vec<Field> = cols.iter().map(|(n, a)| Field::new(n, a.data_type().clone(), true)).collect();
+pub fn write_columns(
+    path: &Path,
+    cols: Vec<(String, ArrayRef)>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let fields: Vec<Field> =
+        cols.iter().map(|(n, a)| Field::new(n, a.data_type().clone(), true)).collect();
     let schema = Arc::new(Schema::new_with_metadata(fields, metadata));
-    let batch = RecordBatch::try_new(schema.clone(), cols.into_iter().map(|(_, a)| a).collect()).map_err(|e| DataError::parquet(path, e))?;
+    let batch = RecordBatch::try_new(schema.clone(), cols.into_iter().map(|(_, a)| a).collect())
+        .map_err(|e| DataError::parquet(path, e))?;
     let file = File::create(path).map_err(|e| DataError::io(path, e))?;
-    let mut w = ArrowWriter::try_new(file, schema, Some(parquet_props())).map_err(|e| DataError::parquet(path, e))?;
+    let mut w = ArrowWriter::try_new(file, schema, Some(parquet_props()))
+        .map_err(|e| DataError::parquet(path, e))?;
     w.write(&batch).map_err(|e| DataError::parquet(path, e))?;
     let file = w.into_inner().map_err(|e| DataError::parquet(path, e))?;
     file.sync_all().map_err(|e| DataError::io(path, e))
@@ -169,7 +202,8 @@ pub fn write_tasks_parquet(path: &Path, tasks: &[String]) -> Result<()> {
 /// Reads every record batch of a parquet file.
 pub fn read_batches(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| DataError::parquet(path, format!("not a readable parquet file ({e})")))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DataError::parquet(path, format!("not a readable parquet file ({e})")))?;
     let schema = builder.schema().clone();
     let reader = builder.with_batch_size(8192).build().map_err(|e| DataError::parquet(path, e))?;
     let mut batches = Vec::new();
@@ -205,7 +239,9 @@ impl Column {
     /// Single-precision view of a column read as double precision (frame features).
     pub fn into_f32(self) -> Column {
         match self {
-            Column::F64(v) => Column::F32 { dim: 1, values: v.into_iter().map(|x| x as f32).collect() },
+            Column::F64(v) => {
+                Column::F32 { dim: 1, values: v.into_iter().map(|x| x as f32).collect() }
+            }
             other => other,
         }
     }
@@ -230,7 +266,9 @@ impl Column {
     /// Appends the rows of `other` (same type and width).
     pub fn append(&mut self, other: Column) -> std::result::Result<(), String> {
         match (self, other) {
-            (Column::F32 { dim, values }, Column::F32 { dim: d2, values: v2 }) if *dim == d2 => values.extend(v2),
+            (Column::F32 { dim, values }, Column::F32 { dim: d2, values: v2 }) if *dim == d2 => {
+                values.extend(v2)
+            }
             (Column::F64(a), Column::F64(b)) => a.extend(b),
             (Column::I64(a), Column::I64(b)) => a.extend(b),
             (Column::Bool(a), Column::Bool(b)) => a.extend(b),
@@ -246,21 +284,44 @@ impl Column {
 pub fn to_column(a: &dyn Array) -> Option<Column> {
     let f32s = |a: &dyn Array| -> Option<Vec<f32>> {
         match a.data_type() {
-            DataType::Float32 => Some(a.as_primitive::<Float32Type>().iter().map(|v| v.unwrap_or(f32::NAN)).collect()),
-            DataType::Float64 => Some(a.as_primitive::<Float64Type>().iter().map(|v| v.map(|x| x as f32).unwrap_or(f32::NAN)).collect()),
-            DataType::Int64 => Some(a.as_primitive::<Int64Type>().iter().map(|v| v.unwrap_or(0) as f32).collect()),
-            DataType::Int32 => Some(a.as_primitive::<Int32Type>().iter().map(|v| v.unwrap_or(0) as f32).collect()),
+            DataType::Float32 => Some(
+                a.as_primitive::<Float32Type>().iter().map(|v| v.unwrap_or(f32::NAN)).collect(),
+            ),
+            DataType::Float64 => Some(
+                a.as_primitive::<Float64Type>()
+                    .iter()
+                    .map(|v| v.map(|x| x as f32).unwrap_or(f32::NAN))
+                    .collect(),
+            ),
+            DataType::Int64 => {
+                Some(a.as_primitive::<Int64Type>().iter().map(|v| v.unwrap_or(0) as f32).collect())
+            }
+            DataType::Int32 => {
+                Some(a.as_primitive::<Int32Type>().iter().map(|v| v.unwrap_or(0) as f32).collect())
+            }
             _ => None,
         }
     };
     match a.data_type() {
         DataType::Float32 => Some(Column::F32 { dim: 1, values: f32s(a)? }),
-        DataType::Float64 => Some(Column::F64(a.as_primitive::<Float64Type>().iter().map(|v| v.unwrap_or(f64::NAN)).collect())),
-        DataType::Int64 => Some(Column::I64(a.as_primitive::<Int64Type>().iter().map(|v| v.unwrap_or(0)).collect())),
-        DataType::Int32 => Some(Column::I64(a.as_primitive::<Int32Type>().iter().map(|v| v.unwrap_or(0) as i64).collect())),
-        DataType::Boolean => Some(Column::Bool(a.as_boolean().iter().map(|v| v.unwrap_or(false)).collect())),
-        DataType::Utf8 => Some(Column::Str(a.as_string::<i32>().iter().map(|v| v.unwrap_or("").to_string()).collect())),
-        DataType::LargeUtf8 => Some(Column::Str(a.as_string::<i64>().iter().map(|v| v.unwrap_or("").to_string()).collect())),
+        DataType::Float64 => Some(Column::F64(
+            a.as_primitive::<Float64Type>().iter().map(|v| v.unwrap_or(f64::NAN)).collect(),
+        )),
+        DataType::Int64 => Some(Column::I64(
+            a.as_primitive::<Int64Type>().iter().map(|v| v.unwrap_or(0)).collect(),
+        )),
+        DataType::Int32 => Some(Column::I64(
+            a.as_primitive::<Int32Type>().iter().map(|v| v.unwrap_or(0) as i64).collect(),
+        )),
+        DataType::Boolean => {
+            Some(Column::Bool(a.as_boolean().iter().map(|v| v.unwrap_or(false)).collect()))
+        }
+        DataType::Utf8 => Some(Column::Str(
+            a.as_string::<i32>().iter().map(|v| v.unwrap_or("").to_string()).collect(),
+        )),
+        DataType::LargeUtf8 => Some(Column::Str(
+            a.as_string::<i64>().iter().map(|v| v.unwrap_or("").to_string()).collect(),
+        )),
         DataType::FixedSizeList(_, n) => {
             let l = a.as_fixed_size_list();
             let dim = *n as usize;
@@ -283,8 +344,16 @@ pub fn to_column(a: &dyn Array) -> Option<Column> {
             let s = a.as_struct();
             let bytes = s.column_by_name("bytes")?;
             let rows: Vec<Vec<u8>> = match bytes.data_type() {
-                DataType::Binary => bytes.as_binary::<i32>().iter().map(|b| b.unwrap_or_default().to_vec()).collect(),
-                DataType::LargeBinary => bytes.as_binary::<i64>().iter().map(|b| b.unwrap_or_default().to_vec()).collect(),
+                DataType::Binary => bytes
+                    .as_binary::<i32>()
+                    .iter()
+                    .map(|b| b.unwrap_or_default().to_vec())
+                    .collect(),
+                DataType::LargeBinary => bytes
+                    .as_binary::<i64>()
+                    .iter()
+                    .map(|b| b.unwrap_or_default().to_vec())
+                    .collect(),
                 _ => return None,
             };
             Some(Column::Image(rows))
@@ -296,7 +365,8 @@ pub fn to_column(a: &dyn Array) -> Option<Column> {
 /// Reads a parquet file into named columns (skipping types vip does not use, listed second).
 pub fn read_columns(path: &Path) -> Result<(Vec<(String, Column)>, Vec<String>)> {
     let (schema, batches) = read_batches(path)?;
-    let mut cols: Vec<(String, Option<Column>)> = schema.fields().iter().map(|f| (f.name().clone(), None)).collect();
+    let mut cols: Vec<(String, Option<Column>)> =
+        schema.fields().iter().map(|f| (f.name().clone(), None)).collect();
     let mut skipped = Vec::new();
     for batch in &batches {
         for (i, (name, slot)) in cols.iter_mut().enumerate() {
@@ -308,7 +378,9 @@ pub fn read_columns(path: &Path) -> Result<(Vec<(String, Column)>, Vec<String>)>
             };
             match slot {
                 None => *slot = Some(c),
-                Some(existing) => existing.append(c).map_err(|e| DataError::parquet(path, format!("column '{name}': {e}")))?,
+                Some(existing) => existing
+                    .append(c)
+                    .map_err(|e| DataError::parquet(path, format!("column '{name}': {e}")))?,
             }
         }
     }

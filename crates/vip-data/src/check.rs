@@ -28,12 +28,21 @@ fn problem(file: &Path, message: impl Into<String>) -> Problem {
 
 fn from_error(e: DataError) -> Problem {
     match &e {
-        DataError::Io { path, .. } | DataError::Parquet { path, .. } | DataError::Invalid { path, .. } | DataError::Video { path, .. } => {
+        DataError::Io { path, .. }
+        | DataError::Parquet { path, .. }
+        | DataError::Invalid { path, .. }
+        | DataError::Video { path, .. } => {
             let msg = e.to_string();
             let prefix = format!("{}: ", path.display());
-            Problem { file: path.display().to_string(), message: msg.strip_prefix(&prefix).unwrap_or(&msg).to_string() }
+            Problem {
+                file: path.display().to_string(),
+                message: msg.strip_prefix(&prefix).unwrap_or(&msg).to_string(),
+            }
         }
-        DataError::UnsupportedVersion { path, .. } => Problem { file: path.join("meta/info.json").display().to_string(), message: e.to_string() },
+        DataError::UnsupportedVersion { path, .. } => Problem {
+            file: path.join("meta/info.json").display().to_string(),
+            message: e.to_string(),
+        },
         _ => Problem { file: String::new(), message: e.to_string() },
     }
 }
@@ -55,7 +64,14 @@ pub fn check(root: &Path) -> Vec<Problem> {
     };
     if let Some(t) = &tasks {
         if t.len() != info.total_tasks {
-            problems.push(problem(&info_path, format!("total_tasks is {} but meta/tasks.parquet has {}", info.total_tasks, t.len())));
+            problems.push(problem(
+                &info_path,
+                format!(
+                    "total_tasks is {} but meta/tasks.parquet has {}",
+                    info.total_tasks,
+                    t.len()
+                ),
+            ));
         }
     }
     if !root.join("meta/stats.json").exists() {
@@ -71,16 +87,32 @@ pub fn check(root: &Path) -> Vec<Problem> {
         }
     };
     if episodes.len() != info.total_episodes {
-        problems.push(problem(&info_path, format!("total_episodes is {} but meta/episodes lists {}", info.total_episodes, episodes.len())));
+        problems.push(problem(
+            &info_path,
+            format!(
+                "total_episodes is {} but meta/episodes lists {}",
+                info.total_episodes,
+                episodes.len()
+            ),
+        ));
     }
     let frames: usize = episodes.iter().map(|e| e.length).sum();
     if frames != info.total_frames {
-        problems.push(problem(&info_path, format!("total_frames is {} but the episodes add up to {frames}", info.total_frames)));
+        problems.push(problem(
+            &info_path,
+            format!("total_frames is {} but the episodes add up to {frames}", info.total_frames),
+        ));
     }
     let mut expect_from = 0;
     for e in &episodes {
         if e.from_index != expect_from {
-            problems.push(problem(&root.join("meta/episodes"), format!("episode {} starts at index {} instead of {expect_from}", e.episode_index, e.from_index)));
+            problems.push(problem(
+                &root.join("meta/episodes"),
+                format!(
+                    "episode {} starts at index {} instead of {expect_from}",
+                    e.episode_index, e.from_index
+                ),
+            ));
         }
         expect_from = e.to_index;
     }
@@ -89,8 +121,15 @@ pub fn check(root: &Path) -> Vec<Problem> {
     problems
 }
 
-fn check_data_files(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], tasks: Option<&[String]>, problems: &mut Vec<Problem>) {
-    let files: BTreeSet<(usize, usize)> = episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
+fn check_data_files(
+    root: &Path,
+    info: &DatasetInfo,
+    episodes: &[EpisodeMeta],
+    tasks: Option<&[String]>,
+    problems: &mut Vec<Problem>,
+) {
+    let files: BTreeSet<(usize, usize)> =
+        episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
     let fps = info.fps as f64;
     for (chunk, file) in files {
         let path: PathBuf = root.join(info.data_file(chunk, file));
@@ -111,14 +150,21 @@ fn check_data_files(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], t
                 continue;
             }
             match get(name) {
-                None => problems.push(problem(&path, format!("feature '{name}' from info.json has no column"))),
-                Some(Column::F32 { dim, .. }) if *dim != spec.numel() => {
-                    problems.push(problem(&path, format!("feature '{name}' has {dim} values per frame, info.json says shape {:?}", spec.shape)))
-                }
+                None => problems
+                    .push(problem(&path, format!("feature '{name}' from info.json has no column"))),
+                Some(Column::F32 { dim, .. }) if *dim != spec.numel() => problems.push(problem(
+                    &path,
+                    format!(
+                        "feature '{name}' has {dim} values per frame, info.json says shape {:?}",
+                        spec.shape
+                    ),
+                )),
                 _ => {}
             }
         }
-        let (Some(Column::I64(index)), Some(Column::I64(ep_col))) = (get("index"), get("episode_index")) else {
+        let (Some(Column::I64(index)), Some(Column::I64(ep_col))) =
+            (get("index"), get("episode_index"))
+        else {
             problems.push(problem(&path, "missing int64 'index' or 'episode_index' column"));
             continue;
         };
@@ -132,7 +178,10 @@ fn check_data_files(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], t
         };
         if let (Some(Column::I64(ti)), Some(t)) = (get("task_index"), tasks) {
             if let Some(bad) = ti.iter().find(|&&v| v < 0 || v as usize >= t.len()) {
-                problems.push(problem(&path, format!("task_index {bad} is not in meta/tasks.parquet ({} tasks)", t.len())));
+                problems.push(problem(
+                    &path,
+                    format!("task_index {bad} is not in meta/tasks.parquet ({} tasks)", t.len()),
+                ));
             }
         }
         let mut rows_of: std::collections::BTreeMap<i64, Vec<usize>> = Default::default();
@@ -142,17 +191,36 @@ fn check_data_files(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], t
         for e in episodes.iter().filter(|e| (e.data_chunk, e.data_file) == (chunk, file)) {
             let rows = rows_of.remove(&e.episode_index).unwrap_or_default();
             if rows.len() != e.length {
-                problems.push(problem(&path, format!("episode {} has {} rows, meta/episodes says {}", e.episode_index, rows.len(), e.length)));
+                problems.push(problem(
+                    &path,
+                    format!(
+                        "episode {} has {} rows, meta/episodes says {}",
+                        e.episode_index,
+                        rows.len(),
+                        e.length
+                    ),
+                ));
                 continue;
             }
             for (k, &r) in rows.iter().enumerate() {
                 if index[r] != (e.from_index + k) as i64 {
-                    problems.push(problem(&path, format!("episode {} row {k}: index {} should be {}", e.episode_index, index[r], e.from_index + k)));
+                    problems.push(problem(
+                        &path,
+                        format!(
+                            "episode {} row {k}: index {} should be {}",
+                            e.episode_index,
+                            index[r],
+                            e.from_index + k
+                        ),
+                    ));
                     break;
                 }
                 if let Some(fi) = frame_index {
                     if fi[r] != k as i64 {
-                        problems.push(problem(&path, format!("episode {} row {k}: frame_index {}", e.episode_index, fi[r])));
+                        problems.push(problem(
+                            &path,
+                            format!("episode {} row {k}: frame_index {}", e.episode_index, fi[r]),
+                        ));
                         break;
                     }
                 }
@@ -160,23 +228,55 @@ fn check_data_files(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], t
             if let Some(ts) = timestamps {
                 let t: Vec<f64> = rows.iter().map(|&r| ts[r] as f64).collect();
                 if let Some(k) = t.windows(2).position(|w| w[1] <= w[0]) {
-                    problems.push(problem(&path, format!("episode {}: timestamps are not increasing at frame {} ({} then {})", e.episode_index, k + 1, t[k], t[k + 1])));
-                } else if let Some(k) = t.iter().enumerate().position(|(k, &v)| (v - k as f64 / fps).abs() > TIMESTAMP_TOLERANCE_S + 1e-6) {
-                    problems.push(problem(&path, format!("episode {}: frame {k} has timestamp {} but {} fps puts it at {}", e.episode_index, t[k], fps, k as f64 / fps)));
+                    problems.push(problem(
+                        &path,
+                        format!(
+                            "episode {}: timestamps are not increasing at frame {} ({} then {})",
+                            e.episode_index,
+                            k + 1,
+                            t[k],
+                            t[k + 1]
+                        ),
+                    ));
+                } else if let Some(k) = t
+                    .iter()
+                    .enumerate()
+                    .position(|(k, &v)| (v - k as f64 / fps).abs() > TIMESTAMP_TOLERANCE_S + 1e-6)
+                {
+                    problems.push(problem(
+                        &path,
+                        format!(
+                            "episode {}: frame {k} has timestamp {} but {} fps puts it at {}",
+                            e.episode_index,
+                            t[k],
+                            fps,
+                            k as f64 / fps
+                        ),
+                    ));
                 }
             }
         }
     }
 }
 
-fn check_videos(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], problems: &mut Vec<Problem>) {
-    let cams: Vec<(String, Vec<usize>)> =
-        info.features.iter().filter(|(_, f)| f.dtype == "video").map(|(n, f)| (n.to_string(), f.shape.clone())).collect();
+fn check_videos(
+    root: &Path,
+    info: &DatasetInfo,
+    episodes: &[EpisodeMeta],
+    problems: &mut Vec<Problem>,
+) {
+    let cams: Vec<(String, Vec<usize>)> = info
+        .features
+        .iter()
+        .filter(|(_, f)| f.dtype == "video")
+        .map(|(n, f)| (n.to_string(), f.shape.clone()))
+        .collect();
     if cams.is_empty() {
         return;
     }
     let Some(template) = &info.video_path else {
-        problems.push(problem(&root.join("meta/info.json"), "video features but video_path is null"));
+        problems
+            .push(problem(&root.join("meta/info.json"), "video features but video_path is null"));
         return;
     };
     let fps = info.fps as f64;
@@ -184,12 +284,18 @@ fn check_videos(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], probl
         let mut files: Vec<((usize, usize), f64)> = Vec::new();
         for e in episodes {
             match e.videos.get(&key) {
-                None => problems.push(problem(&root.join("meta/episodes"), format!("episode {} has no entry for video '{key}'", e.episode_index))),
+                None => problems.push(problem(
+                    &root.join("meta/episodes"),
+                    format!("episode {} has no entry for video '{key}'", e.episode_index),
+                )),
                 Some(v) => {
                     if ((v.to_timestamp - v.from_timestamp) * fps - e.length as f64).abs() > 0.5 {
                         problems.push(problem(
                             &root.join("meta/episodes"),
-                            format!("episode {} '{key}': {}..{} s does not hold its {} frames", e.episode_index, v.from_timestamp, v.to_timestamp, e.length),
+                            format!(
+                                "episode {} '{key}': {}..{} s does not hold its {} frames",
+                                e.episode_index, v.from_timestamp, v.to_timestamp, e.length
+                            ),
                         ));
                     }
                     match files.iter_mut().find(|f| f.0 == (v.chunk, v.file)) {
@@ -206,10 +312,19 @@ fn check_videos(root: &Path, info: &DatasetInfo, episodes: &[EpisodeMeta], probl
                 Ok(p) => {
                     let need = (end * fps).round() as usize;
                     if p.frames < need {
-                        problems.push(problem(&path, format!("{} frames, but the episodes need {need}", p.frames)));
+                        problems.push(problem(
+                            &path,
+                            format!("{} frames, but the episodes need {need}", p.frames),
+                        ));
                     }
                     if shape.len() == 3 && (p.height != shape[0] || p.width != shape[1]) {
-                        problems.push(problem(&path, format!("{}x{} video, info.json says {}x{}", p.width, p.height, shape[1], shape[0])));
+                        problems.push(problem(
+                            &path,
+                            format!(
+                                "{}x{} video, info.json says {}x{}",
+                                p.width, p.height, shape[1], shape[0]
+                            ),
+                        ));
                     }
                 }
             }

@@ -29,7 +29,8 @@ use crate::info::{FeatureSpec, Features};
 use crate::writer::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
 
 /// Names of the joint-state dimensions.
-pub const STATE_NAMES: [&str; 8] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7", "gripper"];
+pub const STATE_NAMES: [&str; 8] =
+    ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7", "gripper"];
 /// Names of an end-effector pose.
 pub const EE_POSE_NAMES: [&str; 7] = ["x", "y", "z", "qw", "qx", "qy", "qz"];
 /// Names of an end-effector action.
@@ -93,14 +94,30 @@ pub fn sim_features(width: usize, height: usize) -> Features {
     f.insert("observation.ee_pose", FeatureSpec::vector(&EE_POSE_NAMES));
     f.insert("action", FeatureSpec::vector(&EE_ACTION_NAMES));
     f.insert("action.joint", FeatureSpec::vector(&STATE_NAMES));
-    let bbox_names: Vec<String> = CAMERA_NAMES.iter().flat_map(|c| ["x1", "y1", "x2", "y2"].map(|k| format!("{c}.{k}"))).collect();
-    f.insert("sim.target_bbox", FeatureSpec::vector(&bbox_names.iter().map(String::as_str).collect::<Vec<_>>()));
+    let bbox_names: Vec<String> = CAMERA_NAMES
+        .iter()
+        .flat_map(|c| ["x1", "y1", "x2", "y2"].map(|k| format!("{c}.{k}")))
+        .collect();
+    f.insert(
+        "sim.target_bbox",
+        FeatureSpec::vector(&bbox_names.iter().map(String::as_str).collect::<Vec<_>>()),
+    );
     f.insert("sim.stage", FeatureSpec::scalar("int64"));
     f.insert("sim.target_object", FeatureSpec::scalar("int64"));
-    let pose_names: Vec<String> = BoxColor::ALL.iter().flat_map(|c| EE_POSE_NAMES.map(|k| format!("{}.{k}", c.name()))).collect();
-    f.insert("sim.object_poses", FeatureSpec::vector(&pose_names.iter().map(String::as_str).collect::<Vec<_>>()));
-    let cam_names: Vec<String> = CAMERA_NAMES.iter().flat_map(|c| EE_POSE_NAMES.map(|k| format!("{c}.{k}"))).collect();
-    f.insert("sim.camera_poses", FeatureSpec::vector(&cam_names.iter().map(String::as_str).collect::<Vec<_>>()));
+    let pose_names: Vec<String> = BoxColor::ALL
+        .iter()
+        .flat_map(|c| EE_POSE_NAMES.map(|k| format!("{}.{k}", c.name())))
+        .collect();
+    f.insert(
+        "sim.object_poses",
+        FeatureSpec::vector(&pose_names.iter().map(String::as_str).collect::<Vec<_>>()),
+    );
+    let cam_names: Vec<String> =
+        CAMERA_NAMES.iter().flat_map(|c| EE_POSE_NAMES.map(|k| format!("{c}.{k}"))).collect();
+    f.insert(
+        "sim.camera_poses",
+        FeatureSpec::vector(&cam_names.iter().map(String::as_str).collect::<Vec<_>>()),
+    );
     f.insert("next.reward", FeatureSpec::scalar("float32"));
     f.insert("next.success", FeatureSpec::scalar("bool"));
     f.insert("next.done", FeatureSpec::scalar("bool"));
@@ -152,19 +169,37 @@ pub fn state_feature(s: &vip_sim::env::RobotState, key: &str) -> Option<Vec<f32>
 /// Normalised box `x1, y1, x2, y2` of cube `target` in each camera image (from its
 /// segmentation; `-1`s where it is not visible or the image has no segmentation), as
 /// `sim.target_bbox` stores them.
-pub fn target_boxes(env: &TabletopEnv, cameras: &[vip_sim::camera::CameraImage], w: usize, h: usize, target: BoxColor) -> Vec<[f32; 4]> {
+pub fn target_boxes(
+    env: &TabletopEnv,
+    cameras: &[vip_sim::camera::CameraImage],
+    w: usize,
+    h: usize,
+    target: BoxColor,
+) -> Vec<[f32; 4]> {
     let body = env.cube_body_id(target).map(|b| b as i32);
     cameras
         .iter()
-        .map(|cam| match cam.segmentation.as_ref().zip(body).and_then(|(seg, b)| body_bbox(seg, w, b)) {
-            Some([x1, y1, x2, y2]) => [x1 as f32 / w as f32, y1 as f32 / h as f32, x2 as f32 / w as f32, y2 as f32 / h as f32],
-            None => [-1.0; 4],
+        .map(|cam| {
+            match cam.segmentation.as_ref().zip(body).and_then(|(seg, b)| body_bbox(seg, w, b)) {
+                Some([x1, y1, x2, y2]) => [
+                    x1 as f32 / w as f32,
+                    y1 as f32 / h as f32,
+                    x2 as f32 / w as f32,
+                    y2 as f32 / h as f32,
+                ],
+                None => [-1.0; 4],
+            }
         })
         .collect()
 }
 
 /// Runs one expert episode with cameras, returning its record and whether it succeeded.
-fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64, tail_steps: usize) -> Result<(EpisodeRecord, bool)> {
+fn record_episode(
+    env: &mut TabletopEnv,
+    rig: &mut CameraRig,
+    seed: u64,
+    tail_steps: usize,
+) -> Result<(EpisodeRecord, bool)> {
     let layout = env.reset(seed);
     let mut expert = Expert::new(env, seed);
     let (w, h) = (rig.width(), rig.height());
@@ -193,13 +228,17 @@ fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64, tail_st
         let bbox: Vec<f32> = target_boxes(env, &frames.cameras, w, h, target).concat();
         rec.push("sim.target_bbox", &bbox);
         rec.ints.entry("sim.stage").or_default().push(stage as i64);
-        rec.ints.entry("sim.target_object").or_default().push(BoxColor::ALL.iter().position(|c| *c == target).unwrap_or(0) as i64);
+        rec.ints
+            .entry("sim.target_object")
+            .or_default()
+            .push(BoxColor::ALL.iter().position(|c| *c == target).unwrap_or(0) as i64);
         let mut poses = vec![0.0f32; BoxColor::ALL.len() * 7];
         for (k, c) in BoxColor::ALL.iter().enumerate() {
             if env.cube_body_id(*c).is_some() {
                 let p = env.cube_pos(*c);
                 let q = env.cube_quat(*c);
-                poses[k * 7..k * 7 + 7].copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]].map(|v| v as f32));
+                poses[k * 7..k * 7 + 7]
+                    .copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]].map(|v| v as f32));
             }
         }
         rec.push("sim.object_poses", &poses);
@@ -207,11 +246,15 @@ fn record_episode(env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64, tail_st
         for ci in 0..CAMERA_NAMES.len() {
             let m = vip_sim::camera::camera_model(env, ci, w, h);
             let q = quat_from_xmat(&m.rotation);
-            cams.extend([m.position[0], m.position[1], m.position[2], q.w, q.i, q.j, q.k].map(|v| v as f32));
+            cams.extend(
+                [m.position[0], m.position[1], m.position[2], q.w, q.i, q.j, q.k].map(|v| v as f32),
+            );
         }
         rec.push("sim.camera_poses", &cams);
         // Action executed from t, and its result.
-        let Action::EndEffector { pos, quat, gripper } = action else { unreachable!("the expert commands the end effector") };
+        let Action::EndEffector { pos, quat, gripper } = action else {
+            unreachable!("the expert commands the end effector")
+        };
         let mut a = f32s(&pos);
         a.extend(f32s(&quat));
         a.push(gripper as f32);
@@ -251,9 +294,13 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         return Err(DataError::Usage("--episodes must be at least 1".into()));
     }
     if !(cfg.tail_seconds.is_finite() && cfg.tail_seconds >= 0.0) {
-        return Err(DataError::Usage(format!("--tail-seconds must be a number of seconds, 0 or more (got {})", cfg.tail_seconds)));
+        return Err(DataError::Usage(format!(
+            "--tail-seconds must be a number of seconds, 0 or more (got {})",
+            cfg.tail_seconds
+        )));
     }
-    let mut options = WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
+    let mut options =
+        WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
     options.extra_info.insert(crate::info::SIM_TASK_KEY.into(), cfg.task.name().into());
     let mut writer = DatasetWriter::create(&cfg.out, options)?;
     let workers = cfg.workers.clamp(1, cfg.episodes);
@@ -266,7 +313,12 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         handles.push(std::thread::spawn(move || {
             let setup = || -> Result<(TabletopEnv, CameraRig)> {
                 let mut env = TabletopEnv::with_offscreen(cfg.task, (w.max(640), h.max(480)))?;
-                let rig = CameraRig::new(&mut env, w, h, RenderOptions { depth: false, segmentation: true })?;
+                let rig = CameraRig::new(
+                    &mut env,
+                    w,
+                    h,
+                    RenderOptions { depth: false, segmentation: true },
+                )?;
                 Ok((env, rig))
             };
             let (mut env, mut rig) = match setup() {
@@ -281,7 +333,13 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
                 if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
                     break;
                 }
-                let r = record_episode(&mut env, &mut rig, cfg.seed + k as u64, (cfg.tail_seconds * CONTROL_HZ).round() as usize).map(|(rec, ok)| (k, rec, ok));
+                let r = record_episode(
+                    &mut env,
+                    &mut rig,
+                    cfg.seed + k as u64,
+                    (cfg.tail_seconds * CONTROL_HZ).round() as usize,
+                )
+                .map(|(rec, ok)| (k, rec, ok));
                 if tx.send(r).is_err() {
                     break;
                 }
@@ -325,7 +383,9 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
     result?;
     let episodes = writer.num_episodes();
     if episodes == 0 {
-        return Err(DataError::Usage(format!("every expert episode failed (seeds {failed:?}); nothing written")));
+        return Err(DataError::Usage(format!(
+            "every expert episode failed (seeds {failed:?}); nothing written"
+        )));
     }
     let root = writer.finish()?;
     Ok(CollectSummary {

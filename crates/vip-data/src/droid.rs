@@ -12,7 +12,11 @@ use crate::reader::LeRobotDataset;
 use crate::window::WindowConfig;
 
 /// DROID's camera features, in vip's camera order (front, left, hand).
-pub const DROID_CAMERAS: [&str; 3] = ["observation.images.exterior_1_left", "observation.images.exterior_2_left", "observation.images.wrist_left"];
+pub const DROID_CAMERAS: [&str; 3] = [
+    "observation.images.exterior_1_left",
+    "observation.images.exterior_2_left",
+    "observation.images.wrist_left",
+];
 /// vip camera roles of [`DROID_CAMERAS`].
 pub const DROID_CAMERA_ROLES: [&str; 3] = ["front", "left", "hand"];
 /// DROID's per-frame success flag.
@@ -28,9 +32,18 @@ pub fn is_droid(info: &DatasetInfo) -> bool {
 /// Positions (in `ds.episodes`) of the successful episodes.
 pub fn successful_episodes(ds: &LeRobotDataset) -> Result<Vec<usize>> {
     let flags = ds.flags(SUCCESS_FLAG).ok_or_else(|| {
-        DataError::invalid(&ds.root.join("meta/info.json"), format!("no bool feature '{SUCCESS_FLAG}': is this DROID in LeRobot format?"))
+        DataError::invalid(
+            &ds.root.join("meta/info.json"),
+            format!("no bool feature '{SUCCESS_FLAG}': is this DROID in LeRobot format?"),
+        )
     })?;
-    Ok(ds.episodes.iter().enumerate().filter(|(_, e)| e.length > 0 && flags[e.from_index]).map(|(i, _)| i).collect())
+    Ok(ds
+        .episodes
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.length > 0 && flags[e.from_index])
+        .map(|(i, _)| i)
+        .collect())
 }
 
 /// All rows of the given episode positions.
@@ -40,7 +53,12 @@ pub fn rows_of(ds: &LeRobotDataset, episodes: &[usize]) -> Vec<usize> {
 
 /// Window settings for DROID: joint state in, joint targets out, future frame 1 s ahead.
 pub fn window_config() -> WindowConfig {
-    WindowConfig { future_offset: DROID_FPS as usize, state_keys: vec!["observation.state".into()], action_key: "action".into(), ..WindowConfig::default() }
+    WindowConfig {
+        future_offset: DROID_FPS as usize,
+        state_keys: vec!["observation.state".into()],
+        action_key: "action".into(),
+        ..WindowConfig::default()
+    }
 }
 
 /// The features of the DROID schema that vip reads (cameras at `height` x `width`),
@@ -50,9 +68,13 @@ pub fn droid_features(height: usize, width: usize) -> Features {
     for c in DROID_CAMERAS {
         f.insert(c, FeatureSpec::video(height, width, DROID_FPS, "av1"));
     }
-    let joints = ["joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6", "gripper"];
+    let joints =
+        ["joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6", "gripper"];
     f.insert("observation.state", FeatureSpec::vector(&joints));
-    f.insert("observation.state.cartesian_position", FeatureSpec::vector(&["x", "y", "z", "roll", "pitch", "yaw"]));
+    f.insert(
+        "observation.state.cartesian_position",
+        FeatureSpec::vector(&["x", "y", "z", "roll", "pitch", "yaw"]),
+    );
     f.insert("action", FeatureSpec::vector(&joints));
     f.insert(SUCCESS_FLAG, FeatureSpec::scalar("bool"));
     f.insert("language_instruction", FeatureSpec::scalar("string"));

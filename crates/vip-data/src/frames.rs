@@ -56,15 +56,30 @@ pub struct FrameStore {
 
 impl FrameStore {
     /// Decodes (or maps from `cache_dir`) every frame of `cameras` at `width` x `height`.
-    pub fn build(ds: &LeRobotDataset, cameras: &[String], width: usize, height: usize, cache_dir: Option<&Path>) -> Result<Self> {
+    pub fn build(
+        ds: &LeRobotDataset,
+        cameras: &[String],
+        width: usize,
+        height: usize,
+        cache_dir: Option<&Path>,
+    ) -> Result<Self> {
         let mut data = Vec::with_capacity(cameras.len());
         let mut decoded = 0;
         for key in cameras {
-            let spec = ds.info.features.get(key).ok_or_else(|| DataError::Usage(format!("camera '{key}' is not a feature of {}", ds.root.display())))?;
+            let spec = ds.info.features.get(key).ok_or_else(|| {
+                DataError::Usage(format!(
+                    "camera '{key}' is not a feature of {}",
+                    ds.root.display()
+                ))
+            })?;
             let (cam, n) = match spec.dtype.as_str() {
                 "video" => video_camera(ds, key, width, height, cache_dir)?,
                 "image" => (image_camera(ds, key, width, height)?, ds.num_frames()),
-                other => return Err(DataError::Usage(format!("feature '{key}' is a {other}, not a camera"))),
+                other => {
+                    return Err(DataError::Usage(format!(
+                        "feature '{key}' is a {other}, not a camera"
+                    )))
+                }
             };
             decoded += n;
             data.push(cam);
@@ -86,13 +101,25 @@ impl FrameStore {
     }
 }
 
-fn image_camera(ds: &LeRobotDataset, key: &str, width: usize, height: usize) -> Result<CameraFrames> {
-    let images = ds.images(key).ok_or_else(|| DataError::invalid(&ds.root.join("data"), format!("image camera '{key}' has no column in the data files")))?;
+fn image_camera(
+    ds: &LeRobotDataset,
+    key: &str,
+    width: usize,
+    height: usize,
+) -> Result<CameraFrames> {
+    let images = ds.images(key).ok_or_else(|| {
+        DataError::invalid(
+            &ds.root.join("data"),
+            format!("image camera '{key}' has no column in the data files"),
+        )
+    })?;
     let frames: Vec<Vec<u8>> = images
         .par_iter()
         .enumerate()
         .map(|(row, bytes)| {
-            let (rgb, w, h) = decode_png(bytes).map_err(|e| DataError::invalid(&ds.root.join("data"), format!("camera '{key}' row {row}: {e}")))?;
+            let (rgb, w, h) = decode_png(bytes).map_err(|e| {
+                DataError::invalid(&ds.root.join("data"), format!("camera '{key}' row {row}: {e}"))
+            })?;
             Ok(resize_rgb(&rgb, w, h, width, height))
         })
         .collect::<Result<_>>()?;
@@ -100,16 +127,30 @@ fn image_camera(ds: &LeRobotDataset, key: &str, width: usize, height: usize) -> 
     for f in &frames {
         all.extend_from_slice(f);
     }
-    Ok(CameraFrames { files: vec![FrameBuf::Owned(all)], loc: (0..images.len() as u32).map(|r| (0, r)).collect() })
+    Ok(CameraFrames {
+        files: vec![FrameBuf::Owned(all)],
+        loc: (0..images.len() as u32).map(|r| (0, r)).collect(),
+    })
 }
 
-fn video_camera(ds: &LeRobotDataset, key: &str, width: usize, height: usize, cache_dir: Option<&Path>) -> Result<(CameraFrames, usize)> {
-    let template = ds.info.video_path.clone().ok_or_else(|| DataError::invalid(&ds.root.join("meta/info.json"), "video features but video_path is null"))?;
+fn video_camera(
+    ds: &LeRobotDataset,
+    key: &str,
+    width: usize,
+    height: usize,
+    cache_dir: Option<&Path>,
+) -> Result<(CameraFrames, usize)> {
+    let template = ds.info.video_path.clone().ok_or_else(|| {
+        DataError::invalid(&ds.root.join("meta/info.json"), "video features but video_path is null")
+    })?;
     // Distinct files of this camera, in order.
     let mut files: BTreeMap<(usize, usize), u32> = BTreeMap::new();
     for e in &ds.episodes {
         let r = e.videos.get(key).ok_or_else(|| {
-            DataError::invalid(&ds.root.join("meta/episodes"), format!("episode {} has no video entry for '{key}'", e.episode_index))
+            DataError::invalid(
+                &ds.root.join("meta/episodes"),
+                format!("episode {} has no video entry for '{key}'", e.episode_index),
+            )
         })?;
         let next = files.len() as u32;
         files.entry((r.chunk, r.file)).or_insert(next);
@@ -146,7 +187,15 @@ fn video_camera(ds: &LeRobotDataset, key: &str, width: usize, height: usize, cac
 }
 
 /// Decodes one video (or maps its cached decode): (frames, frame count, frames decoded now).
-fn load_video(src: &Path, key: &str, chunk: usize, file: usize, width: usize, height: usize, cache_dir: Option<&Path>) -> Result<(FrameBuf, usize, usize)> {
+fn load_video(
+    src: &Path,
+    key: &str,
+    chunk: usize,
+    file: usize,
+    width: usize,
+    height: usize,
+    cache_dir: Option<&Path>,
+) -> Result<(FrameBuf, usize, usize)> {
     let frame_bytes = width * height * 3;
     let Some(dir) = cache_dir else {
         let mut buf = Vec::new();
@@ -156,13 +205,21 @@ fn load_video(src: &Path, key: &str, chunk: usize, file: usize, width: usize, he
         })?;
         return Ok((FrameBuf::Owned(buf), n, n));
     };
-    let meta = std::fs::metadata(src).map_err(|e| DataError::Video { path: src.to_path_buf(), msg: format!("video file is missing ({e})") })?;
+    let meta = std::fs::metadata(src).map_err(|e| DataError::Video {
+        path: src.to_path_buf(),
+        msg: format!("video file is missing ({e})"),
+    })?;
     let stamp = format!(
         "{}:{}",
         meta.len(),
-        meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map(|d| d.as_nanos()).unwrap_or(0)
+        meta.modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map(|d| d.as_nanos())
+            .unwrap_or(0)
     );
-    let base: PathBuf = dir.join(key).join(format!("chunk-{chunk:03}-file-{file:03}.{width}x{height}"));
+    let base: PathBuf =
+        dir.join(key).join(format!("chunk-{chunk:03}-file-{file:03}.{width}x{height}"));
     let raw = base.with_extension(format!("{width}x{height}.rgb"));
     let sidecar = base.with_extension(format!("{width}x{height}.json"));
     if let (Ok(text), Ok(m)) = (std::fs::read_to_string(&sidecar), std::fs::metadata(&raw)) {
@@ -176,15 +233,22 @@ fn load_video(src: &Path, key: &str, chunk: usize, file: usize, width: usize, he
             }
         }
     }
-    std::fs::create_dir_all(raw.parent().expect("cache folder")).map_err(|e| DataError::io(&raw, e))?;
+    std::fs::create_dir_all(raw.parent().expect("cache folder"))
+        .map_err(|e| DataError::io(&raw, e))?;
     let tmp = raw.with_extension(format!("partial.{}", std::process::id()));
     let mut out = BufWriter::new(std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?);
-    let n = decode_frames(src, width, height, |f| out.write_all(f).map_err(|e| DataError::io(&tmp, e)))?;
+    let n = decode_frames(src, width, height, |f| {
+        out.write_all(f).map_err(|e| DataError::io(&tmp, e))
+    })?;
     out.flush().map_err(|e| DataError::io(&tmp, e))?;
     drop(out);
     std::fs::rename(&tmp, &raw).map_err(|e| DataError::io(&raw, e))?;
-    std::fs::write(&sidecar, serde_json::json!({"source": stamp, "frames": n, "width": width, "height": height}).to_string())
-        .map_err(|e| DataError::io(&sidecar, e))?;
+    std::fs::write(
+        &sidecar,
+        serde_json::json!({"source": stamp, "frames": n, "width": width, "height": height})
+            .to_string(),
+    )
+    .map_err(|e| DataError::io(&sidecar, e))?;
     let f = std::fs::File::open(&raw).map_err(|e| DataError::io(&raw, e))?;
     // SAFETY: as above.
     let map = unsafe { Mmap::map(&f) }.map_err(|e| DataError::io(&raw, e))?;

@@ -14,7 +14,8 @@ pub const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.
 /// Default file-path template of videos.
 pub const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 /// Path of the episodes metadata files (chunk/file templated like data).
-pub const EPISODES_PATH: &str = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+pub const EPISODES_PATH: &str =
+    "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 /// LeRobot's default: files per chunk folder.
 pub const DEFAULT_CHUNK_SIZE: usize = 1000;
 /// LeRobot's default: largest data parquet file before starting a new one (MB).
@@ -41,7 +42,12 @@ pub struct FeatureSpec {
 impl FeatureSpec {
     /// A float32 vector feature with named dimensions.
     pub fn vector(names: &[&str]) -> Self {
-        Self { dtype: "float32".into(), shape: vec![names.len()], names: Value::from(names.to_vec()), extra: Map::new() }
+        Self {
+            dtype: "float32".into(),
+            shape: vec![names.len()],
+            names: Value::from(names.to_vec()),
+            extra: Map::new(),
+        }
     }
 
     /// A scalar feature of `dtype`.
@@ -60,12 +66,22 @@ impl FeatureSpec {
                 "video.channels": 3, "has_audio": false
             }),
         );
-        Self { dtype: "video".into(), shape: vec![height, width, 3], names: serde_json::json!(["height", "width", "channels"]), extra }
+        Self {
+            dtype: "video".into(),
+            shape: vec![height, width, 3],
+            names: serde_json::json!(["height", "width", "channels"]),
+            extra,
+        }
     }
 
     /// A camera stored as PNG bytes in the parquet (`[H, W, 3]`).
     pub fn image(height: usize, width: usize) -> Self {
-        Self { dtype: "image".into(), shape: vec![height, width, 3], names: serde_json::json!(["height", "width", "channels"]), extra: Map::new() }
+        Self {
+            dtype: "image".into(),
+            shape: vec![height, width, 3],
+            names: serde_json::json!(["height", "width", "channels"]),
+            extra: Map::new(),
+        }
     }
 
     /// Is this a camera (video or image)?
@@ -124,7 +140,8 @@ impl<'de> Deserialize<'de> for Features {
         let map = Map::<String, Value>::deserialize(d)?;
         let mut out = Vec::with_capacity(map.len());
         for (k, v) in map {
-            let spec: FeatureSpec = serde_json::from_value(v).map_err(|e| serde::de::Error::custom(format!("feature '{k}': {e}")))?;
+            let spec: FeatureSpec = serde_json::from_value(v)
+                .map_err(|e| serde::de::Error::custom(format!("feature '{k}': {e}")))?;
             out.push((k, spec));
         }
         Ok(Features(out))
@@ -195,12 +212,15 @@ impl DatasetInfo {
                 DataError::io(&path, e)
             }
         })?;
-        let raw: Value = serde_json::from_str(&text).map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
-        let version = raw.get("codebase_version").and_then(Value::as_str).unwrap_or("unknown").to_string();
+        let raw: Value = serde_json::from_str(&text)
+            .map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
+        let version =
+            raw.get("codebase_version").and_then(Value::as_str).unwrap_or("unknown").to_string();
         if version != CODEBASE_VERSION {
             return Err(DataError::UnsupportedVersion { path: root.to_path_buf(), version });
         }
-        let info: DatasetInfo = serde_json::from_value(raw).map_err(|e| DataError::invalid(&path, e.to_string()))?;
+        let info: DatasetInfo =
+            serde_json::from_value(raw).map_err(|e| DataError::invalid(&path, e.to_string()))?;
         if info.fps == 0 {
             return Err(DataError::invalid(&path, "fps must be positive"));
         }
@@ -225,7 +245,10 @@ pub fn fill_template(template: &str, video_key: &str, chunk: usize, file: usize)
         while let Some(start) = out.find(&format!("{{{name}")) {
             let Some(len) = out[start..].find('}') else { break };
             let spec = &out[start + 1..start + len];
-            let width: usize = spec.split_once(":0").and_then(|(_, w)| w.trim_end_matches('d').parse().ok()).unwrap_or(0);
+            let width: usize = spec
+                .split_once(":0")
+                .and_then(|(_, w)| w.trim_end_matches('d').parse().ok())
+                .unwrap_or(0);
             out.replace_range(start..start + len + 1, &format!("{value:0width$}"));
         }
     }

@@ -65,7 +65,13 @@ pub struct BatchLoader {
 }
 
 /// Rows of batch `k`: consecutive items of the seeded epoch permutations of `rows`.
-pub fn batch_rows(rows: &[usize], batch_size: usize, seed: u64, k: usize, cache: &mut Option<(usize, Vec<usize>)>) -> Vec<usize> {
+pub fn batch_rows(
+    rows: &[usize],
+    batch_size: usize,
+    seed: u64,
+    k: usize,
+    cache: &mut Option<(usize, Vec<usize>)>,
+) -> Vec<usize> {
     let n = rows.len();
     let mut out = Vec::with_capacity(batch_size);
     for i in 0..batch_size {
@@ -73,7 +79,9 @@ pub fn batch_rows(rows: &[usize], batch_size: usize, seed: u64, k: usize, cache:
         let epoch = flat / n;
         if cache.as_ref().map(|c| c.0) != Some(epoch) {
             let mut perm = rows.to_vec();
-            perm.shuffle(&mut ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9).wrapping_add(epoch as u64)));
+            perm.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                seed.wrapping_mul(0x9E37_79B9).wrapping_add(epoch as u64),
+            ));
             *cache = Some((epoch, perm));
         }
         out.push(cache.as_ref().expect("set above").1[flat % n]);
@@ -82,7 +90,12 @@ pub fn batch_rows(rows: &[usize], batch_size: usize, seed: u64, k: usize, cache:
 }
 
 /// Gathers one batch.
-pub fn assemble(sampler: &WindowSampler, frames: &FrameStore, rows: Vec<usize>, future_frames: bool) -> Batch {
+pub fn assemble(
+    sampler: &WindowSampler,
+    frames: &FrameStore,
+    rows: Vec<usize>,
+    future_frames: bool,
+) -> Batch {
     let nc = frames.cameras.len();
     let fb = frames.frame_bytes();
     let mut b = Batch {
@@ -115,9 +128,17 @@ pub fn assemble(sampler: &WindowSampler, frames: &FrameStore, rows: Vec<usize>, 
 
 impl BatchLoader {
     /// Starts the workers over `rows` (the usable training rows of `ds`).
-    pub fn new(ds: Arc<LeRobotDataset>, frames: Arc<FrameStore>, window: WindowConfig, rows: Vec<usize>, cfg: LoaderConfig) -> Result<Self> {
+    pub fn new(
+        ds: Arc<LeRobotDataset>,
+        frames: Arc<FrameStore>,
+        window: WindowConfig,
+        rows: Vec<usize>,
+        cfg: LoaderConfig,
+    ) -> Result<Self> {
         if rows.is_empty() || cfg.batch_size == 0 {
-            return Err(DataError::Usage("the loader needs at least one row and a positive batch size".into()));
+            return Err(DataError::Usage(
+                "the loader needs at least one row and a positive batch size".into(),
+            ));
         }
         WindowSampler::new(&ds, window.clone())?; // validate features before spawning
         let workers = cfg.workers.max(1);
@@ -127,7 +148,14 @@ impl BatchLoader {
         let mut handles = Vec::new();
         for w in 0..workers {
             let (tx, rx) = bounded::<Batch>(cfg.prefetch.max(1));
-            let (ds, frames, rows, stop, window, cfg) = (ds.clone(), frames.clone(), rows.clone(), stop.clone(), window.clone(), cfg.clone());
+            let (ds, frames, rows, stop, window, cfg) = (
+                ds.clone(),
+                frames.clone(),
+                rows.clone(),
+                stop.clone(),
+                window.clone(),
+                cfg.clone(),
+            );
             handles.push(std::thread::spawn(move || {
                 let sampler = WindowSampler::new(&ds, window).expect("validated");
                 let mut cache = None;

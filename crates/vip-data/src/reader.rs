@@ -67,7 +67,9 @@ fn col_i64(cols: &[(String, Column)], name: &str, path: &Path) -> Result<Vec<i64
     match cols.iter().find(|(n, _)| n == name).map(|(_, c)| c) {
         Some(Column::I64(v)) => Ok(v.clone()),
         Some(Column::F32 { dim: 1, values }) => Ok(values.iter().map(|&v| v as i64).collect()),
-        Some(_) => Err(DataError::invalid(path, format!("column '{name}' is not an integer column"))),
+        Some(_) => {
+            Err(DataError::invalid(path, format!("column '{name}' is not an integer column")))
+        }
         None => Err(DataError::invalid(path, format!("missing column '{name}'"))),
     }
 }
@@ -90,7 +92,9 @@ pub fn chunked_files(dir: &Path) -> Result<Vec<PathBuf>> {
         if !chunk.path().is_dir() {
             continue;
         }
-        for f in std::fs::read_dir(chunk.path()).map_err(|e| DataError::io(&chunk.path(), e))?.flatten() {
+        for f in
+            std::fs::read_dir(chunk.path()).map_err(|e| DataError::io(&chunk.path(), e))?.flatten()
+        {
             if f.path().extension().is_some_and(|e| e == "parquet") {
                 out.push(f.path());
             }
@@ -115,7 +119,9 @@ pub fn load_tasks(root: &Path) -> Result<Vec<String>> {
         .ok_or_else(|| DataError::invalid(&path, "no 'task' string column"))?;
     let mut tasks = vec![String::new(); idx.len()];
     for (i, t) in idx.iter().zip(strings) {
-        let slot = tasks.get_mut(*i as usize).ok_or_else(|| DataError::invalid(&path, format!("task_index {i} out of range")))?;
+        let slot = tasks
+            .get_mut(*i as usize)
+            .ok_or_else(|| DataError::invalid(&path, format!("task_index {i} out of range")))?;
         *slot = t;
     }
     Ok(tasks)
@@ -126,7 +132,10 @@ pub fn load_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
     let dir = root.join("meta/episodes");
     let files = chunked_files(&dir)?;
     if files.is_empty() {
-        return Err(DataError::invalid(&dir, "no episode metadata files (meta/episodes/chunk-*/file-*.parquet)"));
+        return Err(DataError::invalid(
+            &dir,
+            "no episode metadata files (meta/episodes/chunk-*/file-*.parquet)",
+        ));
     }
     let mut out = Vec::new();
     for path in files {
@@ -143,7 +152,11 @@ pub fn load_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
         };
         let video_keys: BTreeSet<String> = cols
             .iter()
-            .filter_map(|(n, _)| n.strip_prefix("videos/").and_then(|r| r.strip_suffix("/chunk_index")).map(String::from))
+            .filter_map(|(n, _)| {
+                n.strip_prefix("videos/")
+                    .and_then(|r| r.strip_suffix("/chunk_index"))
+                    .map(String::from)
+            })
             .collect();
         let mut videos: Vec<BTreeMap<String, VideoRef>> = vec![BTreeMap::new(); ep.len()];
         for key in &video_keys {
@@ -152,7 +165,15 @@ pub fn load_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
             let a = col_f64(&cols, &format!("videos/{key}/from_timestamp"), &path)?;
             let b = col_f64(&cols, &format!("videos/{key}/to_timestamp"), &path)?;
             for i in 0..ep.len() {
-                videos[i].insert(key.clone(), VideoRef { chunk: c[i] as usize, file: f[i] as usize, from_timestamp: a[i], to_timestamp: b[i] });
+                videos[i].insert(
+                    key.clone(),
+                    VideoRef {
+                        chunk: c[i] as usize,
+                        file: f[i] as usize,
+                        from_timestamp: a[i],
+                        to_timestamp: b[i],
+                    },
+                );
             }
         }
         for i in 0..ep.len() {
@@ -176,9 +197,13 @@ pub fn load_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
     }
     out.sort_by_key(|e| (e.from_index, e.episode_index));
     let mut seen = BTreeSet::new();
-    let dups: Vec<i64> = out.iter().filter(|e| !seen.insert(e.episode_index)).map(|e| e.episode_index).collect();
+    let dups: Vec<i64> =
+        out.iter().filter(|e| !seen.insert(e.episode_index)).map(|e| e.episode_index).collect();
     if !dups.is_empty() {
-        return Err(DataError::invalid(&dir, format!("episode_index values are not unique: {:?}", &dups[..dups.len().min(10)])));
+        return Err(DataError::invalid(
+            &dir,
+            format!("episode_index values are not unique: {:?}", &dups[..dups.len().min(10)]),
+        ));
     }
     Ok(out)
 }
@@ -191,10 +216,14 @@ fn read_task_lists(path: &Path) -> Result<Vec<Vec<String>>> {
     let mut out = Vec::new();
     for b in &batches {
         let col = b.column(i);
-        let list = col.as_list_opt::<i32>().ok_or_else(|| DataError::invalid(path, "'tasks' is not a list<string> column"))?;
+        let list = col
+            .as_list_opt::<i32>()
+            .ok_or_else(|| DataError::invalid(path, "'tasks' is not a list<string> column"))?;
         for row in 0..list.len() {
             let v = list.value(row);
-            let s = v.as_string_opt::<i32>().ok_or_else(|| DataError::invalid(path, "'tasks' items are not strings"))?;
+            let s = v
+                .as_string_opt::<i32>()
+                .ok_or_else(|| DataError::invalid(path, "'tasks' items are not strings"))?;
             out.push(s.iter().map(|x| x.unwrap_or("").to_string()).collect());
         }
     }
@@ -207,15 +236,20 @@ impl LeRobotDataset {
         let info = DatasetInfo::load(root)?;
         let tasks = load_tasks(root)?;
         let episodes = load_episodes(root)?;
-        let stats = if root.join("meta/stats.json").exists() { load_stats(root)? } else { BTreeMap::new() };
-        let files: BTreeSet<(usize, usize)> = episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
+        let stats =
+            if root.join("meta/stats.json").exists() { load_stats(root)? } else { BTreeMap::new() };
+        let files: BTreeSet<(usize, usize)> =
+            episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
         let mut columns: BTreeMap<String, Column> = BTreeMap::new();
         let mut skipped = Vec::new();
         let mut first_file = true;
         for (chunk, file) in files {
             let path = root.join(info.data_file(chunk, file));
             if !path.exists() {
-                return Err(DataError::invalid(&path, "data file listed in meta/episodes is missing"));
+                return Err(DataError::invalid(
+                    &path,
+                    "data file listed in meta/episodes is missing",
+                ));
             }
             let (cols, sk) = read_columns(&path)?;
             for s in sk {
@@ -226,18 +260,30 @@ impl LeRobotDataset {
             for (name, c) in cols {
                 let c = c.into_f32();
                 match columns.get_mut(&name) {
-                    Some(existing) => existing.append(c).map_err(|m| DataError::invalid(&path, format!("column '{name}': {m}")))?,
+                    Some(existing) => existing
+                        .append(c)
+                        .map_err(|m| DataError::invalid(&path, format!("column '{name}': {m}")))?,
                     None if first_file => {
                         columns.insert(name, c);
                     }
-                    None => return Err(DataError::invalid(&path, format!("column '{name}' is not in the other data files"))),
+                    None => {
+                        return Err(DataError::invalid(
+                            &path,
+                            format!("column '{name}' is not in the other data files"),
+                        ))
+                    }
                 }
             }
             first_file = false;
         }
         let index = match columns.get("index") {
             Some(Column::I64(v)) => v.clone(),
-            _ => return Err(DataError::invalid(&root.join("data"), "data files lack the int64 'index' column")),
+            _ => {
+                return Err(DataError::invalid(
+                    &root.join("data"),
+                    "data files lack the int64 'index' column",
+                ))
+            }
         };
         let n = index.len();
         if n != info.total_frames {
@@ -251,7 +297,10 @@ impl LeRobotDataset {
             let mut order: Vec<usize> = (0..n).collect();
             order.sort_by_key(|&r| index[r]);
             if order.windows(2).any(|w| index[w[0]] == index[w[1]]) {
-                return Err(DataError::invalid(&root.join("data"), "the 'index' column has duplicate values"));
+                return Err(DataError::invalid(
+                    &root.join("data"),
+                    "the 'index' column has duplicate values",
+                ));
             }
             for c in columns.values_mut() {
                 permute(c, &order);
@@ -262,24 +311,39 @@ impl LeRobotDataset {
             _ => unreachable!(),
         };
         if index.first().copied() != Some(0) || index.last().copied() != Some(n as i64 - 1) {
-            return Err(DataError::invalid(&root.join("data"), format!("'index' should run 0..{} without gaps", n)));
+            return Err(DataError::invalid(
+                &root.join("data"),
+                format!("'index' should run 0..{} without gaps", n),
+            ));
         }
         let mut episode_of_row = vec![u32::MAX; n];
         for (ei, e) in episodes.iter().enumerate() {
             if e.to_index > n {
-                return Err(DataError::invalid(&root.join("meta/episodes"), format!("episode {} ends at row {} beyond the {n} rows", e.episode_index, e.to_index)));
+                return Err(DataError::invalid(
+                    &root.join("meta/episodes"),
+                    format!(
+                        "episode {} ends at row {} beyond the {n} rows",
+                        e.episode_index, e.to_index
+                    ),
+                ));
             }
             episode_of_row[e.from_index..e.to_index].fill(ei as u32);
         }
         if episode_of_row.contains(&u32::MAX) {
-            return Err(DataError::invalid(&root.join("meta/episodes"), "some data rows belong to no episode"));
+            return Err(DataError::invalid(
+                &root.join("meta/episodes"),
+                "some data rows belong to no episode",
+            ));
         }
         if let Some(Column::I64(ep_col)) = columns.get("episode_index") {
             for (r, &ei) in episode_of_row.iter().enumerate() {
                 if ep_col[r] != episodes[ei as usize].episode_index {
                     return Err(DataError::invalid(
                         &root.join("data"),
-                        format!("row {r}: episode_index {} but meta/episodes places it in episode {}", ep_col[r], episodes[ei as usize].episode_index),
+                        format!(
+                            "row {r}: episode_index {} but meta/episodes places it in episode {}",
+                            ep_col[r], episodes[ei as usize].episode_index
+                        ),
                     ));
                 }
             }
@@ -295,7 +359,16 @@ impl LeRobotDataset {
                 }
             }
         }
-        Ok(Self { root: root.to_path_buf(), info, tasks, episodes, stats, columns, skipped_columns: skipped, episode_of_row })
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+            stats,
+            columns,
+            skipped_columns: skipped,
+            episode_of_row,
+        })
     }
 
     /// Number of frames.

@@ -10,7 +10,8 @@ use serde_json::{json, Map, Value};
 use crate::error::{DataError, Result};
 
 /// The quantiles LeRobot stores, with their key names.
-pub const QUANTILES: [(&str, f64); 5] = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+pub const QUANTILES: [(&str, f64); 5] =
+    [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
 
 /// Statistics of one feature, one entry per dimension (per channel for cameras).
 #[derive(Debug, Clone, PartialEq)]
@@ -53,9 +54,17 @@ impl VectorStats {
 
     /// The statistics so far.
     pub fn finish(&self) -> FeatureStats {
-        let mut s = FeatureStats { min: vec![], max: vec![], mean: vec![], std: vec![], count: 0, quantiles: vec![vec![]; QUANTILES.len()] };
+        let mut s = FeatureStats {
+            min: vec![],
+            max: vec![],
+            mean: vec![],
+            std: vec![],
+            count: 0,
+            quantiles: vec![vec![]; QUANTILES.len()],
+        };
         for col in &self.values {
-            let mut sorted: Vec<f64> = col.iter().map(|&v| v as f64).filter(|v| v.is_finite()).collect();
+            let mut sorted: Vec<f64> =
+                col.iter().map(|&v| v as f64).filter(|v| v.is_finite()).collect();
             sorted.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
             let n = sorted.len().max(1) as f64;
             let mean = sorted.iter().sum::<f64>() / n;
@@ -110,12 +119,24 @@ impl ImageStats {
 
     /// The statistics, on pixel values scaled to 0..1.
     pub fn finish(&self) -> FeatureStats {
-        let mut s = FeatureStats { min: vec![], max: vec![], mean: vec![], std: vec![], count: self.frames, quantiles: vec![vec![]; QUANTILES.len()] };
+        let mut s = FeatureStats {
+            min: vec![],
+            max: vec![],
+            mean: vec![],
+            std: vec![],
+            count: self.frames,
+            quantiles: vec![vec![]; QUANTILES.len()],
+        };
         for h in &self.hist {
             let n: u64 = h.iter().sum();
             let nf = n.max(1) as f64;
             let mean = h.iter().enumerate().map(|(v, c)| v as f64 * *c as f64).sum::<f64>() / nf;
-            let var = h.iter().enumerate().map(|(v, c)| (v as f64 - mean).powi(2) * *c as f64).sum::<f64>() / nf;
+            let var = h
+                .iter()
+                .enumerate()
+                .map(|(v, c)| (v as f64 - mean).powi(2) * *c as f64)
+                .sum::<f64>()
+                / nf;
             let first = h.iter().position(|&c| c > 0).unwrap_or(0);
             let last = h.iter().rposition(|&c| c > 0).unwrap_or(0);
             s.min.push(first as f64 / 255.0);
@@ -192,7 +213,8 @@ impl FeatureStats {
 pub fn load_stats(root: &Path) -> Result<BTreeMap<String, FeatureStats>> {
     let path = root.join("meta/stats.json");
     let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
     let obj = v.as_object().ok_or_else(|| DataError::invalid(&path, "expected a JSON object"))?;
     let mut out = BTreeMap::new();
     for (k, s) in obj {

@@ -22,21 +22,51 @@ pub struct VideoProbe {
 }
 
 fn tool_missing(path: &Path, tool: &str) -> DataError {
-    DataError::Video { path: path.to_path_buf(), msg: format!("the `{tool}` program was not found; run `make setup` (installs Debian's ffmpeg)") }
+    DataError::Video {
+        path: path.to_path_buf(),
+        msg: format!(
+            "the `{tool}` program was not found; run `make setup` (installs Debian's ffmpeg)"
+        ),
+    }
 }
 
 /// Probes a video file.
 pub fn probe(path: &Path) -> Result<VideoProbe> {
     if !path.exists() {
-        return Err(DataError::Video { path: path.to_path_buf(), msg: "video file is missing".into() });
+        return Err(DataError::Video {
+            path: path.to_path_buf(),
+            msg: "video file is missing".into(),
+        });
     }
     let out = Command::new("ffprobe")
-        .args(["-v", "error", "-select_streams", "v:0", "-count_packets", "-show_entries", "stream=codec_name,width,height,nb_read_packets", "-of", "csv=p=0"])
+        .args([
+            "-v",
+            "error",
+            "-select_streams",
+            "v:0",
+            "-count_packets",
+            "-show_entries",
+            "stream=codec_name,width,height,nb_read_packets",
+            "-of",
+            "csv=p=0",
+        ])
         .arg(path)
         .output()
-        .map_err(|e| if e.kind() == std::io::ErrorKind::NotFound { tool_missing(path, "ffprobe") } else { DataError::io(path, e) })?;
+        .map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                tool_missing(path, "ffprobe")
+            } else {
+                DataError::io(path, e)
+            }
+        })?;
     let text = String::from_utf8_lossy(&out.stdout);
-    let bad = || DataError::Video { path: path.to_path_buf(), msg: format!("not a readable video ({})", String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or("no video stream")) };
+    let bad = || DataError::Video {
+        path: path.to_path_buf(),
+        msg: format!(
+            "not a readable video ({})",
+            String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or("no video stream")
+        ),
+    };
     if !out.status.success() {
         return Err(bad());
     }
@@ -54,9 +84,17 @@ pub fn probe(path: &Path) -> Result<VideoProbe> {
 
 /// Decodes every frame of `path` to RGB at `width` x `height` (area-averaged when
 /// shrinking), calling `on_frame` with each frame in order. Returns the frame count.
-pub fn decode_frames(path: &Path, width: usize, height: usize, mut on_frame: impl FnMut(&[u8]) -> Result<()>) -> Result<usize> {
+pub fn decode_frames(
+    path: &Path,
+    width: usize,
+    height: usize,
+    mut on_frame: impl FnMut(&[u8]) -> Result<()>,
+) -> Result<usize> {
     if !path.exists() {
-        return Err(DataError::Video { path: path.to_path_buf(), msg: "video file is missing".into() });
+        return Err(DataError::Video {
+            path: path.to_path_buf(),
+            msg: "video file is missing".into(),
+        });
     }
     let mut child = Command::new("ffmpeg")
         .args(["-v", "error", "-nostdin", "-threads", "1", "-i"])
@@ -68,7 +106,13 @@ pub fn decode_frames(path: &Path, width: usize, height: usize, mut on_frame: imp
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| if e.kind() == std::io::ErrorKind::NotFound { tool_missing(path, "ffmpeg") } else { DataError::io(path, e) })?;
+        .map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                tool_missing(path, "ffmpeg")
+            } else {
+                DataError::io(path, e)
+            }
+        })?;
     let mut stdout = child.stdout.take().expect("piped");
     let frame_bytes = width * height * 3;
     let mut buf = vec![0u8; frame_bytes];
@@ -96,7 +140,10 @@ pub fn decode_frames(path: &Path, width: usize, height: usize, mut on_frame: imp
     if !out.status.success() {
         return Err(DataError::Video {
             path: path.to_path_buf(),
-            msg: format!("decoding failed: {}", String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or("ffmpeg error")),
+            msg: format!(
+                "decoding failed: {}",
+                String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or("ffmpeg error")
+            ),
         });
     }
     Ok(n)
@@ -108,7 +155,11 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<bool> {
     while filled < buf.len() {
         let k = r.read(&mut buf[filled..])?;
         if k == 0 {
-            return if filled == 0 { Ok(false) } else { Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "truncated frame")) };
+            return if filled == 0 {
+                Ok(false)
+            } else {
+                Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "truncated frame"))
+            };
         }
         filled += k;
     }
@@ -133,7 +184,10 @@ pub fn resize_rgb(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec
             let x1 = (x0 + 1).min(sw - 1);
             for c in 0..3 {
                 let p = |xx: usize, yy: usize| src[(yy * sw + xx) * 3 + c] as f32;
-                let v = p(x0, y0) * (1.0 - wx) * (1.0 - wy) + p(x1, y0) * wx * (1.0 - wy) + p(x0, y1) * (1.0 - wx) * wy + p(x1, y1) * wx * wy;
+                let v = p(x0, y0) * (1.0 - wx) * (1.0 - wy)
+                    + p(x1, y0) * wx * (1.0 - wy)
+                    + p(x0, y1) * (1.0 - wx) * wy
+                    + p(x1, y1) * wx * wy;
                 out[(y * dw + x) * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
             }
         }

@@ -48,7 +48,12 @@ impl Normalizer {
             },
             NormMode::MinMax => Self {
                 shift: s.min.iter().zip(&s.max).map(|(a, b)| ((a + b) / 2.0) as f32).collect(),
-                scale: s.min.iter().zip(&s.max).map(|(a, b)| if b - a > eps { ((b - a) / 2.0) as f32 } else { 1.0 }).collect(),
+                scale: s
+                    .min
+                    .iter()
+                    .zip(&s.max)
+                    .map(|(a, b)| if b - a > eps { ((b - a) / 2.0) as f32 } else { 1.0 })
+                    .collect(),
             },
         }
     }
@@ -135,12 +140,23 @@ impl<'a> WindowSampler<'a> {
             return Err(DataError::Usage("chunk and history must be at least 1".into()));
         }
         let get = |k: &str| {
-            ds.vector(k).ok_or_else(|| DataError::Usage(format!("feature '{k}' is not a float feature of {}", ds.root.display())))
+            ds.vector(k).ok_or_else(|| {
+                DataError::Usage(format!(
+                    "feature '{k}' is not a float feature of {}",
+                    ds.root.display()
+                ))
+            })
         };
         let actions = get(&config.action_key)?;
         let states = config.state_keys.iter().map(|k| get(k)).collect::<Result<Vec<_>>>()?;
-        let action_norm = Normalizer::from_stats(ds.stats.get(&config.action_key), actions.1, config.norm);
-        let state_norms = config.state_keys.iter().zip(&states).map(|(k, s)| Normalizer::from_stats(ds.stats.get(k), s.1, config.norm)).collect();
+        let action_norm =
+            Normalizer::from_stats(ds.stats.get(&config.action_key), actions.1, config.norm);
+        let state_norms = config
+            .state_keys
+            .iter()
+            .zip(&states)
+            .map(|(k, s)| Normalizer::from_stats(ds.stats.get(k), s.1, config.norm))
+            .collect();
         Ok(Self { ds, config, actions, states, action_norm, state_norms })
     }
 

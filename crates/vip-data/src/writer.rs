@@ -17,11 +17,14 @@ use parquet::arrow::ArrowWriter;
 use serde_json::{json, Map, Value};
 use vip_sim::media::{Mp4Writer, VideoCodec};
 
-use crate::arrow_io::{self, bool_array, f32_scalar_array, f32_vector_array, i64_array, image_struct_array, parquet_props};
+use crate::arrow_io::{
+    self, bool_array, f32_scalar_array, f32_vector_array, i64_array, image_struct_array,
+    parquet_props,
+};
 use crate::error::{DataError, Result};
 use crate::info::{
-    fill_template, DatasetInfo, FeatureSpec, Features, CODEBASE_VERSION, DATA_PATH, DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_MB,
-    DEFAULT_VIDEO_FILE_MB, EPISODES_PATH, VIDEO_PATH,
+    fill_template, DatasetInfo, FeatureSpec, Features, CODEBASE_VERSION, DATA_PATH,
+    DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_MB, DEFAULT_VIDEO_FILE_MB, EPISODES_PATH, VIDEO_PATH,
 };
 use crate::stats::{FeatureStats, ImageStats, VectorStats};
 
@@ -178,7 +181,9 @@ impl DatasetWriter {
         if options.fps == 0 {
             return Err(DataError::Usage("fps must be positive".into()));
         }
-        let name = root.file_name().ok_or_else(|| DataError::Usage(format!("{} is not a folder name", root.display())))?;
+        let name = root
+            .file_name()
+            .ok_or_else(|| DataError::Usage(format!("{} is not a folder name", root.display())))?;
         let tmp = root.with_file_name(format!(".{}.partial", name.to_string_lossy()));
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(|e| DataError::io(&tmp, e))?;
@@ -199,7 +204,8 @@ impl DatasetWriter {
                 options.features.insert(name, spec);
             }
         }
-        let camera_keys: Vec<String> = options.features.cameras().map(|(n, _)| n.to_string()).collect();
+        let camera_keys: Vec<String> =
+            options.features.cameras().map(|(n, _)| n.to_string()).collect();
         let schema = Arc::new(data_schema(&options.features, options.storage)?);
         let mut vector_stats = BTreeMap::new();
         for (name, spec) in options.features.iter() {
@@ -255,7 +261,10 @@ impl DatasetWriter {
         let fps = self.options.fps as f64;
         let from = self.total_frames;
         let mut defaults: BTreeMap<&str, ColumnData> = BTreeMap::new();
-        defaults.insert("timestamp", ColumnData::F32((0..n).map(|k| (k as f64 / fps) as f32).collect()));
+        defaults.insert(
+            "timestamp",
+            ColumnData::F32((0..n).map(|k| (k as f64 / fps) as f32).collect()),
+        );
         defaults.insert("frame_index", ColumnData::I64((0..n as i64).collect()));
         defaults.insert("episode_index", ColumnData::I64(vec![ep_index as i64; n]));
         defaults.insert("index", ColumnData::I64((from as i64..(from + n) as i64).collect()));
@@ -267,11 +276,17 @@ impl DatasetWriter {
             let name = field.name().as_str();
             let spec = self.options.features.get(name).expect("schema built from features");
             if spec.dtype == "image" {
-                let frames = ep.cameras.get(name).ok_or_else(|| DataError::Usage(format!("episode lacks camera '{name}'")))?;
+                let frames = ep
+                    .cameras
+                    .get(name)
+                    .ok_or_else(|| DataError::Usage(format!("episode lacks camera '{name}'")))?;
                 arrays.push(image_struct_array(frames, spec.shape[1], spec.shape[0], n)?);
                 continue;
             }
-            let col = defaults.get(name).or_else(|| ep.columns.get(name)).ok_or_else(|| DataError::Usage(format!("episode lacks feature '{name}'")))?;
+            let col = defaults
+                .get(name)
+                .or_else(|| ep.columns.get(name))
+                .ok_or_else(|| DataError::Usage(format!("episode lacks feature '{name}'")))?;
             let dim = spec.numel();
             let array = match (col, spec.dtype.as_str()) {
                 (ColumnData::F32(v), "float32") if v.len() == n * dim => {
@@ -290,38 +305,43 @@ impl DatasetWriter {
                     }
                     i64_array(v)
                 }
-                (ColumnData::Str(v), "string") if v.len() == n && dim == 1 => Arc::new(arrow_array::StringArray::from(v.clone())) as ArrayRef,
+                (ColumnData::Str(v), "string") if v.len() == n && dim == 1 => {
+                    Arc::new(arrow_array::StringArray::from(v.clone())) as ArrayRef
+                }
                 (ColumnData::Bool(v), "bool") if v.len() == n && dim == 1 => {
                     if let Some(s) = self.vector_stats.get_mut(name) {
                         s.extend(&v.iter().map(|&x| x as u8 as f32).collect::<Vec<_>>());
                     }
                     bool_array(v)
                 }
-                _ => {
-                    return Err(DataError::Usage(format!(
-                        "feature '{name}': column does not match dtype {} shape {:?} for {n} frames",
-                        spec.dtype, spec.shape
-                    )))
-                }
+                _ => return Err(DataError::Usage(format!(
+                    "feature '{name}': column does not match dtype {} shape {:?} for {n} frames",
+                    spec.dtype, spec.shape
+                ))),
             };
             arrays.push(array);
         }
-        let batch = RecordBatch::try_new(self.schema.clone(), arrays).map_err(|e| DataError::Usage(format!("building the data batch: {e}")))?;
+        let batch = RecordBatch::try_new(self.schema.clone(), arrays)
+            .map_err(|e| DataError::Usage(format!("building the data batch: {e}")))?;
 
         // Data parquet: open (or roll over) and append.
         if self.data.is_none() {
             let pos = self.next_data;
             let path = self.tmp.join(fill_template(DATA_PATH, "", pos.chunk, pos.file));
-            std::fs::create_dir_all(path.parent().expect("data path has a folder")).map_err(|e| DataError::io(&path, e))?;
+            std::fs::create_dir_all(path.parent().expect("data path has a folder"))
+                .map_err(|e| DataError::io(&path, e))?;
             let file = File::create(&path).map_err(|e| DataError::io(&path, e))?;
-            let writer = ArrowWriter::try_new(file, self.schema.clone(), Some(parquet_props())).map_err(|e| DataError::parquet(&path, e))?;
+            let writer = ArrowWriter::try_new(file, self.schema.clone(), Some(parquet_props()))
+                .map_err(|e| DataError::parquet(&path, e))?;
             self.data = Some(DataFile { writer, pos });
             self.next_data = pos.next(self.options.chunks_size);
         }
         let data = self.data.as_mut().expect("opened above");
         data.writer.write(&batch).map_err(|e| DataError::parquet(&self.tmp, e))?;
         let data_pos = data.pos;
-        if data.writer.bytes_written() + data.writer.in_progress_size() >= self.options.data_file_mb * 1_000_000 {
+        if data.writer.bytes_written() + data.writer.in_progress_size()
+            >= self.options.data_file_mb * 1_000_000
+        {
             self.close_data()?;
         }
 
@@ -331,9 +351,15 @@ impl DatasetWriter {
             for (ci, key) in self.camera_keys.clone().iter().enumerate() {
                 let spec = self.options.features.get(key).expect("camera feature").clone();
                 let (h, w) = (spec.shape[0], spec.shape[1]);
-                let frames = ep.cameras.get(key).ok_or_else(|| DataError::Usage(format!("episode lacks camera '{key}'")))?;
+                let frames = ep
+                    .cameras
+                    .get(key)
+                    .ok_or_else(|| DataError::Usage(format!("episode lacks camera '{key}'")))?;
                 if frames.len() != n * h * w * 3 {
-                    return Err(DataError::Usage(format!("camera '{key}': {} bytes for {n} frames of {w}x{h}", frames.len())));
+                    return Err(DataError::Usage(format!(
+                        "camera '{key}': {} bytes for {n} frames of {w}x{h}",
+                        frames.len()
+                    )));
                 }
                 if self.videos[ci].is_none() {
                     let pos = self.next_video[ci];
@@ -357,7 +383,9 @@ impl DatasetWriter {
             }
         }
         for key in &self.camera_keys {
-            if let (Some(stats), Some(frames)) = (self.image_stats.get_mut(key), ep.cameras.get(key)) {
+            if let (Some(stats), Some(frames)) =
+                (self.image_stats.get_mut(key), ep.cameras.get(key))
+            {
                 let spec = self.options.features.get(key).expect("camera");
                 let frame_bytes = spec.numel();
                 for f in frames.chunks_exact(frame_bytes).step_by(3) {
@@ -415,7 +443,8 @@ impl DatasetWriter {
                 m
             },
             data_path: DATA_PATH.into(),
-            video_path: matches!(self.options.storage, Storage::Video(_)).then(|| VIDEO_PATH.to_string()),
+            video_path: matches!(self.options.storage, Storage::Video(_))
+                .then(|| VIDEO_PATH.to_string()),
             features: self.options.features.clone(),
             extra: self.options.extra_info.clone(),
         };
@@ -433,12 +462,19 @@ impl DatasetWriter {
 
     fn write_episodes(&self) -> Result<()> {
         let path = self.tmp.join(fill_template(EPISODES_PATH, "", 0, 0));
-        std::fs::create_dir_all(path.parent().expect("folder")).map_err(|e| DataError::io(&path, e))?;
+        std::fs::create_dir_all(path.parent().expect("folder"))
+            .map_err(|e| DataError::io(&path, e))?;
         let eps = &self.episodes;
-        let i64s = |f: &dyn Fn(&EpisodeMetaRow) -> i64| i64_array(&eps.iter().map(f).collect::<Vec<_>>());
+        let i64s =
+            |f: &dyn Fn(&EpisodeMetaRow) -> i64| i64_array(&eps.iter().map(f).collect::<Vec<_>>());
         let mut cols: Vec<(String, ArrayRef)> = vec![
             ("episode_index".into(), i64s(&|e| e.index as i64)),
-            ("tasks".into(), arrow_io::string_list_array(&eps.iter().map(|e| vec![e.task.clone()]).collect::<Vec<_>>())),
+            (
+                "tasks".into(),
+                arrow_io::string_list_array(
+                    &eps.iter().map(|e| vec![e.task.clone()]).collect::<Vec<_>>(),
+                ),
+            ),
             ("length".into(), i64s(&|e| e.length as i64)),
             ("data/chunk_index".into(), i64s(&|e| e.data.chunk as i64)),
             ("data/file_index".into(), i64s(&|e| e.data.file as i64)),
@@ -449,10 +485,19 @@ impl DatasetWriter {
             if !matches!(self.options.storage, Storage::Video(_)) {
                 break;
             }
-            cols.push((format!("videos/{key}/chunk_index"), i64s(&|e| e.videos[ci].0.chunk as i64)));
+            cols.push((
+                format!("videos/{key}/chunk_index"),
+                i64s(&|e| e.videos[ci].0.chunk as i64),
+            ));
             cols.push((format!("videos/{key}/file_index"), i64s(&|e| e.videos[ci].0.file as i64)));
-            cols.push((format!("videos/{key}/from_timestamp"), arrow_io::f64_array(&eps.iter().map(|e| e.videos[ci].1).collect::<Vec<_>>())));
-            cols.push((format!("videos/{key}/to_timestamp"), arrow_io::f64_array(&eps.iter().map(|e| e.videos[ci].2).collect::<Vec<_>>())));
+            cols.push((
+                format!("videos/{key}/from_timestamp"),
+                arrow_io::f64_array(&eps.iter().map(|e| e.videos[ci].1).collect::<Vec<_>>()),
+            ));
+            cols.push((
+                format!("videos/{key}/to_timestamp"),
+                arrow_io::f64_array(&eps.iter().map(|e| e.videos[ci].2).collect::<Vec<_>>()),
+            ));
         }
         cols.push(("meta/episodes/chunk_index".into(), i64s(&|_| 0)));
         cols.push(("meta/episodes/file_index".into(), i64s(&|_| 0)));

@@ -8,7 +8,9 @@ use rand::{Rng, SeedableRng};
 use vip_data::arrow_io::{read_columns, write_columns, Column};
 use vip_data::check::check;
 use vip_data::collect::{collect, CollectConfig};
-use vip_data::droid::{droid_features, successful_episodes, DROID_CAMERAS, DROID_FPS, SUCCESS_FLAG};
+use vip_data::droid::{
+    droid_features, successful_episodes, DROID_CAMERAS, DROID_FPS, SUCCESS_FLAG,
+};
 use vip_data::frames::FrameStore;
 use vip_data::info::{FeatureSpec, Features};
 use vip_data::loader::{BatchLoader, LoaderConfig};
@@ -38,7 +40,8 @@ fn synthetic_episode(len: usize, seed: u64, task: &str, cams: &[&str]) -> Episod
         }
         cameras.insert(cam.to_string(), v);
     }
-    let state: Vec<f32> = (0..len * 3).map(|i| i as f32 * 0.01 + rng.gen_range(0.0..0.001)).collect();
+    let state: Vec<f32> =
+        (0..len * 3).map(|i| i as f32 * 0.01 + rng.gen_range(0.0..0.001)).collect();
     let action: Vec<f32> = (0..len * 2).map(|i| (i as f32).sin()).collect();
     let mut columns = BTreeMap::new();
     columns.insert("observation.state".to_string(), ColumnData::F32(state));
@@ -57,7 +60,9 @@ fn features(cams: &[&str]) -> Features {
 }
 
 fn write(root: &Path, storage: Storage, episodes: &[EpisodeRecord], cams: &[&str]) {
-    let mut w = DatasetWriter::create(root, WriterOptions::new(30, "test", features(cams), storage)).unwrap();
+    let mut w =
+        DatasetWriter::create(root, WriterOptions::new(30, "test", features(cams), storage))
+            .unwrap();
     for e in episodes {
         w.add_episode(e).unwrap();
     }
@@ -67,7 +72,11 @@ fn write(root: &Path, storage: Storage, episodes: &[EpisodeRecord], cams: &[&str
 const CAMS: [&str; 2] = ["observation.images.front", "observation.images.hand"];
 
 fn episodes() -> Vec<EpisodeRecord> {
-    vec![synthetic_episode(12, 1, "pick the red box", &CAMS), synthetic_episode(9, 2, "pick the blue box", &CAMS), synthetic_episode(15, 3, "pick the red box", &CAMS)]
+    vec![
+        synthetic_episode(12, 1, "pick the red box", &CAMS),
+        synthetic_episode(9, 2, "pick the blue box", &CAMS),
+        synthetic_episode(15, 3, "pick the red box", &CAMS),
+    ]
 }
 
 #[test]
@@ -91,7 +100,10 @@ fn png_storage_round_trips_exactly() {
         assert_eq!(&got[row * 3..(row + e.length) * 3], &state[..]);
         for (ci, cam) in CAMS.iter().enumerate() {
             for t in 0..e.length {
-                assert_eq!(frames.frame(ci, row + t), &e.cameras[*cam][t * W * H * 3..(t + 1) * W * H * 3]);
+                assert_eq!(
+                    frames.frame(ci, row + t),
+                    &e.cameras[*cam][t * W * H * 3..(t + 1) * W * H * 3]
+                );
             }
         }
         row += e.length;
@@ -109,7 +121,11 @@ fn video_storage_round_trips_within_codec_error_with_a_frame_cache() {
     let ds = LeRobotDataset::open(&root).unwrap();
     let e1 = &ds.episodes[1];
     let v = &e1.videos["observation.images.front"];
-    assert!((v.from_timestamp - 12.0 / 30.0).abs() < 1e-9 && (v.to_timestamp - 21.0 / 30.0).abs() < 1e-9, "{v:?}");
+    assert!(
+        (v.from_timestamp - 12.0 / 30.0).abs() < 1e-9
+            && (v.to_timestamp - 21.0 / 30.0).abs() < 1e-9,
+        "{v:?}"
+    );
     let cache = dir.path().join("cache");
     let frames = FrameStore::build(&ds, &CAMS.map(String::from), W, H, Some(&cache)).unwrap();
     assert_eq!(frames.frames_decoded, 72);
@@ -121,7 +137,9 @@ fn video_storage_round_trips_within_codec_error_with_a_frame_cache() {
             for t in 0..e.length {
                 let want = &e.cameras[*cam][t * W * H * 3..(t + 1) * W * H * 3];
                 let got = frames.frame(ci, row + t);
-                total_err += want.iter().zip(got).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / want.len() as f64;
+                total_err +=
+                    want.iter().zip(got).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>()
+                        / want.len() as f64;
                 n += 1.0;
             }
         }
@@ -140,7 +158,8 @@ fn many_files_and_chunks_read_back_in_order() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
     // Size limits of 0 MB close every file after one episode; 2 files per chunk.
-    let mut options = WriterOptions::new(30, "test", features(&CAMS), Storage::Video(VideoCodec::H264));
+    let mut options =
+        WriterOptions::new(30, "test", features(&CAMS), Storage::Video(VideoCodec::H264));
     options.data_file_mb = 0;
     options.video_file_mb = 0;
     options.chunks_size = 2;
@@ -160,7 +179,12 @@ fn many_files_and_chunks_read_back_in_order() {
     assert_eq!(&ds.vector("observation.state").unwrap().0[21 * 3..], &state[..]);
     let frames = FrameStore::build(&ds, &CAMS.map(String::from), W, H, None).unwrap();
     let want = &eps[2].cameras[CAMS[0]][..W * H * 3];
-    let err: f64 = want.iter().zip(frames.frame(0, 21)).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / want.len() as f64;
+    let err: f64 = want
+        .iter()
+        .zip(frames.frame(0, 21))
+        .map(|(a, b)| (*a as f64 - *b as f64).abs())
+        .sum::<f64>()
+        / want.len() as f64;
     assert!(err < 4.0, "first frame of the third file: error {err}");
 }
 
@@ -169,7 +193,11 @@ fn an_unfinished_dataset_never_looks_complete_and_nothing_is_overwritten() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
     {
-        let mut w = DatasetWriter::create(&root, WriterOptions::new(30, "t", features(&CAMS), Storage::Image)).unwrap();
+        let mut w = DatasetWriter::create(
+            &root,
+            WriterOptions::new(30, "t", features(&CAMS), Storage::Image),
+        )
+        .unwrap();
         w.add_episode(&episodes()[0]).unwrap();
         // dropped without finish(): an interrupted run
     }
@@ -177,7 +205,11 @@ fn an_unfinished_dataset_never_looks_complete_and_nothing_is_overwritten() {
     assert!(LeRobotDataset::open(&root).is_err());
     write(&root, Storage::Image, &episodes(), &CAMS); // a rerun cleans the stale partial folder
     assert!(!dir.path().join(".ds.partial").exists());
-    let err = DatasetWriter::create(&root, WriterOptions::new(30, "t", features(&CAMS), Storage::Image)).err().unwrap().to_string();
+    let err =
+        DatasetWriter::create(&root, WriterOptions::new(30, "t", features(&CAMS), Storage::Image))
+            .err()
+            .unwrap()
+            .to_string();
     assert!(err.contains("already exists"), "{err}");
     assert_eq!(LeRobotDataset::open(&root).unwrap().num_frames(), 36);
 }
@@ -206,9 +238,13 @@ fn broken_datasets_are_reported_with_their_file() {
 
     // Missing video.
     let root = make("missing_video");
-    std::fs::remove_file(root.join("videos/observation.images.hand/chunk-000/file-000.mp4")).unwrap();
+    std::fs::remove_file(root.join("videos/observation.images.hand/chunk-000/file-000.mp4"))
+        .unwrap();
     let p = problems(&root);
-    assert!(p.contains("observation.images.hand/chunk-000/file-000.mp4") && p.contains("missing"), "{p}");
+    assert!(
+        p.contains("observation.images.hand/chunk-000/file-000.mp4") && p.contains("missing"),
+        "{p}"
+    );
     let ds = LeRobotDataset::open(&root).unwrap();
     let e = FrameStore::build(&ds, &CAMS.map(String::from), W, H, None).err().unwrap().to_string();
     assert!(e.contains("missing"), "{e}");
@@ -216,7 +252,9 @@ fn broken_datasets_are_reported_with_their_file() {
     // info.json disagrees with the files.
     let root = make("bad_info");
     let info_path = root.join("meta/info.json");
-    let text = std::fs::read_to_string(&info_path).unwrap().replace("\"total_frames\": 36", "\"total_frames\": 40");
+    let text = std::fs::read_to_string(&info_path)
+        .unwrap()
+        .replace("\"total_frames\": 36", "\"total_frames\": 40");
     std::fs::write(&info_path, text).unwrap();
     let p = problems(&root);
     assert!(p.contains("info.json") && p.contains("total_frames is 40"), "{p}");
@@ -251,7 +289,9 @@ fn broken_datasets_are_reported_with_their_file() {
 
     // A v2.1 dataset gets the converter hint.
     let root = make("v21");
-    let text = std::fs::read_to_string(root.join("meta/info.json")).unwrap().replace("\"v3.0\"", "\"v2.1\"");
+    let text = std::fs::read_to_string(root.join("meta/info.json"))
+        .unwrap()
+        .replace("\"v3.0\"", "\"v2.1\"");
     std::fs::write(root.join("meta/info.json"), text).unwrap();
     let e = LeRobotDataset::open(&root).unwrap_err().to_string();
     assert!(e.contains("v2.1") && e.contains("convert"), "{e}");
@@ -266,20 +306,41 @@ fn droid_shaped_av1_dataset_filters_failures_and_rejects_duplicate_episodes() {
     for c in DROID_CAMERAS {
         features.insert(c, FeatureSpec::image(h, w));
     }
-    let mut writer = DatasetWriter::create(&root, WriterOptions::new(DROID_FPS, "Franka", features, Storage::Video(VideoCodec::Av1))).unwrap();
+    let mut writer = DatasetWriter::create(
+        &root,
+        WriterOptions::new(DROID_FPS, "Franka", features, Storage::Video(VideoCodec::Av1)),
+    )
+    .unwrap();
     for (k, success) in [true, false, true].into_iter().enumerate() {
         let len = 8 + k;
         let mut columns = BTreeMap::new();
         columns.insert("observation.state".into(), ColumnData::F32(vec![k as f32; len * 8]));
-        columns.insert("observation.state.cartesian_position".into(), ColumnData::F32(vec![0.5; len * 6]));
+        columns.insert(
+            "observation.state.cartesian_position".into(),
+            ColumnData::F32(vec![0.5; len * 6]),
+        );
         columns.insert("action".into(), ColumnData::F32(vec![k as f32 + 0.5; len * 8]));
         columns.insert(SUCCESS_FLAG.into(), ColumnData::Bool(vec![success; len]));
-        columns.insert("language_instruction".into(), ColumnData::Str(vec![format!("task {k}"); len]));
-        let cameras = DROID_CAMERAS.iter().map(|c| (c.to_string(), vec![(40 * k) as u8; len * h * w * 3])).collect();
-        writer.add_episode(&EpisodeRecord { task: format!("task {k}"), length: len, columns, cameras }).unwrap();
+        columns
+            .insert("language_instruction".into(), ColumnData::Str(vec![format!("task {k}"); len]));
+        let cameras = DROID_CAMERAS
+            .iter()
+            .map(|c| (c.to_string(), vec![(40 * k) as u8; len * h * w * 3]))
+            .collect();
+        writer
+            .add_episode(&EpisodeRecord {
+                task: format!("task {k}"),
+                length: len,
+                columns,
+                cameras,
+            })
+            .unwrap();
     }
     writer.finish().unwrap();
-    let probe = vip_data::video::probe(&root.join("videos/observation.images.wrist_left/chunk-000/file-000.mp4")).unwrap();
+    let probe = vip_data::video::probe(
+        &root.join("videos/observation.images.wrist_left/chunk-000/file-000.mp4"),
+    )
+    .unwrap();
     assert_eq!(probe.codec, "av1");
     assert!(check(&root).is_empty(), "{}", problems(&root));
     let ds = LeRobotDataset::open(&root).unwrap();
@@ -320,7 +381,13 @@ fn windows_pad_chunks_clip_the_future_and_normalise() {
     let root = dir.path().join("ds");
     write(&root, Storage::Image, &episodes(), &CAMS);
     let ds = LeRobotDataset::open(&root).unwrap();
-    let cfg = WindowConfig { future_offset: 5, chunk: 4, history: 3, norm: NormMode::Identity, ..WindowConfig::default() };
+    let cfg = WindowConfig {
+        future_offset: 5,
+        chunk: 4,
+        history: 3,
+        norm: NormMode::Identity,
+        ..WindowConfig::default()
+    };
     let s = WindowSampler::new(&ds, cfg.clone()).unwrap();
     let (actions, ad) = ds.vector("action").unwrap();
     // Row 10 of episode 0 (12 frames): chunk rows 10, 11 then padding repeating row 11.
@@ -344,7 +411,11 @@ fn windows_pad_chunks_clip_the_future_and_normalise() {
     let w = s.window(0);
     let want = (actions[0] as f64 - mean[0]) / ds.stats["action"].std[0];
     assert!((w.actions[0] as f64 - want).abs() < 1e-5);
-    assert!(WindowSampler::new(&ds, WindowConfig { action_key: "nope".into(), ..WindowConfig::default() }).is_err());
+    assert!(WindowSampler::new(
+        &ds,
+        WindowConfig { action_key: "nope".into(), ..WindowConfig::default() }
+    )
+    .is_err());
 }
 
 #[test]
@@ -357,7 +428,11 @@ fn loader_batches_depend_only_on_the_seed() {
     let rows: Vec<usize> = (0..ds.num_frames()).collect();
     let run = |workers: usize, seed: u64| -> Vec<Vec<usize>> {
         let cfg = LoaderConfig { batch_size: 8, workers, prefetch: 2, seed, future_frames: true };
-        BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg).unwrap().take(10).map(|b| b.rows).collect()
+        BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg)
+            .unwrap()
+            .take(10)
+            .map(|b| b.rows)
+            .collect()
     };
     let a = run(1, 3);
     assert_eq!(a, run(3, 3));
@@ -368,15 +443,35 @@ fn loader_batches_depend_only_on_the_seed() {
     first_epoch.sort();
     assert_eq!(first_epoch, rows);
     let cfg = LoaderConfig { batch_size: 4, workers: 2, prefetch: 1, seed: 0, future_frames: true };
-    let b = BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg).unwrap().next().unwrap();
+    let b =
+        BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg)
+            .unwrap()
+            .next()
+            .unwrap();
     assert_eq!(b.images.len(), 4 * 2 * W * H * 3);
     assert_eq!(b.future.len(), b.images.len());
     assert_eq!(b.actions.len(), 4 * 20 * 2);
 }
 
 /// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `dir/name`.
-fn collect_small(dir: &Path, name: &str, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> LeRobotDataset {
-    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: dir.join(name), tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS };
+fn collect_small(
+    dir: &Path,
+    name: &str,
+    task: TaskKind,
+    episodes: usize,
+    seed: u64,
+    workers: usize,
+) -> LeRobotDataset {
+    let cfg = CollectConfig {
+        task,
+        episodes,
+        seed,
+        image_size: (64, 48),
+        storage: Storage::Image,
+        workers,
+        out: dir.join(name),
+        tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
+    };
     collect(&cfg, |_, _| {}).unwrap();
     LeRobotDataset::open(&dir.join(name)).unwrap()
 }
@@ -384,7 +479,9 @@ fn collect_small(dir: &Path, name: &str, task: TaskKind, episodes: usize, seed: 
 #[test]
 fn collection_is_deterministic_and_carries_ground_truth() {
     let dir = tempfile::tempdir().unwrap();
-    let run = |workers: usize, name: &str| collect_small(dir.path(), name, TaskKind::MoveBox, 2, 40, workers);
+    let run = |workers: usize, name: &str| {
+        collect_small(dir.path(), name, TaskKind::MoveBox, 2, 40, workers)
+    };
     let a = run(1, "one");
     let b = run(2, "two");
     assert_eq!(a.num_frames(), b.num_frames());
@@ -397,7 +494,10 @@ fn collection_is_deterministic_and_carries_ground_truth() {
     // The red cube is visible in the front camera at the first frame, with a sane box.
     let (bbox, _) = a.vector("sim.target_bbox").unwrap();
     let front = &bbox[0..4];
-    assert!(front[0] >= 0.0 && front[0] < front[2] && front[1] < front[3] && front[2] <= 1.0, "{front:?}");
+    assert!(
+        front[0] >= 0.0 && front[0] < front[2] && front[1] < front[3] && front[2] <= 1.0,
+        "{front:?}"
+    );
     // The last frame of each episode is done, and the episode succeeded.
     let done = a.flags("next.done").unwrap();
     let success = a.flags("next.success").unwrap();
@@ -407,7 +507,8 @@ fn collection_is_deterministic_and_carries_ground_truth() {
     }
     // The expert keeps going for the tail after the first success, so the release is
     // recorded whole: the fingers finish opening and the hand starts to rise.
-    let tail = (vip_data::collect::DEFAULT_TAIL_SECONDS * vip_sim::env::CONTROL_HZ).round() as usize;
+    let tail =
+        (vip_data::collect::DEFAULT_TAIL_SECONDS * vip_sim::env::CONTROL_HZ).round() as usize;
     let (state, sd) = a.vector("observation.state").unwrap();
     let (ee, ed) = a.vector("observation.ee_pose").unwrap();
     for e in &a.episodes {
@@ -425,14 +526,28 @@ fn collection_is_deterministic_and_carries_ground_truth() {
 #[test]
 fn pretrain_mix_collects_with_the_evaluation_tasks_features() {
     let dir = tempfile::tempdir().unwrap();
-    let run = |task: TaskKind, workers: usize, name: &str| collect_small(dir.path(), name, task, 3, 10, workers);
+    let run = |task: TaskKind, workers: usize, name: &str| {
+        collect_small(dir.path(), name, task, 3, 10, workers)
+    };
     let mix = run(TaskKind::PretrainMix, 1, "mix");
     let mix2 = run(TaskKind::PretrainMix, 2, "mix2");
     let cubes = run(TaskKind::TransportBox, 1, "cubes");
     assert!(check(&dir.path().join("mix")).is_empty());
     assert_eq!(mix.column_names().collect::<Vec<_>>(), cubes.column_names().collect::<Vec<_>>());
-    for key in ["observation.state", "observation.ee_pose", "action", "action.joint", "sim.target_bbox", "sim.object_poses", "sim.camera_poses"] {
-        assert_eq!(mix.vector(key).unwrap().1, cubes.vector(key).unwrap().1, "{key} has another width");
+    for key in [
+        "observation.state",
+        "observation.ee_pose",
+        "action",
+        "action.joint",
+        "sim.target_bbox",
+        "sim.object_poses",
+        "sim.camera_poses",
+    ] {
+        assert_eq!(
+            mix.vector(key).unwrap().1,
+            cubes.vector(key).unwrap().1,
+            "{key} has another width"
+        );
         assert_eq!(mix.vector(key), mix2.vector(key), "{key} differs between 1 and 2 workers");
     }
     assert_eq!(mix.images("observation.images.front"), mix2.images("observation.images.front"));
@@ -448,7 +563,11 @@ fn pretrain_mix_collects_with_the_evaluation_tasks_features() {
     assert_eq!(row(e[0].from_index), row(e[0].to_index - 1));
     assert_ne!(row(e[0].from_index), row(e[1].from_index));
     let (bbox, _) = mix.vector("sim.target_bbox").unwrap();
-    assert!(bbox[0] >= 0.0 && bbox[0] < bbox[2], "target visible in the front camera: {:?}", &bbox[..4]);
+    assert!(
+        bbox[0] >= 0.0 && bbox[0] < bbox[2],
+        "target visible in the front camera: {:?}",
+        &bbox[..4]
+    );
 }
 
 #[test]
@@ -456,9 +575,21 @@ fn a_negative_or_nan_tail_is_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("ds");
     for tail in [-1.0, f64::NAN] {
-        let cfg = CollectConfig { task: TaskKind::MoveBox, episodes: 1, seed: 0, image_size: (64, 48), storage: Storage::Image, workers: 1, out: out.clone(), tail_seconds: tail };
+        let cfg = CollectConfig {
+            task: TaskKind::MoveBox,
+            episodes: 1,
+            seed: 0,
+            image_size: (64, 48),
+            storage: Storage::Image,
+            workers: 1,
+            out: out.clone(),
+            tail_seconds: tail,
+        };
         let err = collect(&cfg, |_, _| {}).unwrap_err().to_string();
         assert!(err.contains("--tail-seconds"), "{err}");
-        assert!(!out.exists() && std::fs::read_dir(dir.path()).unwrap().count() == 0, "nothing written");
+        assert!(
+            !out.exists() && std::fs::read_dir(dir.path()).unwrap().count() == 0,
+            "nothing written"
+        );
     }
 }

@@ -18,10 +18,10 @@ use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+use vip_data::collect::{state_feature, target_boxes, STATE_FEATURES};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::preprocess::{expand_box, ImageRef, InstructionInput};
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
-use vip_data::collect::{state_feature, target_boxes, STATE_FEATURES};
 use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::Expert;
@@ -88,7 +88,9 @@ impl std::str::FromStr for GripperMode {
             "latch" => Ok(Self::Latch),
             "binary" => Ok(Self::Binary),
             "continuous" => Ok(Self::Continuous),
-            other => Err(format!("unknown gripper mode `{other}`: expected latch, binary or continuous")),
+            other => {
+                Err(format!("unknown gripper mode `{other}`: expected latch, binary or continuous"))
+            }
         }
     }
 }
@@ -230,8 +232,12 @@ impl Request {
         }
         let cameras: Vec<ImageRef> = self.cameras.iter().map(|c| img(c, (w, h))).collect();
         let instruction = match &self.instruction {
-            OwnedInstruction::Crop { camera, bbox, expand } => InstructionInput::Crop { image: cameras[*camera], bbox: *bbox, expand: *expand },
-            OwnedInstruction::Image { rgb, bbox } => InstructionInput::Image { image: img(rgb, (w, h)), bbox: *bbox },
+            OwnedInstruction::Crop { camera, bbox, expand } => {
+                InstructionInput::Crop { image: cameras[*camera], bbox: *bbox, expand: *expand }
+            }
+            OwnedInstruction::Image { rgb, bbox } => {
+                InstructionInput::Image { image: img(rgb, (w, h)), bbox: *bbox }
+            }
             OwnedInstruction::Blank => InstructionInput::Blank,
         };
         RunnerInput { cameras, proprio: self.proprio.clone(), instruction }
@@ -285,7 +291,11 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
         })
         .collect::<Result<Vec<_>>>()?;
     if cameras.len() != io.cameras {
-        return Err(EvalError::Usage(format!("checkpoint lists {} cameras but the policy takes {}", cameras.len(), io.cameras)));
+        return Err(EvalError::Usage(format!(
+            "checkpoint lists {} cameras but the policy takes {}",
+            cameras.len(),
+            io.cameras
+        )));
     }
     for k in &spec.state_keys {
         if !STATE_FEATURES.contains(&k.as_str()) {
@@ -297,10 +307,15 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
     let end_effector = match spec.action_key.as_str() {
         "action" => true,
         "action.joint" => false,
-        other => return Err(EvalError::Usage(format!("the checkpoint's action `{other}` is not a simulator action (action, action.joint)"))),
+        other => return Err(EvalError::Usage(format!(
+            "the checkpoint's action `{other}` is not a simulator action (action, action.joint)"
+        ))),
     };
     if io.action_dim != 8 {
-        return Err(EvalError::Usage(format!("the policy predicts {}-d actions; the simulator takes 8", io.action_dim)));
+        return Err(EvalError::Usage(format!(
+            "the policy predicts {}-d actions; the simulator takes 8",
+            io.action_dim
+        )));
     }
     Ok(Plumbing {
         cameras,
@@ -319,7 +334,11 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
 }
 
 /// Runs the episodes; `progress(done, total)` after each.
-pub fn evaluate(backend: &dyn PolicyBackend, cfg: &EvalConfig, progress: &dyn Fn(usize, usize)) -> Result<EvalReport> {
+pub fn evaluate(
+    backend: &dyn PolicyBackend,
+    cfg: &EvalConfig,
+    progress: &dyn Fn(usize, usize),
+) -> Result<EvalReport> {
     if cfg.episodes == 0 {
         return Err(EvalError::Usage("--episodes must be at least 1".into()));
     }
@@ -340,8 +359,11 @@ pub fn evaluate(backend: &dyn PolicyBackend, cfg: &EvalConfig, progress: &dyn Fn
     for w in 0..workers {
         let (tx, rx) = bounded(1);
         replies.push(tx);
-        let (to_policy, next, abort, cfg, plumbing) = (to_policy.clone(), next.clone(), abort.clone(), cfg.clone(), plumbing.clone());
-        handles.push(std::thread::spawn(move || worker(w, &cfg, &plumbing, &next, &abort, &to_policy, &rx)));
+        let (to_policy, next, abort, cfg, plumbing) =
+            (to_policy.clone(), next.clone(), abort.clone(), cfg.clone(), plumbing.clone());
+        handles.push(std::thread::spawn(move || {
+            worker(w, &cfg, &plumbing, &next, &abort, &to_policy, &rx)
+        }));
     }
     drop(to_policy);
     let mut results = Vec::new();
@@ -411,7 +433,8 @@ pub fn evaluate(backend: &dyn PolicyBackend, cfg: &EvalConfig, progress: &dyn Fn
         successes,
         success_rate: successes as f64 / n as f64,
         success_ci95: wilson_interval(successes, n),
-        mean_reward: results.iter().map(|r| r.reward as f64).sum::<f64>() / (n as f64 * cfg.task.max_reward() as f64),
+        mean_reward: results.iter().map(|r| r.reward as f64).sum::<f64>()
+            / (n as f64 * cfg.task.max_reward() as f64),
         mean_length: steps as f64 / n as f64,
         inference_hz,
         control_hz: steps as f64 / (seconds * workers as f64),
@@ -447,7 +470,12 @@ fn worker(
     let (width, height) = p.size;
     let setup = || -> Result<(TabletopEnv, CameraRig)> {
         let mut env = TabletopEnv::with_offscreen(cfg.task, (width.max(640), height.max(480)))?;
-        let rig = CameraRig::new(&mut env, width, height, RenderOptions { depth: false, segmentation: true })?;
+        let rig = CameraRig::new(
+            &mut env,
+            width,
+            height,
+            RenderOptions { depth: false, segmentation: true },
+        )?;
         Ok((env, rig))
     };
     let (mut env, mut rig) = match setup() {
@@ -476,7 +504,12 @@ fn state_vector(env: &TabletopEnv, keys: &[String]) -> Vec<f32> {
 }
 
 /// Frames of the crop camera along the expert's episode of this seed (the "future" oracle).
-fn expert_future_frames(p: &Plumbing, env: &mut TabletopEnv, rig: &mut CameraRig, seed: u64) -> Result<Vec<Vec<u8>>> {
+fn expert_future_frames(
+    p: &Plumbing,
+    env: &mut TabletopEnv,
+    rig: &mut CameraRig,
+    seed: u64,
+) -> Result<Vec<Vec<u8>>> {
     env.reset(seed);
     let mut expert = Expert::new(env, seed);
     let cam = p.cameras[p.crop_camera];
@@ -511,13 +544,16 @@ fn run_episode(
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_E7A1);
     let record = cfg.video_every > 0 && k % cfg.video_every == 0;
     let mut video = None;
-    let video_path = cfg.out_dir.as_ref().map(|d| d.join("videos").join(format!("{}_episode{:04}_seed{seed}.mp4", cfg.task.name(), k)));
+    let video_path = cfg.out_dir.as_ref().map(|d| {
+        d.join("videos").join(format!("{}_episode{:04}_seed{seed}.mp4", cfg.task.name(), k))
+    });
     let first = state_vector(env, &p.state_keys);
     let mut history: Vec<Vec<f32>> = vec![first; p.history];
     let mut stage = 0usize;
     let mut switches = 0;
     let mut inferences = 0;
-    let execute = if cfg.ensemble { 1 } else { cfg.execute_steps.unwrap_or(p.chunk).clamp(1, p.chunk) };
+    let execute =
+        if cfg.ensemble { 1 } else { cfg.execute_steps.unwrap_or(p.chunk).clamp(1, p.chunk) };
     let mut queue: std::collections::VecDeque<Vec<f32>> = Default::default();
     let mut ensemble: Vec<(usize, Vec<f32>)> = Vec::new();
     let mut latch = GripperLatch::default();
@@ -534,7 +570,11 @@ fn run_episode(
                 frames.push(img);
             }
             if need {
-                if !p.has_stage_head && stages > 1 && stage == 0 && in_container(env.cube_pos(layout.instruction.target)) {
+                if !p.has_stage_head
+                    && stages > 1
+                    && stage == 0
+                    && in_container(env.cube_pos(layout.instruction.target))
+                {
                     stage = 1;
                     switches += 1;
                 }
@@ -543,13 +583,21 @@ fn run_episode(
                     InstructionMode::Crop => {
                         let boxes = target_boxes(env, &frames, width, height, target);
                         match vip_nn::preprocess::choose_crop(&boxes, p.crop_camera) {
-                            Some((camera, bbox)) => OwnedInstruction::Crop { camera, bbox, expand: p.crop_expand },
-                            None => OwnedInstruction::Image { rgb: frames[p.crop_camera].rgb.clone(), bbox: [0.0, 0.0, 1.0, 1.0] },
+                            Some((camera, bbox)) => {
+                                OwnedInstruction::Crop { camera, bbox, expand: p.crop_expand }
+                            }
+                            None => OwnedInstruction::Image {
+                                rgb: frames[p.crop_camera].rgb.clone(),
+                                bbox: [0.0, 0.0, 1.0, 1.0],
+                            },
                         }
                     }
                     InstructionMode::Future => {
                         let f = future.as_ref().expect("rendered above");
-                        OwnedInstruction::Image { rgb: f[(t + p.future_offset).min(f.len() - 1)].clone(), bbox: [0.0, 0.0, 1.0, 1.0] }
+                        OwnedInstruction::Image {
+                            rgb: f[(t + p.future_offset).min(f.len() - 1)].clone(),
+                            bbox: [0.0, 0.0, 1.0, 1.0],
+                        }
                     }
                     InstructionMode::None => OwnedInstruction::Blank,
                 };
@@ -562,8 +610,13 @@ fn run_episode(
                     proprio: history.concat(),
                     instruction,
                 };
-                to_policy.send(ToPolicy::Infer(w, req)).map_err(|_| EvalError::Usage("evaluation stopped".into()))?;
-                let out = replies.recv().map_err(|_| EvalError::Usage("evaluation stopped".into()))?.map_err(EvalError::Usage)?;
+                to_policy
+                    .send(ToPolicy::Infer(w, req))
+                    .map_err(|_| EvalError::Usage("evaluation stopped".into()))?;
+                let out = replies
+                    .recv()
+                    .map_err(|_| EvalError::Usage("evaluation stopped".into()))?
+                    .map_err(EvalError::Usage)?;
                 inferences += 1;
                 if p.has_stage_head {
                     if let Some(s) = out.stage {
@@ -580,12 +633,21 @@ fn run_episode(
                     queue.push_back(ensembled(&ensemble, t, p.action_dim));
                 } else {
                     for i in 0..execute {
-                        queue.push_back(out.actions[i * p.action_dim..(i + 1) * p.action_dim].to_vec());
+                        queue.push_back(
+                            out.actions[i * p.action_dim..(i + 1) * p.action_dim].to_vec(),
+                        );
                     }
                 }
             }
             if record {
-                let tile = draw_tiles(&frames, width, height, p.crop_camera, p.instruction == InstructionMode::Crop, last_box);
+                let tile = draw_tiles(
+                    &frames,
+                    width,
+                    height,
+                    p.crop_camera,
+                    p.instruction == InstructionMode::Crop,
+                    last_box,
+                );
                 if video.is_none() {
                     let path = video_path.as_ref().expect("checked: out_dir set");
                     video = Some(Mp4Writer::create(path, tile.width, tile.height, CONTROL_HZ)?);
@@ -597,8 +659,12 @@ fn run_episode(
         let mut values: Vec<f64> = a.iter().map(|&v| v as f64).collect();
         if p.end_effector {
             match cfg.gripper {
-                GripperMode::Latch => values[7] = latch.command(values[7], env.robot_state().gripper),
-                GripperMode::Binary => values[7] = if values[7] > GRIPPER_THRESHOLD { 0.08 } else { 0.0 },
+                GripperMode::Latch => {
+                    values[7] = latch.command(values[7], env.robot_state().gripper)
+                }
+                GripperMode::Binary => {
+                    values[7] = if values[7] > GRIPPER_THRESHOLD { 0.08 } else { 0.0 }
+                }
                 GripperMode::Continuous => {}
             }
             safe_end_effector(&mut values);
@@ -632,29 +698,53 @@ fn run_episode(
 /// policy for a chunk from the same observation the expert saw. Returns the mean absolute
 /// error of the first predicted action per action dimension, in robot units (what a policy
 /// that imitates well should keep small), and the number of steps compared.
-pub fn open_loop_error(backend: &dyn PolicyBackend, cfg: &EvalConfig, seed: u64) -> Result<(Vec<f64>, usize)> {
+pub fn open_loop_error(
+    backend: &dyn PolicyBackend,
+    cfg: &EvalConfig,
+    seed: u64,
+) -> Result<(Vec<f64>, usize)> {
     let p = plumbing(backend, cfg)?;
     let (width, height) = p.size;
     let mut env = TabletopEnv::with_offscreen(cfg.task, (width.max(640), height.max(480)))?;
-    let mut rig = CameraRig::new(&mut env, width, height, RenderOptions { depth: false, segmentation: true })?;
+    let mut rig = CameraRig::new(
+        &mut env,
+        width,
+        height,
+        RenderOptions { depth: false, segmentation: true },
+    )?;
     let layout = env.reset(seed);
     let mut expert = Expert::new(&env, seed);
     let mut history: Vec<Vec<f32>> = vec![state_vector(&env, &p.state_keys); p.history];
     let mut err = vec![0f64; p.action_dim];
     let mut n = 0;
     while !env.done() {
-        let frames = p.cameras.iter().map(|&c| rig.render_camera(&mut env, c)).collect::<std::result::Result<Vec<_>, _>>()?;
+        let frames = p
+            .cameras
+            .iter()
+            .map(|&c| rig.render_camera(&mut env, c))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
         let stage = expert.stage().min(layout.instruction.on_top.map_or(0, |_| 1));
-        let boxes = target_boxes(&env, &frames, width, height, layout.instruction.object_at_stage(stage));
+        let boxes =
+            target_boxes(&env, &frames, width, height, layout.instruction.object_at_stage(stage));
         let instruction = match vip_nn::preprocess::choose_crop(&boxes, p.crop_camera) {
             Some((camera, bbox)) => OwnedInstruction::Crop { camera, bbox, expand: p.crop_expand },
-            None => OwnedInstruction::Image { rgb: frames[p.crop_camera].rgb.clone(), bbox: [0.0, 0.0, 1.0, 1.0] },
+            None => OwnedInstruction::Image {
+                rgb: frames[p.crop_camera].rgb.clone(),
+                bbox: [0.0, 0.0, 1.0, 1.0],
+            },
         };
-        let req = Request { cameras: frames.iter().map(|f| f.rgb.clone()).collect(), size: p.size, proprio: history.concat(), instruction };
+        let req = Request {
+            cameras: frames.iter().map(|f| f.rgb.clone()).collect(),
+            size: p.size,
+            proprio: history.concat(),
+            instruction,
+        };
         let out = backend.infer(&[req.input()])?.remove(0);
         let action = expert.act(&env);
         let target: Vec<f64> = match action {
-            Action::EndEffector { pos, quat, gripper } => pos.iter().chain(quat.iter()).copied().chain([gripper]).collect(),
+            Action::EndEffector { pos, quat, gripper } => {
+                pos.iter().chain(quat.iter()).copied().chain([gripper]).collect()
+            }
             Action::Joint { q, gripper } => q.iter().copied().chain([gripper]).collect(),
         };
         for d in 0..p.action_dim {
@@ -709,14 +799,22 @@ fn ensembled(chunks: &[(usize, Vec<f32>)], t: usize, action_dim: usize) -> Vec<f
 }
 
 /// The policy cameras side by side, with the instruction box drawn on the crop camera.
-fn draw_tiles(frames: &[vip_sim::camera::CameraImage], width: usize, height: usize, crop_camera: usize, draw_box: bool, bbox: [f32; 4]) -> RgbImage {
+fn draw_tiles(
+    frames: &[vip_sim::camera::CameraImage],
+    width: usize,
+    height: usize,
+    crop_camera: usize,
+    draw_box: bool,
+    bbox: [f32; 4],
+) -> RgbImage {
     let mut out = RgbImage::new(width * frames.len(), height);
     for (i, f) in frames.iter().enumerate() {
         out.blit(&f.rgb, width, height, i * width, 0);
     }
     if draw_box {
         let px = |v: f32, n: usize| ((v * n as f32) as usize).min(n - 1);
-        let (x1, y1, x2, y2) = (px(bbox[0], width), px(bbox[1], height), px(bbox[2], width), px(bbox[3], height));
+        let (x1, y1, x2, y2) =
+            (px(bbox[0], width), px(bbox[1], height), px(bbox[2], width), px(bbox[3], height));
         let off = crop_camera * width;
         let mut put = |x: usize, y: usize| {
             let i = (y * out.width + off + x) * 3;
@@ -738,8 +836,10 @@ fn draw_tiles(frames: &[vip_sim::camera::CameraImage], width: usize, height: usi
 pub fn write_report(dir: &Path, report: &EvalReport, checkpoint: &str) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
     let json = serde_json::to_string_pretty(report).expect("serialisable");
-    std::fs::write(dir.join("eval.json"), json).map_err(|e| EvalError::io(dir.join("eval.json"), e))?;
-    std::fs::write(dir.join("eval.md"), markdown(report, checkpoint)).map_err(|e| EvalError::io(dir.join("eval.md"), e))
+    std::fs::write(dir.join("eval.json"), json)
+        .map_err(|e| EvalError::io(dir.join("eval.json"), e))?;
+    std::fs::write(dir.join("eval.md"), markdown(report, checkpoint))
+        .map_err(|e| EvalError::io(dir.join("eval.md"), e))
 }
 
 /// The Markdown summary of an evaluation.
@@ -757,7 +857,15 @@ pub fn markdown(r: &EvalReport, checkpoint: &str) -> String {
     s += "| success rate | 95 % CI | mean reward | mean length | inference Hz (batch 1) | control Hz |\n|---|---|---|---|---|---|\n";
     s += &format!(
         "| {:.2} ({}/{}) | {:.2}–{:.2} | {:.2} | {:.0} | {:.1} | {:.1} |\n\n",
-        r.success_rate, r.successes, r.episodes, r.success_ci95.0, r.success_ci95.1, r.mean_reward, r.mean_length, r.inference_hz, r.control_hz
+        r.success_rate,
+        r.successes,
+        r.episodes,
+        r.success_ci95.0,
+        r.success_ci95.1,
+        r.mean_reward,
+        r.mean_length,
+        r.inference_hz,
+        r.control_hz
     );
     let videos: Vec<&String> = r.results.iter().filter_map(|e| e.video.as_ref()).collect();
     if !videos.is_empty() {

@@ -85,9 +85,13 @@ impl ExperimentSpec {
     /// Reads a spec file.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
-        let spec: Self = toml::from_str(&text).map_err(|e| EvalError::Usage(format!("{}: {e}", path.display())))?;
+        let spec: Self = toml::from_str(&text)
+            .map_err(|e| EvalError::Usage(format!("{}: {e}", path.display())))?;
         if spec.policies.is_empty() || spec.tasks.is_empty() || spec.pretrain.is_empty() {
-            return Err(EvalError::Usage(format!("{}: policies, tasks and pretrain must not be empty", path.display())));
+            return Err(EvalError::Usage(format!(
+                "{}: policies, tasks and pretrain must not be empty",
+                path.display()
+            )));
         }
         Ok(spec)
     }
@@ -139,7 +143,10 @@ struct Runner {
 
 impl Runner {
     fn run(&mut self, args: &[String]) -> Result<String> {
-        let line = std::iter::once("vip".to_string()).chain(args.iter().map(|a| shell_quote(a))).collect::<Vec<_>>().join(" ");
+        let line = std::iter::once("vip".to_string())
+            .chain(args.iter().map(|a| shell_quote(a)))
+            .collect::<Vec<_>>()
+            .join(" ");
         eprintln!("+ {line}");
         let t0 = std::time::Instant::now();
         let out = Command::new(&self.exe)
@@ -148,8 +155,12 @@ impl Runner {
             .output()
             .map_err(|e| EvalError::Usage(format!("running {}: {e}", self.exe.display())))?;
         let secs = t0.elapsed().as_secs_f64();
-        writeln!(self.log, "{line}  # {secs:.0} s{}", if out.status.success() { "" } else { ", failed" })
-            .map_err(|e| EvalError::Usage(format!("commands.sh: {e}")))?;
+        writeln!(
+            self.log,
+            "{line}  # {secs:.0} s{}",
+            if out.status.success() { "" } else { ", failed" }
+        )
+        .map_err(|e| EvalError::Usage(format!("commands.sh: {e}")))?;
         if !out.status.success() {
             return Err(EvalError::Usage(format!("`{line}` failed ({})", out.status)));
         }
@@ -189,19 +200,47 @@ fn train(r: &mut Runner, run: &Path, steps: usize, args: Vec<String>) -> Result<
 }
 
 /// Runs (or resumes) the grid of `spec` at size `size` under `out`, with the `vip` binary `exe`.
-pub fn run_experiment(exe: &Path, spec: &ExperimentSpec, size: &str, out: &Path, workers: usize) -> Result<Vec<CellResult>> {
+pub fn run_experiment(
+    exe: &Path,
+    spec: &ExperimentSpec,
+    size: &str,
+    out: &Path,
+    workers: usize,
+) -> Result<Vec<CellResult>> {
     let z = spec.sizes.get(size).ok_or_else(|| {
-        EvalError::Usage(format!("spec `{}` has no size `{size}` (it has {:?})", spec.name, spec.sizes.keys().collect::<Vec<_>>()))
+        EvalError::Usage(format!(
+            "spec `{}` has no size `{size}` (it has {:?})",
+            spec.name,
+            spec.sizes.keys().collect::<Vec<_>>()
+        ))
     })?;
     fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
-    let log = fs::OpenOptions::new().create(true).append(true).open(out.join("commands.sh")).map_err(|e| EvalError::io(out, e))?;
+    let log = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out.join("commands.sh"))
+        .map_err(|e| EvalError::io(out, e))?;
     let mut r = Runner { exe: exe.to_path_buf(), log };
     let data = out.join("data");
     let w = s(workers);
     let collect = |r: &mut Runner, task: &str, episodes: usize, seed: u64| -> Result<PathBuf> {
         let dir = data.join(task);
         if !dir.join("meta/info.json").exists() {
-            r.run(&[s("collect"), s("--task"), s(task), s("--episodes"), s(episodes), s("--seed"), s(seed), s("--image-size"), z.image_size.clone(), s("--workers"), w.clone(), s("--out"), s(dir.display())])?;
+            r.run(&[
+                s("collect"),
+                s("--task"),
+                s(task),
+                s("--episodes"),
+                s(episodes),
+                s("--seed"),
+                s(seed),
+                s("--image-size"),
+                z.image_size.clone(),
+                s("--workers"),
+                w.clone(),
+                s("--out"),
+                s(dir.display()),
+            ])?;
         }
         Ok(dir)
     };
@@ -209,14 +248,39 @@ pub fn run_experiment(exe: &Path, spec: &ExperimentSpec, size: &str, out: &Path,
     if spec.pretrain.contains(&true) {
         // Pre-training corpus: its own seeds, far from the fine-tuning ones.
         let ds = collect(&mut r, &z.pretrain_task, z.pretrain_episodes, 500_000)?;
-        if !ds.join("flows/meta.json").exists() || fs::read_dir(ds.join("flows/parts")).map(|d| d.count()).unwrap_or(0) == 0 {
-            r.run(&[s("flows"), s("--dataset"), s(ds.display()), s("--tracker"), z.flow_tracker.clone()])?;
+        if !ds.join("flows/meta.json").exists()
+            || fs::read_dir(ds.join("flows/parts")).map(|d| d.count()).unwrap_or(0) == 0
+        {
+            r.run(&[
+                s("flows"),
+                s("--dataset"),
+                s(ds.display()),
+                s("--tracker"),
+                z.flow_tracker.clone(),
+            ])?;
         }
         for policy in &spec.policies {
             let preset = preset_for(z, policy)?;
             let run = out.join("runs").join(format!("pretrain-{policy}"));
-            let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display()), s("--preset"), preset, s("--steps"), s(z.pretrain_steps)];
-            args.extend([s("--batch-size"), s(z.batch_size), s("--lr"), s(z.lr), s("--workers"), w.clone(), s("--out"), s(run.display())]);
+            let mut args = vec![
+                s("pretrain"),
+                s("--dataset"),
+                s(ds.display()),
+                s("--preset"),
+                preset,
+                s("--steps"),
+                s(z.pretrain_steps),
+            ];
+            args.extend([
+                s("--batch-size"),
+                s(z.batch_size),
+                s("--lr"),
+                s(z.lr),
+                s("--workers"),
+                w.clone(),
+                s("--out"),
+                s(run.display()),
+            ]);
             args.extend(z.train_args.iter().cloned());
             train(&mut r, &run, z.pretrain_steps, args)?;
             pretrained_runs.insert(policy.clone(), run);
@@ -235,23 +299,56 @@ pub fn run_experiment(exe: &Path, spec: &ExperimentSpec, size: &str, out: &Path,
                 } else {
                     args.extend([s("--from-scratch"), s("--preset"), preset_for(z, policy)?]);
                 }
-                args.extend([s("--steps"), s(z.finetune_steps), s("--batch-size"), s(z.batch_size), s("--lr"), s(z.lr), s("--workers"), w.clone()]);
+                args.extend([
+                    s("--steps"),
+                    s(z.finetune_steps),
+                    s("--batch-size"),
+                    s(z.batch_size),
+                    s("--lr"),
+                    s(z.lr),
+                    s("--workers"),
+                    w.clone(),
+                ]);
                 args.extend([s("--out"), s(run.display())]);
                 args.extend(z.train_args.iter().cloned());
                 train(&mut r, &run, z.finetune_steps, args)?;
                 let _ = r.run(&[s("plot"), s(run.display())]);
                 for instruction in &spec.instructions {
                     for perturbation in &spec.perturbations {
-                        let dir = out.join("evals").join(format!("{tag}-{instruction}-{perturbation}"));
+                        let dir =
+                            out.join("evals").join(format!("{tag}-{instruction}-{perturbation}"));
                         if !dir.join("eval.json").exists() {
-                            let mut args = vec![s("eval"), s("--checkpoint"), s(run.display()), s("--task"), s(task), s("--episodes"), s(z.eval_episodes)];
-                            args.extend([s("--instruction"), instruction.clone(), s("--perturb"), perturbation.clone(), s("--workers"), w.clone()]);
-                            args.extend([s("--video-every"), s(z.eval_episodes.max(1)), s("--out"), s(dir.display()), s("--json")]);
+                            let mut args = vec![
+                                s("eval"),
+                                s("--checkpoint"),
+                                s(run.display()),
+                                s("--task"),
+                                s(task),
+                                s("--episodes"),
+                                s(z.eval_episodes),
+                            ];
+                            args.extend([
+                                s("--instruction"),
+                                instruction.clone(),
+                                s("--perturb"),
+                                perturbation.clone(),
+                                s("--workers"),
+                                w.clone(),
+                            ]);
+                            args.extend([
+                                s("--video-every"),
+                                s(z.eval_episodes.max(1)),
+                                s("--out"),
+                                s(dir.display()),
+                                s("--json"),
+                            ]);
                             args.extend(z.eval_args.iter().cloned());
                             r.run(&args)?;
                         }
-                        let v: serde_json::Value = serde_json::from_slice(&fs::read(dir.join("eval.json")).map_err(|e| EvalError::io(&dir, e))?)
-                            .map_err(|e| EvalError::Usage(format!("{}: {e}", dir.display())))?;
+                        let v: serde_json::Value = serde_json::from_slice(
+                            &fs::read(dir.join("eval.json")).map_err(|e| EvalError::io(&dir, e))?,
+                        )
+                        .map_err(|e| EvalError::Usage(format!("{}: {e}", dir.display())))?;
                         let ci = &v["success_ci95"];
                         results.push(CellResult {
                             policy: policy.clone(),
@@ -263,7 +360,9 @@ pub fn run_experiment(exe: &Path, spec: &ExperimentSpec, size: &str, out: &Path,
                             ci95: (ci[0].as_f64().unwrap_or(0.0), ci[1].as_f64().unwrap_or(1.0)),
                             episodes: v["episodes"].as_u64().unwrap_or(0) as usize,
                             inference_hz: v["inference_hz"].as_f64().unwrap_or(f64::NAN),
-                            paper: (instruction == "crop" && perturbation == "none").then(|| paper_success(policy, pt, task)).flatten(),
+                            paper: (instruction == "crop" && perturbation == "none")
+                                .then(|| paper_success(policy, pt, task))
+                                .flatten(),
                         });
                     }
                 }
@@ -275,11 +374,18 @@ pub fn run_experiment(exe: &Path, spec: &ExperimentSpec, size: &str, out: &Path,
 }
 
 fn preset_for(z: &SizePreset, policy: &str) -> Result<String> {
-    z.presets.get(policy).cloned().ok_or_else(|| EvalError::Usage(format!("the size preset names no policy preset for `{policy}`")))
+    z.presets.get(policy).cloned().ok_or_else(|| {
+        EvalError::Usage(format!("the size preset names no policy preset for `{policy}`"))
+    })
 }
 
 /// Writes `report.md`, `results.json` and one bar chart per (instruction, perturbation).
-pub fn write_report(out: &Path, spec: &ExperimentSpec, size: &str, results: &[CellResult]) -> Result<()> {
+pub fn write_report(
+    out: &Path,
+    spec: &ExperimentSpec,
+    size: &str,
+    results: &[CellResult],
+) -> Result<()> {
     let json = serde_json::to_string_pretty(results).expect("serialisable");
     fs::write(out.join("results.json"), json).map_err(|e| EvalError::io(out, e))?;
     let mut md = format!(
@@ -303,13 +409,15 @@ pub fn write_report(out: &Path, spec: &ExperimentSpec, size: &str, results: &[Ce
         );
     }
     md += "\nCommands: `commands.sh` (every stage as a `vip` command; re-running the experiment skips finished stages).\n";
-    let mut combos: Vec<(String, String)> = results.iter().map(|c| (c.instruction.clone(), c.perturbation.clone())).collect();
+    let mut combos: Vec<(String, String)> =
+        results.iter().map(|c| (c.instruction.clone(), c.perturbation.clone())).collect();
     combos.dedup();
     combos.sort();
     combos.dedup();
     for (ins, per) in combos {
         let name = format!("success_{ins}_{per}.png");
-        let cells: Vec<&CellResult> = results.iter().filter(|c| c.instruction == ins && c.perturbation == per).collect();
+        let cells: Vec<&CellResult> =
+            results.iter().filter(|c| c.instruction == ins && c.perturbation == per).collect();
         let mut series = Vec::new();
         // One series per (policy, pre-training), in first-seen order: cells come task by task,
         // so the same key recurs non-adjacently (dedup alone left one series per cell).
@@ -322,19 +430,29 @@ pub fn write_report(out: &Path, spec: &ExperimentSpec, size: &str, results: &[Ce
         }
         for (policy, pt) in keys {
             let label = format!("{policy} {}", if pt { "VIP" } else { "scratch" });
-            let find = |t: &str| cells.iter().find(|c| c.task == *t && c.policy == policy && c.pretrained == pt);
+            let find = |t: &str| {
+                cells.iter().find(|c| c.task == *t && c.policy == policy && c.pretrained == pt)
+            };
             let values = spec.tasks.iter().map(|t| find(t).map(|c| c.success_rate)).collect();
             let errors = spec.tasks.iter().map(|t| find(t).map(|c| c.ci95)).collect();
             series.push(BarSeries { name: format!("ours: {label}"), values, errors });
-            if ins == "crop" && per == "none" && spec.tasks.iter().any(|t| paper_success(&policy, pt, t).is_some()) {
+            if ins == "crop"
+                && per == "none"
+                && spec.tasks.iter().any(|t| paper_success(&policy, pt, t).is_some())
+            {
                 let values = spec.tasks.iter().map(|t| paper_success(&policy, pt, t)).collect();
                 series.push(BarSeries::new(format!("paper: {label}"), values));
             }
         }
-        let mut chart = BarChart::new(format!("{} — instruction {ins}, perturbation {per}", spec.title), "success rate".to_string(), spec.tasks.clone());
+        let mut chart = BarChart::new(
+            format!("{} — instruction {ins}, perturbation {per}", spec.title),
+            "success rate".to_string(),
+            spec.tasks.clone(),
+        );
         chart.series = series;
         chart.y_max = Some(1.0);
-        bar_chart(&out.join(&name), &chart).map_err(|e| EvalError::Usage(format!("{name}: {e}")))?;
+        bar_chart(&out.join(&name), &chart)
+            .map_err(|e| EvalError::Usage(format!("{name}: {e}")))?;
         md += &format!("\n![{ins} / {per}]({name})\n");
     }
     fs::write(out.join("report.md"), md).map_err(|e| EvalError::io(out, e))

@@ -125,8 +125,17 @@ impl Default for LineChart {
 
 impl LineChart {
     /// An empty 1000×600 chart with a title and axis descriptions, linear y.
-    pub fn new(title: impl Into<String>, x_label: impl Into<String>, y_label: impl Into<String>) -> Self {
-        Self { title: title.into(), x_label: x_label.into(), y_label: y_label.into(), ..Self::default() }
+    pub fn new(
+        title: impl Into<String>,
+        x_label: impl Into<String>,
+        y_label: impl Into<String>,
+    ) -> Self {
+        Self {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            ..Self::default()
+        }
     }
 }
 
@@ -171,7 +180,15 @@ pub struct BarChart {
 
 impl Default for BarChart {
     fn default() -> Self {
-        Self { title: String::new(), y_label: String::new(), y_max: None, groups: Vec::new(), series: Vec::new(), width: 1000, height: 600 }
+        Self {
+            title: String::new(),
+            y_label: String::new(),
+            y_max: None,
+            groups: Vec::new(),
+            series: Vec::new(),
+            width: 1000,
+            height: 600,
+        }
     }
 }
 
@@ -218,29 +235,50 @@ pub fn plot_metrics(run_dir: &Path, out: &Path, keys: &[&str]) -> Result<(), Plo
             }
         }
         if by_field.is_empty() {
-            let mut known: Vec<&str> = rows.iter().flat_map(|(_, f)| f.keys().map(String::as_str)).collect();
+            let mut known: Vec<&str> =
+                rows.iter().flat_map(|(_, f)| f.keys().map(String::as_str)).collect();
             known.sort_unstable();
             known.dedup();
-            return Err(PlotError::Metrics { path: file, reason: format!("no numeric `{key}` (fields: {})", known.join(", ")) });
+            return Err(PlotError::Metrics {
+                path: file,
+                reason: format!("no numeric `{key}` (fields: {})", known.join(", ")),
+            });
         }
         // The key itself first, then its components in name order.
         let mut series: Vec<Series> = by_field
             .into_iter()
-            .map(|(name, steps)| Series::new(name, steps.into_iter().map(|(s, v)| (s as f64, v)).collect()))
+            .map(|(name, steps)| {
+                Series::new(name, steps.into_iter().map(|(s, v)| (s as f64, v)).collect())
+            })
             .collect();
         series.sort_by_key(|s| s.name != *key);
-        let values = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite());
-        let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let values =
+            series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite());
+        let (lo, hi) =
+            values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
         let log_y = lo > 0.0 && hi / lo > 10.0;
-        panels.push(LineChart { title: key.to_string(), x_label: "step".into(), y_label: key.to_string(), log_y, series, width: 1000, height: 380 });
+        panels.push(LineChart {
+            title: key.to_string(),
+            x_label: "step".into(),
+            y_label: key.to_string(),
+            log_y,
+            series,
+            width: 1000,
+            height: 380,
+        });
     }
     let mut lines = Vec::with_capacity(panels.len());
     for panel in &panels {
-        lines.push(usable_lines(panel).map_err(|e| PlotError::Metrics { path: file.clone(), reason: e.to_string() })?);
+        lines.push(
+            usable_lines(panel)
+                .map_err(|e| PlotError::Metrics { path: file.clone(), reason: e.to_string() })?,
+        );
     }
     let height = 380 * panels.len() as u32;
     render(out, 1000, height, |root| {
-        for ((area, panel), panel_lines) in root.split_evenly((panels.len(), 1)).iter().zip(&panels).zip(&lines) {
+        for ((area, panel), panel_lines) in
+            root.split_evenly((panels.len(), 1)).iter().zip(&panels).zip(&lines)
+        {
             draw_lines(area, panel, panel_lines)?;
         }
         Ok(())
@@ -252,14 +290,21 @@ type MetricsLine = (i64, BTreeMap<String, f64>);
 
 /// The lines of a metrics file that have a numeric `step` and at least one numeric field.
 fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
-    let text = std::fs::read_to_string(file).map_err(|error| PlotError::Io { path: file.to_path_buf(), error })?;
-    let lines: Vec<(usize, &str)> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
+    let text = std::fs::read_to_string(file)
+        .map_err(|error| PlotError::Io { path: file.to_path_buf(), error })?;
+    let lines: Vec<(usize, &str)> =
+        text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
     let mut rows = Vec::with_capacity(lines.len());
     for (i, &(number, line)) in lines.iter().enumerate() {
         let value: serde_json::Value = match serde_json::from_str(line) {
             Ok(value) => value,
             Err(_) if i + 1 == lines.len() => break,
-            Err(e) => return Err(PlotError::Metrics { path: file.to_path_buf(), reason: format!("line {}: {e}", number + 1) }),
+            Err(e) => {
+                return Err(PlotError::Metrics {
+                    path: file.to_path_buf(),
+                    reason: format!("line {}: {e}", number + 1),
+                })
+            }
         };
         let Some(object) = value.as_object() else { continue };
         let Some(step) = object.get("step").and_then(serde_json::Value::as_f64) else { continue };
@@ -273,7 +318,10 @@ fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
         }
     }
     if rows.is_empty() {
-        return Err(PlotError::Metrics { path: file.to_path_buf(), reason: "no line with a numeric `step` and numeric values".into() });
+        return Err(PlotError::Metrics {
+            path: file.to_path_buf(),
+            reason: "no line with a numeric `step` and numeric values".into(),
+        });
     }
     Ok(rows)
 }
@@ -317,7 +365,8 @@ fn ensure_font() -> Result<(), PlotError> {
             let unusable = || "not a usable TrueType font".to_string();
             let regular = load(FONT_PATH)?;
             // plotters measures text with the registered font; `Canvas` draws it.
-            plotters::style::register_font("sans-serif", FontStyle::Normal, regular).map_err(|_| unusable())?;
+            plotters::style::register_font("sans-serif", FontStyle::Normal, regular)
+                .map_err(|_| unusable())?;
             let regular = ab_glyph::FontRef::try_from_slice(regular).map_err(|_| unusable())?;
             // Titles fall back to the regular face without the bold file.
             let bold = load(BOLD_FONT_PATH).ok().and_then(|bytes| {
@@ -332,7 +381,12 @@ fn ensure_font() -> Result<(), PlotError> {
 }
 
 /// Draws with `paint` on a white `width`×`height` canvas and writes it to `path` atomically.
-fn render(path: &Path, width: u32, height: u32, paint: impl FnOnce(&Area) -> DrawResult) -> Result<(), PlotError> {
+fn render(
+    path: &Path,
+    width: u32,
+    height: u32,
+    paint: impl FnOnce(&Area) -> DrawResult,
+) -> Result<(), PlotError> {
     if !(64..=16384).contains(&width) || !(64..=16384).contains(&height) {
         return Err(PlotError::Invalid(format!("size {width}×{height} outside 64..=16384 pixels")));
     }
@@ -340,7 +394,8 @@ fn render(path: &Path, width: u32, height: u32, paint: impl FnOnce(&Area) -> Dra
     let draw_err = |reason: String| PlotError::Draw { path: path.to_path_buf(), reason };
     let mut rgb = vec![255u8; width as usize * height as usize * 3];
     {
-        let root = Canvas(BitMapBackend::with_buffer(&mut rgb, (width, height))).into_drawing_area();
+        let root =
+            Canvas(BitMapBackend::with_buffer(&mut rgb, (width, height))).into_drawing_area();
         root.fill(&WHITE).map_err(|e| draw_err(e.to_string()))?;
         paint(&root).map_err(draw_err)?;
         root.present().map_err(|e| draw_err(e.to_string()))?;
@@ -355,14 +410,19 @@ fn write_png_atomic(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
-    let name = path.file_name().ok_or_else(|| PlotError::Invalid(format!("{}: not a file path", path.display())))?;
+    let name = path
+        .file_name()
+        .ok_or_else(|| PlotError::Invalid(format!("{}: not a file path", path.display())))?;
     let tmp = path.with_file_name(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
     let written = (|| {
         let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
         let mut encoder = png::Encoder::new(BufWriter::new(file), width, height);
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
-        let encode_err = |e: png::EncodingError| PlotError::Draw { path: path.to_path_buf(), reason: e.to_string() };
+        let encode_err = |e: png::EncodingError| PlotError::Draw {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        };
         let mut writer = encoder.write_header().map_err(encode_err)?;
         writer.write_image_data(rgb).map_err(encode_err)?;
         writer.finish().map_err(encode_err)?;
@@ -386,14 +446,23 @@ enum Swatch {
 }
 
 /// Draws the title and a centred, wrapping legend strip; returns the area left for the plot.
-fn header<'a>(area: &Area<'a>, title: &str, legend: &[(&str, RGBColor)], swatch: Swatch) -> Result<Area<'a>, String> {
+fn header<'a>(
+    area: &Area<'a>,
+    title: &str,
+    legend: &[(&str, RGBColor)],
+    swatch: Swatch,
+) -> Result<Area<'a>, String> {
     let err = |e: DrawingAreaErrorKind<_>| e.to_string();
     let (width, _) = area.dim_in_pixel();
     let mut top = 8i32;
     if !title.is_empty() {
         let title_font = FontDesc::new(FontFamily::SansSerif, 22.0, FontStyle::Bold).color(&INK);
-        area.draw(&Text::new(title.to_string(), (width as i32 / 2, top), title_font.pos(Pos::new(HPos::Center, VPos::Top))))
-            .map_err(err)?;
+        area.draw(&Text::new(
+            title.to_string(),
+            (width as i32 / 2, top),
+            title_font.pos(Pos::new(HPos::Center, VPos::Top)),
+        ))
+        .map_err(err)?;
         top += 32;
     }
     let label_font = font(15.0).color(&INK);
@@ -415,18 +484,29 @@ fn header<'a>(area: &Area<'a>, title: &str, legend: &[(&str, RGBColor)], swatch:
     }
     if !legend.is_empty() {
         for row in &rows {
-            let total: i32 = row.iter().map(|(_, w)| w).sum::<i32>() + spacing * (row.len() as i32 - 1);
+            let total: i32 =
+                row.iter().map(|(_, w)| w).sum::<i32>() + spacing * (row.len() as i32 - 1);
             let mut x = (width as i32 - total) / 2;
             let mid = top + row_h / 2;
             for &(i, entry_w) in row {
                 let (name, colour) = legend[i];
                 match swatch {
-                    Swatch::Line => area.draw(&PathElement::new(vec![(x, mid), (x + swatch_w, mid)], colour.stroke_width(3))),
-                    Swatch::Box => area.draw(&Rectangle::new([(x + 6, mid - 7), (x + swatch_w - 6, mid + 7)], colour.filled())),
+                    Swatch::Line => area.draw(&PathElement::new(
+                        vec![(x, mid), (x + swatch_w, mid)],
+                        colour.stroke_width(3),
+                    )),
+                    Swatch::Box => area.draw(&Rectangle::new(
+                        [(x + 6, mid - 7), (x + swatch_w - 6, mid + 7)],
+                        colour.filled(),
+                    )),
                 }
                 .map_err(err)?;
-                area.draw(&Text::new(name.to_string(), (x + swatch_w + gap, mid), label_font.pos(Pos::new(HPos::Left, VPos::Center))))
-                    .map_err(err)?;
+                area.draw(&Text::new(
+                    name.to_string(),
+                    (x + swatch_w + gap, mid),
+                    label_font.pos(Pos::new(HPos::Left, VPos::Center)),
+                ))
+                .map_err(err)?;
                 x += entry_w + spacing;
             }
             top += row_h;
@@ -452,7 +532,10 @@ fn usable_lines(spec: &LineChart) -> Result<Vec<Vec<(f64, f64)>>, PlotError> {
                 .collect();
             if points.is_empty() {
                 let why = if spec.log_y { "finite, positive" } else { "finite" };
-                return Err(PlotError::Empty(format!("series `{}` of `{}` has no {why} point", s.name, spec.title)));
+                return Err(PlotError::Empty(format!(
+                    "series `{}` of `{}` has no {why} point",
+                    s.name, spec.title
+                )));
             }
             Ok(points)
         })
@@ -461,22 +544,27 @@ fn usable_lines(spec: &LineChart) -> Result<Vec<Vec<(f64, f64)>>, PlotError> {
 
 fn draw_lines(area: &Area, spec: &LineChart, lines: &[Vec<(f64, f64)>]) -> DrawResult {
     let err = |e: DrawingAreaErrorKind<_>| e.to_string();
-    let mut legend: Vec<(&str, RGBColor)> = spec.series.iter().enumerate().map(|(i, s)| (s.name.as_str(), colour(i))).collect();
+    let mut legend: Vec<(&str, RGBColor)> =
+        spec.series.iter().enumerate().map(|(i, s)| (s.name.as_str(), colour(i))).collect();
     if legend.len() == 1 && (legend[0].0.is_empty() || legend[0].0 == spec.y_label) {
         legend.clear(); // The axis already names the only line.
     }
     let body = header(area, &spec.title, &legend, Swatch::Line)?;
 
     let all = lines.iter().flatten();
-    let (x_lo, x_hi, y_lo, y_hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |r, &(x, y)| {
-        (r.0.min(x), r.1.max(x), r.2.min(y), r.3.max(y))
-    });
+    let (x_lo, x_hi, y_lo, y_hi) = all.fold(
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY),
+        |r, &(x, y)| (r.0.min(x), r.1.max(x), r.2.min(y), r.3.max(y)),
+    );
     let (x_lo, x_hi) = widen(x_lo, x_hi, 0.0);
     let (y_lo, y_hi) = widen(y_lo, y_hi, 0.05);
     // Labels about 30 px apart at the closest (log) or 45 px (linear).
     let plot_h = body.dim_in_pixel().1.saturating_sub(70) as usize;
-    let (y_bold, y_light) =
-        if spec.log_y { log_ticks(y_lo, y_hi, (plot_h / 30).max(3)) } else { (nice_ticks(y_lo, y_hi, (plot_h / 45).clamp(3, 10)), Vec::new()) };
+    let (y_bold, y_light) = if spec.log_y {
+        log_ticks(y_lo, y_hi, (plot_h / 30).max(3))
+    } else {
+        (nice_ticks(y_lo, y_hi, (plot_h / 45).clamp(3, 10)), Vec::new())
+    };
     let x_ticks = nice_ticks(x_lo, x_hi, 10);
     let (x_decimals, y_decimals) = (decimals(&x_ticks), decimals(&y_bold));
     let log_y = spec.log_y;
@@ -503,7 +591,13 @@ fn draw_lines(area: &Area, spec: &LineChart, lines: &[Vec<(f64, f64)>]) -> DrawR
         .x_desc(spec.x_label.as_str())
         .y_desc(spec.y_label.as_str())
         .x_label_formatter(&|v| format_tick(*v, x_decimals))
-        .y_label_formatter(&|v| if log_y { format_tick(10f64.powf(*v), None) } else { format_tick(*v, y_decimals) })
+        .y_label_formatter(&|v| {
+            if log_y {
+                format_tick(10f64.powf(*v), None)
+            } else {
+                format_tick(*v, y_decimals)
+            }
+        })
         .draw()
         .map_err(err)?;
     for (i, points) in lines.iter().enumerate() {
@@ -511,7 +605,9 @@ fn draw_lines(area: &Area, spec: &LineChart, lines: &[Vec<(f64, f64)>]) -> DrawR
         chart.draw_series(LineSeries::new(points.iter().copied(), style)).map_err(err)?;
         // Sparse curves (evaluations every N steps) read better with their samples marked.
         if points.len() <= 25 {
-            chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, colour(i).filled()))).map_err(err)?;
+            chart
+                .draw_series(points.iter().map(|&p| Circle::new(p, 3, colour(i).filled())))
+                .map_err(err)?;
         }
     }
     Ok(())
@@ -519,14 +615,27 @@ fn draw_lines(area: &Area, spec: &LineChart, lines: &[Vec<(f64, f64)>]) -> DrawR
 
 fn check_bars(spec: &BarChart) -> Result<(), PlotError> {
     if spec.groups.is_empty() || spec.series.is_empty() {
-        return Err(PlotError::Empty(format!("bar chart `{}` needs groups and series", spec.title)));
+        return Err(PlotError::Empty(format!(
+            "bar chart `{}` needs groups and series",
+            spec.title
+        )));
     }
     for s in &spec.series {
         if s.values.len() != spec.groups.len() {
-            return Err(PlotError::Invalid(format!("series `{}` has {} values for {} groups", s.name, s.values.len(), spec.groups.len())));
+            return Err(PlotError::Invalid(format!(
+                "series `{}` has {} values for {} groups",
+                s.name,
+                s.values.len(),
+                spec.groups.len()
+            )));
         }
         if !s.errors.is_empty() && s.errors.len() != spec.groups.len() {
-            return Err(PlotError::Invalid(format!("series `{}` has {} error bounds for {} groups", s.name, s.errors.len(), spec.groups.len())));
+            return Err(PlotError::Invalid(format!(
+                "series `{}` has {} error bounds for {} groups",
+                s.name,
+                s.errors.len(),
+                spec.groups.len()
+            )));
         }
     }
     if let Some(top) = spec.y_max.filter(|m| !m.is_finite() || *m <= 0.0) {
@@ -540,11 +649,14 @@ fn check_bars(spec: &BarChart) -> Result<(), PlotError> {
 
 fn draw_bars(area: &Area, spec: &BarChart) -> DrawResult {
     let err = |e: DrawingAreaErrorKind<_>| e.to_string();
-    let legend: Vec<(&str, RGBColor)> = spec.series.iter().enumerate().map(|(i, s)| (s.name.as_str(), colour(i))).collect();
+    let legend: Vec<(&str, RGBColor)> =
+        spec.series.iter().enumerate().map(|(i, s)| (s.name.as_str(), colour(i))).collect();
     let body = header(area, &spec.title, &legend, Swatch::Box)?;
 
     let value = |s: &BarSeries, g: usize| s.values[g].filter(|v| v.is_finite());
-    let error = |s: &BarSeries, g: usize| s.errors.get(g).copied().flatten().filter(|(lo, hi)| lo.is_finite() && hi.is_finite());
+    let error = |s: &BarSeries, g: usize| {
+        s.errors.get(g).copied().flatten().filter(|(lo, hi)| lo.is_finite() && hi.is_finite())
+    };
     let extremes = spec.series.iter().flat_map(|s| {
         (0..spec.groups.len()).flat_map(move |g| {
             let (lo, hi) = error(s, g).unwrap_or((f64::NAN, f64::NAN));
@@ -559,7 +671,11 @@ fn draw_bars(area: &Area, spec: &BarChart) -> DrawResult {
 
     let groups = spec.groups.len();
     let centres: Vec<f64> = (0..groups).map(|g| g as f64 + 0.5).collect();
-    let y_ticks = nice_ticks(y_lo, top, (body.dim_in_pixel().1.saturating_sub(60) as usize / 45).clamp(3, 10));
+    let y_ticks = nice_ticks(
+        y_lo,
+        top,
+        (body.dim_in_pixel().1.saturating_sub(60) as usize / 45).clamp(3, 10),
+    );
     let mut chart = ChartBuilder::on(&body)
         .margin_left(12)
         .margin_right(28)
@@ -602,10 +718,18 @@ fn draw_bars(area: &Area, spec: &BarChart) -> DrawResult {
             let left = g as f64 + 0.1 + j as f64 * slot;
             let (x0, x1, mid) = (left + slot * 0.06, left + slot * 0.94, left + slot / 2.0);
             let Some(v) = value(s, g) else {
-                chart.draw_series([Text::new("n/a", (mid, 0.0 + 4.0 * pixel_y), missing_font.pos(Pos::new(HPos::Center, VPos::Bottom)))]).map_err(err)?;
+                chart
+                    .draw_series([Text::new(
+                        "n/a",
+                        (mid, 0.0 + 4.0 * pixel_y),
+                        missing_font.pos(Pos::new(HPos::Center, VPos::Bottom)),
+                    )])
+                    .map_err(err)?;
                 continue;
             };
-            chart.draw_series([Rectangle::new([(x0, 0.0), (x1, v)], colour(j).filled())]).map_err(err)?;
+            chart
+                .draw_series([Rectangle::new([(x0, 0.0), (x1, v)], colour(j).filled())])
+                .map_err(err)?;
             let mut label_at = v.max(0.0);
             if let Some((lo, hi)) = error(s, g) {
                 let cap = slot * 0.18;
@@ -619,7 +743,11 @@ fn draw_bars(area: &Area, spec: &BarChart) -> DrawResult {
                     .map_err(err)?;
                 label_at = label_at.max(hi);
             }
-            let text = Text::new(format_value(v), (mid, label_at + 7.0 * pixel_y), value_font.pos(Pos::new(HPos::Center, VPos::Bottom)));
+            let text = Text::new(
+                format_value(v),
+                (mid, label_at + 7.0 * pixel_y),
+                value_font.pos(Pos::new(HPos::Center, VPos::Bottom)),
+            );
             chart.draw_series([text]).map_err(err)?;
         }
     }
@@ -653,7 +781,11 @@ impl Ranged for Ticked {
     }
 
     fn key_points<Hint: KeyPointHint>(&self, hint: Hint) -> Vec<f64> {
-        if hint.weight().allow_light_points() { self.light.clone() } else { self.bold.clone() }
+        if hint.weight().allow_light_points() {
+            self.light.clone()
+        } else {
+            self.bold.clone()
+        }
     }
 
     fn range(&self) -> std::ops::Range<f64> {
@@ -675,11 +807,18 @@ fn widen(lo: f64, hi: f64, pad: f64) -> (f64, f64) {
 fn nice_ticks(lo: f64, hi: f64, max_count: usize) -> Vec<f64> {
     let raw = (hi - lo) / max_count.max(1) as f64;
     let magnitude = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * magnitude).find(|s| *s >= raw).unwrap_or(10.0 * magnitude);
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * magnitude)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * magnitude);
     let first = (lo / step).ceil() as i64;
     let last = (hi / step).floor() as i64;
     // Multiplying (not accumulating) keeps ticks like 0.3 free of drift.
-    (first..=last).map(|k| k as f64 * step).map(|t| if t.abs() < step * 1e-9 { 0.0 } else { t }).collect()
+    (first..=last)
+        .map(|k| k as f64 * step)
+        .map(|t| if t.abs() < step * 1e-9 { 0.0 } else { t })
+        .collect()
 }
 
 /// Ticks for a log10 axis given in log10 units: labelled ticks at decades, with 2 (3) and 5
@@ -688,9 +827,19 @@ fn log_ticks(lo: f64, hi: f64, max_labels: usize) -> (Vec<f64>, Vec<f64>) {
     let decades = (lo.floor() as i32)..=(hi.ceil() as i32);
     let within = |t: &f64| *t >= lo - 1e-9 && *t <= hi + 1e-9;
     let at = |k: i32, m: f64| k as f64 + m.log10();
-    let with = |mantissas: &[f64]| -> Vec<f64> { decades.clone().flat_map(|k| mantissas.iter().map(move |&m| at(k, m))).filter(within).collect() };
+    let with = |mantissas: &[f64]| -> Vec<f64> {
+        decades
+            .clone()
+            .flat_map(|k| mantissas.iter().map(move |&m| at(k, m)))
+            .filter(within)
+            .collect()
+    };
     // 2 and 3 are only 0.18 decades apart: 3 only on spans short enough to leave room.
-    let finer: &[&[f64]] = if hi - lo < 1.2 { &[&[1.0, 2.0, 3.0, 5.0], &[1.0, 2.0, 5.0]] } else { &[&[1.0, 2.0, 5.0]] };
+    let finer: &[&[f64]] = if hi - lo < 1.2 {
+        &[&[1.0, 2.0, 3.0, 5.0], &[1.0, 2.0, 5.0]]
+    } else {
+        &[&[1.0, 2.0, 5.0]]
+    };
     let bold = finer
         .iter()
         .map(|m| with(m))
@@ -701,7 +850,8 @@ fn log_ticks(lo: f64, hi: f64, max_labels: usize) -> (Vec<f64>, Vec<f64>) {
             let every = ticks.len().div_ceil(max_labels).max(1);
             ticks.into_iter().filter(|t| (t.round() as i64).rem_euclid(every as i64) == 0).collect()
         });
-    let light = decades.flat_map(|k| (1..10).map(move |m| at(k, m as f64))).filter(within).collect();
+    let light =
+        decades.flat_map(|k| (1..10).map(move |m| at(k, m as f64))).filter(within).collect();
     (bold, light)
 }
 
@@ -753,10 +903,16 @@ mod tests {
         let ticks = nice_ticks(0.0, 1.0, 8);
         let labels: Vec<String> = ticks.iter().map(|t| format_tick(*t, decimals(&ticks))).collect();
         assert_eq!(labels, ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]);
-        assert_eq!(nice_ticks(-0.5, 1000.5, 10), (0..=5).map(|k| k as f64 * 200.0).collect::<Vec<_>>());
+        assert_eq!(
+            nice_ticks(-0.5, 1000.5, 10),
+            (0..=5).map(|k| k as f64 * 200.0).collect::<Vec<_>>()
+        );
         let (bold, light) = log_ticks(-3.2, 0.4, 12);
         let labels: Vec<String> = bold.iter().map(|t| format_tick(10f64.powf(*t), None)).collect();
-        assert_eq!(labels, ["0.001", "0.002", "0.005", "0.01", "0.02", "0.05", "0.1", "0.2", "0.5", "1", "2"]);
+        assert_eq!(
+            labels,
+            ["0.001", "0.002", "0.005", "0.01", "0.02", "0.05", "0.1", "0.2", "0.5", "1", "2"]
+        );
         let (bold, _) = log_ticks(-9.5, 1.0, 12);
         assert_eq!(bold, vec![-9.0, -8.0, -7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0]);
         assert!(light.len() > 20);

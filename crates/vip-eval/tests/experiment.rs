@@ -7,7 +7,12 @@ use vip_eval::experiment::{paper_success, write_report, CellResult, ExperimentSp
 
 fn specs() -> Vec<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "toml")).collect();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
     v.sort();
     v
 }
@@ -17,15 +22,22 @@ fn shipped_specs_parse_and_are_complete() {
     let all = specs();
     assert!(all.len() >= 5, "{all:?}");
     for path in all {
-        let spec = ExperimentSpec::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let spec =
+            ExperimentSpec::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert!(spec.sizes.contains_key("cpu"), "{}: no cpu size", path.display());
         if spec.name != "demo" {
             assert!(spec.sizes.contains_key("paper"), "{}: no paper size", path.display());
         }
         for (name, size) in &spec.sizes {
             for p in &spec.policies {
-                let preset = size.presets.get(p).unwrap_or_else(|| panic!("{}: size {name} has no preset for {p}", path.display()));
-                assert!(vip_nn::policies::preset(preset).is_some(), "{}: unknown preset {preset}", path.display());
+                let preset = size.presets.get(p).unwrap_or_else(|| {
+                    panic!("{}: size {name} has no preset for {p}", path.display())
+                });
+                assert!(
+                    vip_nn::policies::preset(preset).is_some(),
+                    "{}: unknown preset {preset}",
+                    path.display()
+                );
             }
         }
         for t in &spec.tasks {
@@ -47,7 +59,9 @@ fn bad_specs_are_refused_with_the_file_named() {
 
 #[test]
 fn report_puts_our_numbers_beside_the_papers() {
-    let spec = ExperimentSpec::from_file(&specs().into_iter().find(|p| p.ends_with("main.toml")).unwrap()).unwrap();
+    let spec =
+        ExperimentSpec::from_file(&specs().into_iter().find(|p| p.ends_with("main.toml")).unwrap())
+            .unwrap();
     let cell = |pt: bool, task: &str, rate: f64| CellResult {
         policy: "virt".into(),
         pretrained: pt,
@@ -60,7 +74,11 @@ fn report_puts_our_numbers_beside_the_papers() {
         inference_hz: 100.0,
         paper: paper_success("virt", pt, task),
     };
-    let results = vec![cell(true, "move_box", 0.3), cell(false, "move_box", 0.1), cell(true, "stack_boxes", 0.0)];
+    let results = vec![
+        cell(true, "move_box", 0.3),
+        cell(false, "move_box", 0.1),
+        cell(true, "stack_boxes", 0.0),
+    ];
     let dir = tempfile::tempdir().unwrap();
     write_report(dir.path(), &spec, "cpu", &results).unwrap();
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();

@@ -36,7 +36,8 @@ pub fn compare(
     cfg: &FlowConfig,
     episodes: usize,
 ) -> Result<Agreement> {
-    let (mut errors, mut moving_errors, mut tp, mut fp, mut fnn, mut clips, mut points) = (Vec::new(), Vec::new(), 0usize, 0usize, 0usize, 0usize, 0usize);
+    let (mut errors, mut moving_errors, mut tp, mut fp, mut fnn, mut clips, mut points) =
+        (Vec::new(), Vec::new(), 0usize, 0usize, 0usize, 0usize, 0usize);
     let grid = grid_queries(frames.width, frames.height, cfg.grid);
     for ep in ds.episodes.iter().take(episodes) {
         for start in (ep.from_index..ep.to_index).step_by(cfg.clip_stride) {
@@ -48,7 +49,13 @@ pub fn compare(
             let sampled = sample_frames(all.len(), cfg.time_samples);
             for cam in 0..frames.cameras.len() {
                 let imgs: Vec<&[u8]> = all.iter().map(|&r| frames.frame(cam, r)).collect();
-                let clip = Clip { frames: &imgs, width: frames.width, height: frames.height, rows: &all, camera: cam };
+                let clip = Clip {
+                    frames: &imgs,
+                    width: frames.width,
+                    height: frames.height,
+                    rows: &all,
+                    camera: cam,
+                };
                 let a = tracker.track(&clip, &grid)?;
                 let b = truth.track(&clip, &grid)?;
                 clips += 1;
@@ -80,5 +87,12 @@ pub fn compare(
         v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
     };
     let ratio = |a: usize, b: usize| if a + b == 0 { f64::NAN } else { a as f64 / (a + b) as f64 };
-    Ok(Agreement { clips, points, median_error_px: median(&mut errors), median_error_moving_px: median(&mut moving_errors), moving_precision: ratio(tp, fp), moving_recall: ratio(tp, fnn) })
+    Ok(Agreement {
+        clips,
+        points,
+        median_error_px: median(&mut errors),
+        median_error_moving_px: median(&mut moving_errors),
+        moving_precision: ratio(tp, fp),
+        moving_recall: ratio(tp, fnn),
+    })
 }

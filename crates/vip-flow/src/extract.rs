@@ -106,7 +106,11 @@ pub fn grid_queries(width: usize, height: usize, n: usize) -> Vec<Query> {
     let mut q = Vec::with_capacity(n * n);
     for j in 0..n {
         for i in 0..n {
-            q.push(Query { t: 0, x: m + (i as f32 + 0.5) * sw - 0.5, y: m + (j as f32 + 0.5) * sh - 0.5 });
+            q.push(Query {
+                t: 0,
+                x: m + (i as f32 + 0.5) * sw - 0.5,
+                y: m + (j as f32 + 0.5) * sh - 0.5,
+            });
         }
     }
     q
@@ -115,13 +119,24 @@ pub fn grid_queries(width: usize, height: usize, n: usize) -> Vec<Query> {
 /// Extracts the flows of one clip. `clip.frames` are the frames the tracker needs: every
 /// frame t..=t+K for chaining trackers, or just the sampled ones (see `sample_frames`) for
 /// trackers that do not chain; `sampled` maps the stored samples onto `clip.frames`.
-pub fn extract_clip(tracker: &mut dyn Tracker, clip: &Clip, sampled: &[usize], cfg: &FlowConfig, rng: &mut impl Rng) -> Result<ClipFlows> {
+pub fn extract_clip(
+    tracker: &mut dyn Tracker,
+    clip: &Clip,
+    sampled: &[usize],
+    cfg: &FlowConfig,
+    rng: &mut impl Rng,
+) -> Result<ClipFlows> {
     let grid = grid_queries(clip.width, clip.height, cfg.grid);
     let tracks = tracker.track(clip, &grid)?;
     let moving: Vec<usize> = (0..grid.len()).filter(|&p| is_moving(&tracks, p, cfg)).collect();
     let n_pts = cfg.budget * cfg.time_samples * 3;
     if moving.len() < cfg.min_moving {
-        return Ok(ClipFlows { usable: false, moving: moving.len(), points: vec![0.0; n_pts], valid: vec![false; cfg.budget] });
+        return Ok(ClipFlows {
+            usable: false,
+            moving: moving.len(),
+            points: vec![0.0; n_pts],
+            valid: vec![false; cfg.budget],
+        });
     }
     // Stage two: extra points around the moving ones.
     let mut extra = Vec::with_capacity(moving.len() * cfg.extra_per_point);

@@ -27,7 +27,14 @@ pub struct KltConfig {
 
 impl Default for KltConfig {
     fn default() -> Self {
-        Self { window: 15, levels: 3, max_iterations: 30, fb_threshold: 0.7, ncc_threshold: 0.8, patch: 9 }
+        Self {
+            window: 15,
+            levels: 3,
+            max_iterations: 30,
+            fb_threshold: 0.7,
+            ncc_threshold: 0.8,
+            patch: 9,
+        }
     }
 }
 
@@ -65,8 +72,13 @@ fn sample(g: &GrayImage, x: f32, y: f32) -> f32 {
     let (w, h) = (g.width() as i64, g.height() as i64);
     let (x0, y0) = (x.floor() as i64, y.floor() as i64);
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let px = |xx: i64, yy: i64| g.as_raw()[(yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)) as usize] as f32;
-    px(x0, y0) * (1.0 - fx) * (1.0 - fy) + px(x0 + 1, y0) * fx * (1.0 - fy) + px(x0, y0 + 1) * (1.0 - fx) * fy + px(x0 + 1, y0 + 1) * fx * fy
+    let px = |xx: i64, yy: i64| {
+        g.as_raw()[(yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)) as usize] as f32
+    };
+    px(x0, y0) * (1.0 - fx) * (1.0 - fy)
+        + px(x0 + 1, y0) * fx * (1.0 - fy)
+        + px(x0, y0 + 1) * (1.0 - fx) * fy
+        + px(x0 + 1, y0 + 1) * fx * fy
 }
 
 /// Bilinear patch of side `n` centred on (x, y).
@@ -109,8 +121,13 @@ impl Tracker for KltTracker {
         if n_frames == 0 || queries.is_empty() {
             return Ok(tracks);
         }
-        let gray: Vec<GrayImage> = clip.frames.iter().map(|f| to_gray(f, clip.width, clip.height)).collect();
-        let params = TrackParams { window_size: cfg.window | 1, max_iterations: cfg.max_iterations, min_eigen_threshold: DEFAULT_MIN_EIGEN_THRESHOLD };
+        let gray: Vec<GrayImage> =
+            clip.frames.iter().map(|f| to_gray(f, clip.width, clip.height)).collect();
+        let params = TrackParams {
+            window_size: cfg.window | 1,
+            max_iterations: cfg.max_iterations,
+            min_eigen_threshold: DEFAULT_MIN_EIGEN_THRESHOLD,
+        };
         let (w, h) = (clip.width as f32, clip.height as f32);
         // Points join at their query frame; until then they are invisible.
         let mut pos: Vec<(f32, f32)> = queries.iter().map(|q| (q.x, q.y)).collect();
@@ -125,13 +142,18 @@ impl Tracker for KltTracker {
                     let res = self.ctx.track_fb(&pts, None, params, cfg.fb_threshold).to_vec();
                     for (k, &i) in idx.iter().enumerate() {
                         let r = res[k];
-                        let inside = r.pos.0 >= 0.0 && r.pos.1 >= 0.0 && r.pos.0 <= w - 1.0 && r.pos.1 <= h - 1.0;
+                        let inside = r.pos.0 >= 0.0
+                            && r.pos.1 >= 0.0
+                            && r.pos.0 <= w - 1.0
+                            && r.pos.1 <= h - 1.0;
                         if r.status != TrackStatus::Tracked || !inside {
                             alive[i] = false;
                             continue;
                         }
                         pos[i] = r.pos;
-                        if ncc(&templates[i], &patch(&gray[t], r.pos.0, r.pos.1, cfg.patch)) < cfg.ncc_threshold {
+                        if ncc(&templates[i], &patch(&gray[t], r.pos.0, r.pos.1, cfg.patch))
+                            < cfg.ncc_threshold
+                        {
                             alive[i] = false;
                         }
                     }

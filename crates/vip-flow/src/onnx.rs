@@ -36,9 +36,10 @@ static ENVIRONMENT: OnceLock<Environment> = OnceLock::new();
 /// Where ONNX Runtime is looked for: `ORT_DYLIB_PATH`, else what `make setup-onnx` fetched
 /// into this checkout (`third_party/onnxruntime/lib/libonnxruntime.so`).
 pub fn default_library() -> std::path::PathBuf {
-    std::env::var_os("ORT_DYLIB_PATH")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../third_party/onnxruntime/lib/libonnxruntime.so"))
+    std::env::var_os("ORT_DYLIB_PATH").map(std::path::PathBuf::from).unwrap_or_else(|| {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../third_party/onnxruntime/lib/libonnxruntime.so")
+    })
 }
 
 /// ONNX Runtime loaded from `library`, once per process.
@@ -64,25 +65,48 @@ impl OnnxTracker {
             return Err(FlowError::Usage(format!("ONNX model {} not found", model.display())));
         }
         let env = runtime(library)?;
-        let session = Session::builder(&env).map_err(err)?.commit_from_file(model).map_err(|e| FlowError::Usage(format!("{}: not a loadable ONNX model ({e})", model.display())))?;
+        let session =
+            Session::builder(&env).map_err(err)?.commit_from_file(model).map_err(|e| {
+                FlowError::Usage(format!("{}: not a loadable ONNX model ({e})", model.display()))
+            })?;
         let want_in = [("video", 5usize), ("queries", 3)];
         let want_out = [("tracks", 4usize), ("visibility", 3)];
-        let describe = |outlets: &[ort::value::Outlet]| outlets.iter().map(|o| format!("{} {:?}", o.name(), o.dtype().tensor_shape())).collect::<Vec<_>>().join(", ");
-        let check = |outlets: &[ort::value::Outlet], want: &[(&str, usize)], what: &str| -> Result<()> {
+        let describe = |outlets: &[ort::value::Outlet]| {
+            outlets
+                .iter()
+                .map(|o| format!("{} {:?}", o.name(), o.dtype().tensor_shape()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let check = |outlets: &[ort::value::Outlet],
+                     want: &[(&str, usize)],
+                     what: &str|
+         -> Result<()> {
             for (name, rank) in want {
                 let o = outlets.iter().find(|o| o.name() == *name).ok_or_else(|| {
                     FlowError::Usage(format!("{}: {what} '{name}' missing (has {}); see the export contract in `vip flows --help`", model.display(), describe(outlets)))
                 })?;
-                let ok = matches!(o.dtype(), ValueType::Tensor { shape, .. } if shape.len() == *rank);
+                let ok =
+                    matches!(o.dtype(), ValueType::Tensor { shape, .. } if shape.len() == *rank);
                 if !ok {
-                    return Err(FlowError::Usage(format!("{}: {what} '{name}' should be a rank-{rank} tensor, is {:?}", model.display(), o.dtype())));
+                    return Err(FlowError::Usage(format!(
+                        "{}: {what} '{name}' should be a rank-{rank} tensor, is {:?}",
+                        model.display(),
+                        o.dtype()
+                    )));
                 }
             }
             Ok(())
         };
         check(session.inputs(), &want_in, "input")?;
         check(session.outputs(), &want_out, "output")?;
-        Ok(Self { session, name: format!("onnx:{}", model.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()) })
+        Ok(Self {
+            session,
+            name: format!(
+                "onnx:{}",
+                model.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+            ),
+        })
     }
 }
 
@@ -105,7 +129,8 @@ impl Tracker for OnnxTracker {
         let n = queries.len();
         let video = Tensor::from_array(([1usize, t, 3, h, w], video)).map_err(err)?;
         let qt = Tensor::from_array(([1usize, n, 3], q)).map_err(err)?;
-        let outputs = self.session.run(ort::inputs!["video" => video, "queries" => qt]).map_err(err)?;
+        let outputs =
+            self.session.run(ort::inputs!["video" => video, "queries" => qt]).map_err(err)?;
         let (shape, tracks) = outputs["tracks"].try_extract_tensor::<f32>().map_err(err)?;
         if shape.iter().copied().collect::<Vec<i64>>() != [1, t as i64, n as i64, 2] {
             return Err(err(format!("'tracks' has shape {shape:?}, expected [1, {t}, {n}, 2]")));

@@ -38,7 +38,12 @@ struct View {
 impl SimTracker {
     /// A tracker for `cameras` (feature names `observation.images.<name>`) of a dataset
     /// written by `vip collect`, at `width` x `height`.
-    pub fn new(ds: Arc<LeRobotDataset>, cameras: &[String], width: usize, height: usize) -> Result<Self> {
+    pub fn new(
+        ds: Arc<LeRobotDataset>,
+        cameras: &[String],
+        width: usize,
+        height: usize,
+    ) -> Result<Self> {
         for key in ["observation.state", "sim.object_poses"] {
             if ds.vector(key).is_none() {
                 return Err(FlowError::Usage(format!(
@@ -51,13 +56,22 @@ impl SimTracker {
             .iter()
             .map(|c| {
                 let name = c.strip_prefix("observation.images.").unwrap_or(c);
-                CAMERA_NAMES.iter().position(|n| *n == name).ok_or_else(|| FlowError::Usage(format!("'{c}' is not a simulator camera")))
+                CAMERA_NAMES
+                    .iter()
+                    .position(|n| *n == name)
+                    .ok_or_else(|| FlowError::Usage(format!("'{c}' is not a simulator camera")))
             })
             .collect::<Result<Vec<_>>>()?;
         // Five cubes always; cubes a task does not use are parked out of sight.
-        let mut env = TabletopEnv::with_offscreen(TaskKind::TransportBox, (width.max(640), height.max(480)))?;
+        let mut env =
+            TabletopEnv::with_offscreen(TaskKind::TransportBox, (width.max(640), height.max(480)))?;
         check_fixed_cameras(&ds, &env)?;
-        let rig = CameraRig::new(&mut env, width, height, RenderOptions { depth: true, segmentation: true })?;
+        let rig = CameraRig::new(
+            &mut env,
+            width,
+            height,
+            RenderOptions { depth: true, segmentation: true },
+        )?;
         Ok(Self { ds, env, rig, camera_index, width, height })
     }
 
@@ -95,7 +109,12 @@ impl SimTracker {
         let model = camera_model(&self.env, ci, self.width, self.height);
         let d = self.env.data();
         let body_pose = d.xpos().iter().zip(d.xmat().iter()).map(|(p, m)| (*p, *m)).collect();
-        Ok(View { model, depth: img.depth.expect("depth on"), segmentation: img.segmentation.expect("seg on"), body_pose })
+        Ok(View {
+            model,
+            depth: img.depth.expect("depth on"),
+            segmentation: img.segmentation.expect("seg on"),
+            body_pose,
+        })
     }
 }
 
@@ -119,11 +138,19 @@ fn check_fixed_cameras(ds: &LeRobotDataset, env: &TabletopEnv) -> Result<()> {
 }
 
 fn mat_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
-    [m[0] * v[0] + m[1] * v[1] + m[2] * v[2], m[3] * v[0] + m[4] * v[1] + m[5] * v[2], m[6] * v[0] + m[7] * v[1] + m[8] * v[2]]
+    [
+        m[0] * v[0] + m[1] * v[1] + m[2] * v[2],
+        m[3] * v[0] + m[4] * v[1] + m[5] * v[2],
+        m[6] * v[0] + m[7] * v[1] + m[8] * v[2],
+    ]
 }
 
 fn mat_t_vec(m: &[f64; 9], v: [f64; 3]) -> [f64; 3] {
-    [m[0] * v[0] + m[3] * v[1] + m[6] * v[2], m[1] * v[0] + m[4] * v[1] + m[7] * v[2], m[2] * v[0] + m[5] * v[1] + m[8] * v[2]]
+    [
+        m[0] * v[0] + m[3] * v[1] + m[6] * v[2],
+        m[1] * v[0] + m[4] * v[1] + m[7] * v[2],
+        m[2] * v[0] + m[5] * v[1] + m[8] * v[2],
+    ]
 }
 
 impl Tracker for SimTracker {
@@ -140,12 +167,19 @@ impl Tracker for SimTracker {
         let mut tracks = Tracks::new(n, queries.len());
         let (w, h) = (self.width, self.height);
         if clip.width != w || clip.height != h {
-            return Err(FlowError::Usage(format!("sim tracker made for {w}x{h}, clip is {}x{}", clip.width, clip.height)));
+            return Err(FlowError::Usage(format!(
+                "sim tracker made for {w}x{h}, clip is {}x{}",
+                clip.width, clip.height
+            )));
         }
-        let views: Vec<View> = clip.rows.iter().map(|&r| self.view(r, clip.camera)).collect::<Result<_>>()?;
+        let views: Vec<View> =
+            clip.rows.iter().map(|&r| self.view(r, clip.camera)).collect::<Result<_>>()?;
         for (i, q) in queries.iter().enumerate() {
             let v0 = &views[q.t];
-            let (px, py) = ((q.x.round() as isize).clamp(0, w as isize - 1) as usize, (q.y.round() as isize).clamp(0, h as isize - 1) as usize);
+            let (px, py) = (
+                (q.x.round() as isize).clamp(0, w as isize - 1) as usize,
+                (q.y.round() as isize).clamp(0, h as isize - 1) as usize,
+            );
             let body = v0.segmentation[py * w + px];
             if body < 0 {
                 continue; // background: nothing to follow
@@ -165,7 +199,8 @@ impl Tracker for SimTracker {
                 let p = [bp[0] + rl[0], bp[1] + rl[1], bp[2] + rl[2]];
                 let (u, vv, d) = v.model.project(p);
                 let (x, y) = ((u - 0.5) as f32, (vv - 0.5) as f32);
-                let inside = d > 0.0 && x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32;
+                let inside =
+                    d > 0.0 && x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32;
                 let visible = inside && {
                     let (ix, iy) = (x.round() as usize, y.round() as usize);
                     (v.depth[iy * w + ix] - d as f32).abs() < OCCLUSION_TOLERANCE_M

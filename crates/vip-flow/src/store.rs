@@ -19,7 +19,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use vip_data::arrow_io::{bool_array, f32_vector_array, i64_array, read_columns, write_columns, Column};
+use vip_data::arrow_io::{
+    bool_array, f32_vector_array, i64_array, read_columns, write_columns, Column,
+};
 use vip_data::frames::FrameStore;
 use vip_data::LeRobotDataset;
 
@@ -67,7 +69,13 @@ fn part_path(dataset: &Path, episode_index: i64) -> PathBuf {
 /// Reads `flows/meta.json`.
 pub fn load_meta(dataset: &Path) -> Result<FlowMeta> {
     let path = flows_dir(dataset).join("meta.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| FlowError::Usage(format!("{}: {e}; run `vip flows --dataset {}` first", path.display(), dataset.display())))?;
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        FlowError::Usage(format!(
+            "{}: {e}; run `vip flows --dataset {}` first",
+            path.display(),
+            dataset.display()
+        ))
+    })?;
     serde_json::from_str(&text).map_err(|e| FlowError::Usage(format!("{}: {e}", path.display())))
 }
 
@@ -107,12 +115,25 @@ pub fn extract_dataset(
     if sn == 0 || si >= sn {
         return Err(FlowError::Usage(format!("--shard {si}/{sn}: expected I/N with 0 <= I < N")));
     }
-    if cfg.future_offset == 0 || cfg.time_samples < 2 || cfg.budget == 0 || cfg.grid == 0 || cfg.clip_stride == 0 {
+    if cfg.future_offset == 0
+        || cfg.time_samples < 2
+        || cfg.budget == 0
+        || cfg.grid == 0
+        || cfg.clip_stride == 0
+    {
         return Err(FlowError::Usage("flow settings: future offset, budget, grid and stride must be positive, time samples at least 2".into()));
     }
     let root = ds.root.clone();
-    let meta = FlowMeta { format: 1, tracker: tracker_name.into(), cameras: frames.cameras.clone(), width: frames.width, height: frames.height, config: cfg.clone() };
-    std::fs::create_dir_all(flows_dir(&root).join("parts")).map_err(|e| FlowError::Usage(format!("{}: {e}", flows_dir(&root).display())))?;
+    let meta = FlowMeta {
+        format: 1,
+        tracker: tracker_name.into(),
+        cameras: frames.cameras.clone(),
+        width: frames.width,
+        height: frames.height,
+        config: cfg.clone(),
+    };
+    std::fs::create_dir_all(flows_dir(&root).join("parts"))
+        .map_err(|e| FlowError::Usage(format!("{}: {e}", flows_dir(&root).display())))?;
     let meta_path = flows_dir(&root).join("meta.json");
     match load_meta(&root) {
         Ok(existing) if existing != meta => {
@@ -134,26 +155,35 @@ pub fn extract_dataset(
         }
     }
     let mine: Vec<usize> = (0..ds.episodes.len()).filter(|e| e % sn == si).collect();
-    let todo: Vec<usize> = mine.iter().copied().filter(|&e| !part_path(&root, ds.episodes[e].episode_index).exists()).collect();
+    let todo: Vec<usize> = mine
+        .iter()
+        .copied()
+        .filter(|&e| !part_path(&root, ds.episodes[e].episode_index).exists())
+        .collect();
     let skipped = mine.len() - todo.len();
     let done = AtomicUsize::new(0);
     let clips = AtomicUsize::new(0);
     let usable = AtomicUsize::new(0);
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(workers.max(1)).build().map_err(|e| FlowError::Usage(e.to_string()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(workers.max(1))
+        .build()
+        .map_err(|e| FlowError::Usage(e.to_string()))?;
     pool.install(|| {
-        todo.par_iter().map_init(make_tracker, |tracker, &e| -> Result<()> {
-            let tracker = tracker.as_mut().map_err(|err| FlowError::Usage(err.to_string()))?;
-            let out = extract_episode(&ds, &frames, tracker.as_mut(), cfg, e)?;
-            clips.fetch_add(out.len(), Ordering::Relaxed);
-            usable.fetch_add(out.iter().filter(|c| c.flows.usable).count(), Ordering::Relaxed);
-            write_part(&root, &ds, e, &out, cfg)?;
-            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-            progress(d, todo.len());
-            Ok(())
-        })
-        .collect::<Result<Vec<()>>>()
+        todo.par_iter()
+            .map_init(make_tracker, |tracker, &e| -> Result<()> {
+                let tracker = tracker.as_mut().map_err(|err| FlowError::Usage(err.to_string()))?;
+                let out = extract_episode(&ds, &frames, tracker.as_mut(), cfg, e)?;
+                clips.fetch_add(out.len(), Ordering::Relaxed);
+                usable.fetch_add(out.iter().filter(|c| c.flows.usable).count(), Ordering::Relaxed);
+                write_part(&root, &ds, e, &out, cfg)?;
+                let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                progress(d, todo.len());
+                Ok(())
+            })
+            .collect::<Result<Vec<()>>>()
     })?;
-    let complete = ds.episodes.iter().filter(|e| part_path(&root, e.episode_index).exists()).count();
+    let complete =
+        ds.episodes.iter().filter(|e| part_path(&root, e.episode_index).exists()).count();
     Ok(ExtractSummary {
         episodes_done: todo.len(),
         episodes_skipped: skipped,
@@ -166,7 +196,13 @@ pub fn extract_dataset(
 }
 
 /// Flows of every clip start and camera of one episode (position `e` in `ds.episodes`).
-pub fn extract_episode(ds: &LeRobotDataset, frames: &FrameStore, tracker: &mut dyn Tracker, cfg: &FlowConfig, e: usize) -> Result<Vec<StoredClip>> {
+pub fn extract_episode(
+    ds: &LeRobotDataset,
+    frames: &FrameStore,
+    tracker: &mut dyn Tracker,
+    cfg: &FlowConfig,
+    e: usize,
+) -> Result<Vec<StoredClip>> {
     let ep = &ds.episodes[e];
     let mut rng = ChaCha8Rng::seed_from_u64(ep.episode_index as u64 ^ 0xF10E);
     let mut out = Vec::new();
@@ -181,9 +217,20 @@ pub fn extract_episode(ds: &LeRobotDataset, frames: &FrameStore, tracker: &mut d
         };
         for cam in 0..frames.cameras.len() {
             let imgs: Vec<&[u8]> = rows.iter().map(|&r| frames.frame(cam, r)).collect();
-            let clip = Clip { frames: &imgs, width: frames.width, height: frames.height, rows: &rows, camera: cam };
+            let clip = Clip {
+                frames: &imgs,
+                width: frames.width,
+                height: frames.height,
+                rows: &rows,
+                camera: cam,
+            };
             let flows = if rows.len() < 2 {
-                ClipFlows { usable: false, moving: 0, points: vec![0.0; cfg.budget * cfg.time_samples * 3], valid: vec![false; cfg.budget] }
+                ClipFlows {
+                    usable: false,
+                    moving: 0,
+                    points: vec![0.0; cfg.budget * cfg.time_samples * 3],
+                    valid: vec![false; cfg.budget],
+                }
             } else {
                 extract_clip(tracker, &clip, &sampled, cfg, &mut rng)?
             };
@@ -193,25 +240,45 @@ pub fn extract_episode(ds: &LeRobotDataset, frames: &FrameStore, tracker: &mut d
     Ok(out)
 }
 
-fn write_part(root: &Path, ds: &LeRobotDataset, e: usize, clips: &[StoredClip], cfg: &FlowConfig) -> Result<()> {
+fn write_part(
+    root: &Path,
+    ds: &LeRobotDataset,
+    e: usize,
+    clips: &[StoredClip],
+    cfg: &FlowConfig,
+) -> Result<()> {
     let ep = &ds.episodes[e];
     let path = part_path(root, ep.episode_index);
     let tmp = path.with_extension("parquet.partial");
     let n = clips.len();
     let points: Vec<f32> = clips.iter().flat_map(|c| c.flows.points.iter().copied()).collect();
-    let valid: Vec<f32> = clips.iter().flat_map(|c| c.flows.valid.iter().map(|&v| f32::from(u8::from(v)))).collect();
+    let valid: Vec<f32> =
+        clips.iter().flat_map(|c| c.flows.valid.iter().map(|&v| f32::from(u8::from(v)))).collect();
     let cols = vec![
         ("index".to_string(), i64_array(&clips.iter().map(|c| c.index as i64).collect::<Vec<_>>())),
         ("episode_index".to_string(), i64_array(&vec![ep.episode_index; n])),
-        ("frame_index".to_string(), i64_array(&clips.iter().map(|c| (c.index - ep.from_index) as i64).collect::<Vec<_>>())),
-        ("camera".to_string(), i64_array(&clips.iter().map(|c| c.camera as i64).collect::<Vec<_>>())),
-        ("usable".to_string(), bool_array(&clips.iter().map(|c| c.flows.usable).collect::<Vec<_>>())),
-        ("moving".to_string(), i64_array(&clips.iter().map(|c| c.flows.moving as i64).collect::<Vec<_>>())),
+        (
+            "frame_index".to_string(),
+            i64_array(&clips.iter().map(|c| (c.index - ep.from_index) as i64).collect::<Vec<_>>()),
+        ),
+        (
+            "camera".to_string(),
+            i64_array(&clips.iter().map(|c| c.camera as i64).collect::<Vec<_>>()),
+        ),
+        (
+            "usable".to_string(),
+            bool_array(&clips.iter().map(|c| c.flows.usable).collect::<Vec<_>>()),
+        ),
+        (
+            "moving".to_string(),
+            i64_array(&clips.iter().map(|c| c.flows.moving as i64).collect::<Vec<_>>()),
+        ),
         ("points".to_string(), f32_vector_array(&points, cfg.budget * cfg.time_samples * 3)),
         ("valid".to_string(), f32_vector_array(&valid, cfg.budget)),
     ];
     write_columns(&tmp, cols, Default::default())?;
-    std::fs::rename(&tmp, &path).map_err(|err| FlowError::Usage(format!("{}: {err}", path.display())))
+    std::fs::rename(&tmp, &path)
+        .map_err(|err| FlowError::Usage(format!("{}: {err}", path.display())))
 }
 
 /// All stored flows of a dataset, by (dataset row of frame t, camera).
@@ -239,13 +306,26 @@ impl FlowSidecar {
         for f in files {
             let (cols, _) = read_columns(&f)?;
             let get = |n: &str| cols.iter().find(|(k, _)| k == n).map(|(_, c)| c);
-            let bad = || FlowError::Usage(format!("{}: not a flows part (columns missing or mis-sized)", f.display()));
-            let (Some(Column::I64(index)), Some(Column::I64(camera)), Some(Column::Bool(usable)), Some(Column::I64(moving))) =
-                (get("index"), get("camera"), get("usable"), get("moving"))
+            let bad = || {
+                FlowError::Usage(format!(
+                    "{}: not a flows part (columns missing or mis-sized)",
+                    f.display()
+                ))
+            };
+            let (
+                Some(Column::I64(index)),
+                Some(Column::I64(camera)),
+                Some(Column::Bool(usable)),
+                Some(Column::I64(moving)),
+            ) = (get("index"), get("camera"), get("usable"), get("moving"))
             else {
                 return Err(bad());
             };
-            let (Some(Column::F32 { dim: pd, values: points }), Some(Column::F32 { dim: vd, values: valid })) = (get("points"), get("valid")) else {
+            let (
+                Some(Column::F32 { dim: pd, values: points }),
+                Some(Column::F32 { dim: vd, values: valid }),
+            ) = (get("points"), get("valid"))
+            else {
                 return Err(bad());
             };
             if *pd != b * s * 3 || *vd != b {
@@ -268,7 +348,8 @@ impl FlowSidecar {
 
     /// Dataset rows whose clip is usable in at least one camera (the pre-training rows).
     pub fn usable_rows(&self) -> Vec<usize> {
-        let mut rows: Vec<usize> = self.clips.iter().filter(|(_, c)| c.usable).map(|((r, _), _)| *r).collect();
+        let mut rows: Vec<usize> =
+            self.clips.iter().filter(|(_, c)| c.usable).map(|((r, _), _)| *r).collect();
         rows.dedup();
         rows
     }

@@ -31,7 +31,12 @@ pub struct Tracks {
 impl Tracks {
     /// Empty tracks (all invisible at the origin).
     pub fn new(frames: usize, points: usize) -> Self {
-        Self { frames, points, positions: vec![(0.0, 0.0); frames * points], visible: vec![false; frames * points] }
+        Self {
+            frames,
+            points,
+            positions: vec![(0.0, 0.0); frames * points],
+            visible: vec![false; frames * points],
+        }
     }
 
     /// Position of point `p` at frame `t`.

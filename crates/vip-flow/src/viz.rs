@@ -73,7 +73,11 @@ pub fn draw_flows(img: &mut RgbImage, flows: &ClipFlows, time_samples: usize, sc
         let c = flow_color(k);
         let at = |s: usize| {
             let o = (k * time_samples + s) * 3;
-            (flows.points[o] * w - 0.5 * scale, flows.points[o + 1] * h - 0.5 * scale, flows.points[o + 2] > 0.5)
+            (
+                flows.points[o] * w - 0.5 * scale,
+                flows.points[o + 1] * h - 0.5 * scale,
+                flows.points[o + 2] > 0.5,
+            )
         };
         let (sx, sy, _) = at(0);
         for dy in -1..=1 {

@@ -36,7 +36,8 @@ impl Texture {
                 let mut n = 0.0;
                 for dy in -r..=r {
                     for dx in -r..=r {
-                        let (xx, yy) = ((x + dx).rem_euclid(size as i64), (y + dy).rem_euclid(size as i64));
+                        let (xx, yy) =
+                            ((x + dx).rem_euclid(size as i64), (y + dy).rem_euclid(size as i64));
                         s += noise[(yy * size as i64 + xx) as usize];
                         n += 1.0;
                     }
@@ -58,7 +59,10 @@ impl Texture {
         let s = self.size as i64;
         let p = |xx: i64, yy: i64| self.values[(yy.rem_euclid(s) * s + xx.rem_euclid(s)) as usize];
         let (x0, y0) = (x0 as i64, y0 as i64);
-        p(x0, y0) * (1.0 - fx) * (1.0 - fy) + p(x0 + 1, y0) * fx * (1.0 - fy) + p(x0, y0 + 1) * (1.0 - fx) * fy + p(x0 + 1, y0 + 1) * fx * fy
+        p(x0, y0) * (1.0 - fx) * (1.0 - fy)
+            + p(x0 + 1, y0) * fx * (1.0 - fy)
+            + p(x0, y0 + 1) * (1.0 - fx) * fy
+            + p(x0 + 1, y0 + 1) * fx * fy
     }
 
     /// Frame whose pixel (x, y) shows texture point (x - shift.0, y - shift.1); `occluder` is a
@@ -90,10 +94,14 @@ fn klt_tracks_a_known_shift_to_subpixel_accuracy() {
     let tex = Texture::new(1);
     let step = (0.73f32, -0.41f32);
     let n = 20;
-    let frames: Vec<Vec<u8>> = (0..n).map(|t| tex.frame((step.0 * t as f32, step.1 * t as f32), None)).collect();
+    let frames: Vec<Vec<u8>> =
+        (0..n).map(|t| tex.frame((step.0 * t as f32, step.1 * t as f32), None)).collect();
     let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
     let rows: Vec<usize> = (0..n).collect();
-    let queries: Vec<Query> = grid_queries(W, H, 8).into_iter().filter(|q| q.x > 20.0 && q.x < W as f32 - 20.0 && q.y > 20.0 && q.y < H as f32 - 20.0).collect();
+    let queries: Vec<Query> = grid_queries(W, H, 8)
+        .into_iter()
+        .filter(|q| q.x > 20.0 && q.x < W as f32 - 20.0 && q.y > 20.0 && q.y < H as f32 - 20.0)
+        .collect();
     let tracks = KltTracker::default().track(&clip(&refs, &rows), &queries).unwrap();
     let mut errors = Vec::new();
     for (p, q) in queries.iter().enumerate() {
@@ -107,7 +115,12 @@ fn klt_tracks_a_known_shift_to_subpixel_accuracy() {
     }
     errors.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let median = errors[errors.len() / 2];
-    assert!(errors.len() as f32 > 0.9 * (queries.len() * n) as f32, "most points stay visible: {} of {}", errors.len(), queries.len() * n);
+    assert!(
+        errors.len() as f32 > 0.9 * (queries.len() * n) as f32,
+        "most points stay visible: {} of {}",
+        errors.len(),
+        queries.len() * n
+    );
     assert!(median < 0.3, "median error {median} px");
 }
 
@@ -148,7 +161,8 @@ fn static_clips_are_unusable_and_moving_ones_yield_flows() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let still: Vec<Vec<u8>> = (0..n).map(|_| tex.frame((0.0, 0.0), None)).collect();
     let refs: Vec<&[u8]> = still.iter().map(Vec::as_slice).collect();
-    let f = extract_clip(&mut KltTracker::default(), &clip(&refs, &rows), &sampled, &cfg, &mut rng).unwrap();
+    let f = extract_clip(&mut KltTracker::default(), &clip(&refs, &rows), &sampled, &cfg, &mut rng)
+        .unwrap();
     assert!(!f.usable && f.moving == 0 && f.valid.iter().all(|v| !v));
     // A textured square moves right by 1 px per frame over a static background.
     let moving: Vec<Vec<u8>> = (0..n)
@@ -166,7 +180,8 @@ fn static_clips_are_unusable_and_moving_ones_yield_flows() {
         })
         .collect();
     let refs: Vec<&[u8]> = moving.iter().map(Vec::as_slice).collect();
-    let f = extract_clip(&mut KltTracker::default(), &clip(&refs, &rows), &sampled, &cfg, &mut rng).unwrap();
+    let f = extract_clip(&mut KltTracker::default(), &clip(&refs, &rows), &sampled, &cfg, &mut rng)
+        .unwrap();
     assert!(f.usable && f.moving >= 3, "moving flows: {}", f.moving);
     let valid = f.valid.iter().filter(|v| **v).count();
     assert!(valid >= 3 && valid <= cfg.budget);
@@ -187,8 +202,23 @@ fn static_clips_are_unusable_and_moving_ones_yield_flows() {
 }
 
 /// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `root`.
-fn collect_small(root: &std::path::Path, task: TaskKind, episodes: usize, seed: u64, workers: usize) -> Arc<LeRobotDataset> {
-    let cfg = CollectConfig { task, episodes, seed, image_size: (64, 48), storage: Storage::Image, workers, out: root.to_path_buf(), tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS };
+fn collect_small(
+    root: &std::path::Path,
+    task: TaskKind,
+    episodes: usize,
+    seed: u64,
+    workers: usize,
+) -> Arc<LeRobotDataset> {
+    let cfg = CollectConfig {
+        task,
+        episodes,
+        seed,
+        image_size: (64, 48),
+        storage: Storage::Image,
+        workers,
+        out: root.to_path_buf(),
+        tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
+    };
     collect(&cfg, |_, _| {}).unwrap();
     Arc::new(LeRobotDataset::open(root).unwrap())
 }
@@ -201,12 +231,22 @@ fn sim_flows_sidecar_resume_and_settings() {
     let cams = vec!["observation.images.front".to_string(), "observation.images.hand".to_string()];
     let frames = Arc::new(FrameStore::build(&ds, &cams, 64, 48, None).unwrap());
     let flow_cfg = FlowConfig { clip_stride: 30, ..FlowConfig::default() };
-    let make = || -> vip_flow::Result<Box<dyn Tracker>> { Ok(Box::new(SimTracker::new(ds.clone(), &cams, 64, 48)?)) };
+    let make = || -> vip_flow::Result<Box<dyn Tracker>> {
+        Ok(Box::new(SimTracker::new(ds.clone(), &cams, 64, 48)?))
+    };
     // Shard 0 of 2 first: episode 0 only.
-    let s = extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 2), 1, &make, &|_, _| {}).unwrap();
+    let s =
+        extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 2), 1, &make, &|_, _| {})
+            .unwrap();
     assert_eq!((s.episodes_done, s.episodes_complete, s.episodes_total), (1, 1, 2));
-    let s = extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 1), 2, &make, &|_, _| {}).unwrap();
-    assert_eq!((s.episodes_done, s.episodes_skipped, s.episodes_complete), (1, 1, 2), "resumes: only episode 1 is new");
+    let s =
+        extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 1), 2, &make, &|_, _| {})
+            .unwrap();
+    assert_eq!(
+        (s.episodes_done, s.episodes_skipped, s.episodes_complete),
+        (1, 1, 2),
+        "resumes: only episode 1 is new"
+    );
     let side = FlowSidecar::open(&root).unwrap();
     assert_eq!(side.meta.tracker, "sim");
     let usable = side.usable_rows();
@@ -216,9 +256,17 @@ fn sim_flows_sidecar_resume_and_settings() {
     assert_eq!(first.points.len(), flow_cfg.budget * flow_cfg.time_samples * 3);
     // Other settings for the same sidecar are refused.
     let other = FlowConfig { grid: 5, ..flow_cfg.clone() };
-    let e = extract_dataset(ds.clone(), frames.clone(), "sim", &other, (0, 1), 1, &make, &|_, _| {}).err().unwrap().to_string();
+    let e =
+        extract_dataset(ds.clone(), frames.clone(), "sim", &other, (0, 1), 1, &make, &|_, _| {})
+            .err()
+            .unwrap()
+            .to_string();
     assert!(e.contains("other settings"), "{e}");
-    assert!(extract_dataset(ds.clone(), frames, "sim", &flow_cfg, (2, 2), 1, &make, &|_, _| {}).is_err(), "bad shard");
+    assert!(
+        extract_dataset(ds.clone(), frames, "sim", &flow_cfg, (2, 2), 1, &make, &|_, _| {})
+            .is_err(),
+        "bad shard"
+    );
 }
 
 #[test]
@@ -226,6 +274,9 @@ fn sim_tracker_refuses_pretrain_mix_datasets() {
     // Their shapes and moved cameras are not in the tracker's fixed scene: exact flows would be wrong.
     let dir = tempfile::tempdir().unwrap();
     let ds = collect_small(&dir.path().join("mix"), TaskKind::PretrainMix, 1, 0, 1);
-    let err = SimTracker::new(ds, &["observation.images.front".to_string()], 64, 48).err().expect("refused").to_string();
+    let err = SimTracker::new(ds, &["observation.images.front".to_string()], 64, 48)
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(err.contains("--tracker klt") && err.contains("pretrain_mix"), "{err}");
 }

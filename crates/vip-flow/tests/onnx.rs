@@ -15,7 +15,11 @@ fn fixture(name: &str) -> PathBuf {
 #[test]
 fn onnx_tracker_follows_the_export_contract() {
     let lib = vip_flow::onnx::default_library();
-    assert!(lib.is_file(), "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH", lib.display());
+    assert!(
+        lib.is_file(),
+        "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH",
+        lib.display()
+    );
     let mut tracker = OnnxTracker::load(&lib, &fixture("tiny_tracker.onnx")).unwrap();
     let (w, h) = (48, 32);
     let frames: Vec<Vec<u8>> = (0..5).map(|t| vec![(t * 10) as u8; w * h * 3]).collect();

@@ -11,7 +11,9 @@ use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
-use crate::import::{TensorMap, apply_tensors, module_tensors, read_safetensors_bytes, write_safetensors};
+use crate::import::{
+    apply_tensors, module_tensors, read_safetensors_bytes, write_safetensors, TensorMap,
+};
 use crate::policies::{AnyPolicy, PolicyConfig};
 
 /// Metadata key of the format marker.
@@ -123,7 +125,10 @@ impl NormStats {
     pub fn normalize_proprio(&self, values: &mut [f32]) -> Result<()> {
         let d = self.proprio_mean.len();
         if d == 0 || values.len() % d != 0 || self.proprio_std.len() != d {
-            return Err(NnError::Shape(format!("proprioception of {} values is not a multiple of {d}", values.len())));
+            return Err(NnError::Shape(format!(
+                "proprioception of {} values is not a multiple of {d}",
+                values.len()
+            )));
         }
         for step in values.chunks_mut(d) {
             for (i, v) in step.iter_mut().enumerate() {
@@ -160,20 +165,40 @@ pub struct Checkpoint {
 }
 
 /// Saves a policy with its config and statistics.
-pub fn save(path: &Path, policy: &AnyPolicy, config: &PolicyConfig, stats: &NormStats) -> Result<()> {
+pub fn save(
+    path: &Path,
+    policy: &AnyPolicy,
+    config: &PolicyConfig,
+    stats: &NormStats,
+) -> Result<()> {
     save_with_spec(path, policy, config, stats, None)
 }
 
 /// Saves a policy with its config, statistics and training-data description.
-pub fn save_with_spec(path: &Path, policy: &AnyPolicy, config: &PolicyConfig, stats: &NormStats, spec: Option<&DataSpec>) -> Result<()> {
+pub fn save_with_spec(
+    path: &Path,
+    policy: &AnyPolicy,
+    config: &PolicyConfig,
+    stats: &NormStats,
+    spec: Option<&DataSpec>,
+) -> Result<()> {
     let tensors = module_tensors(policy)?;
     let mut meta = HashMap::new();
     if let Some(spec) = spec {
-        meta.insert(SPEC_KEY.to_string(), serde_json::to_string(spec).map_err(|e| NnError::Config(e.to_string()))?);
+        meta.insert(
+            SPEC_KEY.to_string(),
+            serde_json::to_string(spec).map_err(|e| NnError::Config(e.to_string()))?,
+        );
     }
     meta.insert(FORMAT_KEY.to_string(), FORMAT.to_string());
-    meta.insert(CONFIG_KEY.to_string(), serde_json::to_string(config).map_err(|e| NnError::Config(e.to_string()))?);
-    meta.insert(STATS_KEY.to_string(), serde_json::to_string(stats).map_err(|e| NnError::Config(e.to_string()))?);
+    meta.insert(
+        CONFIG_KEY.to_string(),
+        serde_json::to_string(config).map_err(|e| NnError::Config(e.to_string()))?,
+    );
+    meta.insert(
+        STATS_KEY.to_string(),
+        serde_json::to_string(stats).map_err(|e| NnError::Config(e.to_string()))?,
+    );
     write_safetensors(path, &tensors, meta)
 }
 
@@ -191,8 +216,9 @@ fn read(path: &Path) -> Result<Contents> {
         )));
     }
     let field = |key: &str| {
-        meta.get(key)
-            .ok_or_else(|| NnError::Format(format!("{}: checkpoint metadata lacks `{key}`", path.display())))
+        meta.get(key).ok_or_else(|| {
+            NnError::Format(format!("{}: checkpoint metadata lacks `{key}`", path.display()))
+        })
     };
     let config: PolicyConfig = serde_json::from_str(field(CONFIG_KEY)?)
         .map_err(|e| NnError::Config(format!("{}: `{CONFIG_KEY}`: {e}", path.display())))?;
@@ -200,7 +226,8 @@ fn read(path: &Path) -> Result<Contents> {
         .map_err(|e| NnError::Config(format!("{}: `{STATS_KEY}`: {e}", path.display())))?;
     let spec = match meta.get(SPEC_KEY) {
         Some(text) => Some(
-            serde_json::from_str(text).map_err(|e| NnError::Config(format!("{}: `{SPEC_KEY}`: {e}", path.display())))?,
+            serde_json::from_str(text)
+                .map_err(|e| NnError::Config(format!("{}: `{SPEC_KEY}`: {e}", path.display())))?,
         ),
         None => None,
     };
@@ -228,9 +255,18 @@ pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result
             continue;
         }
         match file.get(key) {
-            None => return Err(NnError::MissingKey { key: key.clone(), format: "vip checkpoint".into() }),
+            None => {
+                return Err(NnError::MissingKey {
+                    key: key.clone(),
+                    format: "vip checkpoint".into(),
+                })
+            }
             Some(t) if t.shape != value.shape => {
-                return Err(NnError::ShapeMismatch { key: key.clone(), expected: value.shape.clone(), found: t.shape.clone() });
+                return Err(NnError::ShapeMismatch {
+                    key: key.clone(),
+                    expected: value.shape.clone(),
+                    found: t.shape.clone(),
+                });
             }
             Some(t) => *value = t.clone(),
         }

@@ -14,7 +14,9 @@ pub enum NnError {
         error: std::io::Error,
     },
     /// A checkpoint lacks a tensor the model needs.
-    #[error("checkpoint has no tensor `{key}` (format {format}); is this the right model size/format?")]
+    #[error(
+        "checkpoint has no tensor `{key}` (format {format}); is this the right model size/format?"
+    )]
     MissingKey {
         /// The name the tensor should have in the file's own format.
         key: String,

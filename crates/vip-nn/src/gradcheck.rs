@@ -68,7 +68,8 @@ impl ModuleMapper for Perturb {
             let shape = t.shape();
             let mut bump = vec![0f64; shape.num_elements()];
             bump[element] = delta;
-            let bump = Tensor::<D>::from_data(TensorData::new(bump, shape), &t.device()).cast(t.dtype());
+            let bump =
+                Tensor::<D>::from_data(TensorData::new(bump, shape), &t.device()).cast(t.dtype());
             t.detach() + bump
         })
     }

@@ -23,7 +23,7 @@ use std::str::FromStr;
 
 use burn::module::Module;
 use burn::prelude::*;
-use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, bridge};
+use burn::store::{bridge, BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter};
 
 use crate::error::{NnError, Result};
 use crate::vit::{Vit, VitConfig};
@@ -81,40 +81,49 @@ pub fn read_safetensors_metadata(path: &Path) -> Result<HashMap<String, String>>
 fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
     use safetensors::Dtype as D;
     Some(match dtype {
-        D::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        D::F32 => {
+            data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        }
         D::F64 => data
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
             .collect(),
-        D::F16 => data
-            .chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        D::BF16 => data
-            .chunks_exact(2)
-            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
+        D::F16 => {
+            data.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+        }
+        D::BF16 => {
+            data.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+        }
         _ => return None,
     })
 }
 
 fn read_pytorch(path: &Path) -> Result<TensorMap> {
     use burn::store::pytorch_reader::{DType as P, PytorchReader};
-    let reader = PytorchReader::new(path)
-        .map_err(|e| NnError::Format(format!("{}: cannot read PyTorch file: {e}", path.display())))?;
+    let reader = PytorchReader::new(path).map_err(|e| {
+        NnError::Format(format!("{}: cannot read PyTorch file: {e}", path.display()))
+    })?;
     let mut out = TensorMap::new();
     for (name, tensor) in reader.tensors() {
-        let bytes = tensor
-            .read()
-            .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
+        let bytes =
+            tensor.read().map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
         let data: Vec<f32> = match tensor.dtype() {
-            P::F32 => bytes.chunks_exact(4).map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            P::F32 => bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
             P::F64 => bytes
                 .chunks_exact(8)
                 .map(|c| f64::from_ne_bytes(c.try_into().expect("8 bytes")) as f32)
                 .collect(),
-            P::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_ne_bytes([c[0], c[1]]).to_f32()).collect(),
-            P::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_ne_bytes([c[0], c[1]]).to_f32()).collect(),
+            P::F16 => bytes
+                .chunks_exact(2)
+                .map(|c| half::f16::from_ne_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            P::BF16 => bytes
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_ne_bytes([c[0], c[1]]).to_f32())
+                .collect(),
             _ => continue,
         };
         out.insert(name.clone(), RawTensor { shape: tensor.shape().to_vec(), data });
@@ -150,7 +159,9 @@ impl FromStr for VitFormat {
             "torchhub" | "hub" => Ok(VitFormat::TorchHub),
             "timm" => Ok(VitFormat::Timm),
             "hf" | "huggingface" => Ok(VitFormat::HuggingFace),
-            _ => Err(NnError::Config(format!("unknown weight format `{s}` (auto, torchhub, timm, hf)"))),
+            _ => Err(NnError::Config(format!(
+                "unknown weight format `{s}` (auto, torchhub, timm, hf)"
+            ))),
         }
     }
 }
@@ -159,7 +170,8 @@ impl FromStr for VitFormat {
 fn strip_common_prefix(map: TensorMap) -> TensorMap {
     for prefix in ["dinov2.", "module.", "backbone.", "model."] {
         if !map.is_empty() && map.keys().all(|k| k.starts_with(prefix)) {
-            let stripped = map.into_iter().map(|(k, v)| (k[prefix.len()..].to_string(), v)).collect();
+            let stripped =
+                map.into_iter().map(|(k, v)| (k[prefix.len()..].to_string(), v)).collect();
             return strip_common_prefix(stripped);
         }
     }
@@ -215,7 +227,10 @@ pub fn canonical_vit_tensors(map: TensorMap, format: VitFormat) -> Result<Tensor
         }
         VitFormat::HuggingFace => hf_to_hub(map)?,
     };
-    if out.keys().any(|k| k.starts_with("register_tokens") || k.contains("embeddings.register_tokens")) {
+    if out
+        .keys()
+        .any(|k| k.starts_with("register_tokens") || k.contains("embeddings.register_tokens"))
+    {
         return Err(NnError::Format(
             "DINOv2 with registers (`register_tokens`) is not supported by this encoder".into(),
         ));
@@ -225,8 +240,7 @@ pub fn canonical_vit_tensors(map: TensorMap, format: VitFormat) -> Result<Tensor
 }
 
 fn take(map: &mut TensorMap, key: &str) -> Result<RawTensor> {
-    map.remove(key)
-        .ok_or_else(|| NnError::MissingKey { key: key.to_string(), format: "hf".into() })
+    map.remove(key).ok_or_else(|| NnError::MissingKey { key: key.to_string(), format: "hf".into() })
 }
 
 /// Hugging Face names → torch-hub names.
@@ -255,7 +269,12 @@ fn hf_to_hub(mut map: TensorMap) -> Result<TensorMap> {
         let b = format!("blocks.{n}.");
         for kind in ["weight", "bias"] {
             let (q, k, v, o) = if legacy {
-                ("attention.attention.query", "attention.attention.key", "attention.attention.value", "attention.output.dense")
+                (
+                    "attention.attention.query",
+                    "attention.attention.key",
+                    "attention.attention.value",
+                    "attention.output.dense",
+                )
             } else {
                 ("attention.q_proj", "attention.k_proj", "attention.v_proj", "attention.o_proj")
             };
@@ -263,10 +282,16 @@ fn hf_to_hub(mut map: TensorMap) -> Result<TensorMap> {
                 .iter()
                 .map(|name| take(&mut map, &format!("{p}{name}.{kind}")))
                 .collect::<Result<Vec<_>>>()?;
-            out.insert(format!("{b}attn.qkv.{kind}"), concat_rows(&parts, &format!("{p}{q}.{kind}"))?);
+            out.insert(
+                format!("{b}attn.qkv.{kind}"),
+                concat_rows(&parts, &format!("{p}{q}.{kind}"))?,
+            );
             out.insert(format!("{b}attn.proj.{kind}"), take(&mut map, &format!("{p}{o}.{kind}"))?);
             for name in ["norm1", "norm2", "mlp.fc1", "mlp.fc2"] {
-                out.insert(format!("{b}{name}.{kind}"), take(&mut map, &format!("{p}{name}.{kind}"))?);
+                out.insert(
+                    format!("{b}{name}.{kind}"),
+                    take(&mut map, &format!("{p}{name}.{kind}"))?,
+                );
             }
         }
         out.insert(format!("{b}ls1.gamma"), take(&mut map, &format!("{p}layer_scale1.lambda1"))?);
@@ -296,18 +321,23 @@ fn concat_rows(parts: &[RawTensor], key: &str) -> Result<RawTensor> {
 /// read from shapes, so it is `num_heads` or, by DINOv2's convention, `embed_dim / 64`.
 pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<VitConfig> {
     let get = |k: &str| {
-        map.get(k).ok_or_else(|| NnError::MissingKey { key: k.to_string(), format: "torchhub".into() })
+        map.get(k)
+            .ok_or_else(|| NnError::MissingKey { key: k.to_string(), format: "torchhub".into() })
     };
     let proj = get("patch_embed.proj.weight")?;
     let pos = get("pos_embed")?;
     if proj.shape.len() != 4 || pos.shape.len() != 3 {
-        return Err(NnError::Format("patch_embed.proj.weight must be 4-D and pos_embed 3-D".into()));
+        return Err(NnError::Format(
+            "patch_embed.proj.weight must be 4-D and pos_embed 3-D".into(),
+        ));
     }
     let (dim, channels, patch) = (proj.shape[0], proj.shape[1], proj.shape[2]);
     let n = pos.shape[1].saturating_sub(1);
     let grid = (n as f64).sqrt().round() as usize;
     if grid * grid != n {
-        return Err(NnError::Format(format!("pos_embed has {n} patch positions, not a square grid")));
+        return Err(NnError::Format(format!(
+            "pos_embed has {n} patch positions, not a square grid"
+        )));
     }
     let depth = map
         .keys()
@@ -339,7 +369,12 @@ pub fn load_vit(vit: Vit, path: &Path, format: Option<VitFormat>) -> Result<Vit>
 fn resolve_format(detected: VitFormat, given: Option<VitFormat>, path: &Path) -> Result<VitFormat> {
     match given {
         None => Ok(detected),
-        Some(f) if f == detected || (f != VitFormat::HuggingFace && detected != VitFormat::HuggingFace) => Ok(f),
+        Some(f)
+            if f == detected
+                || (f != VitFormat::HuggingFace && detected != VitFormat::HuggingFace) =>
+        {
+            Ok(f)
+        }
         Some(f) => Err(NnError::Format(format!(
             "{}: format {f} given, but the keys are in {detected} layout",
             path.display()
@@ -377,11 +412,18 @@ pub fn module_tensor_shapes<M: Module>(module: &M) -> BTreeMap<String, Vec<usize
 /// Copies `map` (PyTorch names and layouts) into `module`'s parameters. Every parameter must
 /// be present with its exact shape; a missing one or a wrong shape is an error naming the key.
 /// With `strict`, a tensor in `map` that the module lacks is an error too.
-pub fn apply_tensors<M: Module>(mut module: M, map: &TensorMap, format: &str, strict: bool) -> Result<M> {
+pub fn apply_tensors<M: Module>(
+    mut module: M,
+    map: &TensorMap,
+    format: &str,
+    strict: bool,
+) -> Result<M> {
     let expected = module_tensor_shapes(&module);
     for (key, shape) in &expected {
         match map.get(key) {
-            None => return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() }),
+            None => {
+                return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() })
+            }
             Some(t) if &t.shape != shape => {
                 return Err(NnError::ShapeMismatch {
                     key: key.clone(),
@@ -421,7 +463,8 @@ pub fn module_tensors<M: Module>(module: &M) -> Result<TensorMap> {
     let mut out = TensorMap::new();
     for t in module.collect(None, Some(Box::new(BurnToPyTorchAdapter)), true) {
         let name = t.name.clone();
-        let data = bridge::into_data(t).map_err(|e| NnError::Format(format!("reading `{name}`: {e}")))?;
+        let data =
+            bridge::into_data(t).map_err(|e| NnError::Format(format!("reading `{name}`: {e}")))?;
         let shape = data.shape().to_vec();
         let data = data
             .convert::<f32>()
@@ -434,10 +477,16 @@ pub fn module_tensors<M: Module>(module: &M) -> Result<TensorMap> {
 
 /// Writes tensors (and string metadata) as a safetensors file, atomically: temp file, fsync,
 /// rename — an interrupted write never leaves a half-written file under `path`.
-pub fn write_safetensors(path: &Path, tensors: &TensorMap, metadata: HashMap<String, String>) -> Result<()> {
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &TensorMap,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone()))
+        .map(|(k, t)| {
+            (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())
+        })
         .collect();
     let views = bytes
         .iter()
@@ -485,7 +534,10 @@ mod tests {
     #[test]
     fn detects_formats_and_prefixes() {
         let mut hf = TensorMap::new();
-        hf.insert("dinov2.embeddings.patch_embeddings.projection.weight".into(), t(&[2, 3, 14, 14]));
+        hf.insert(
+            "dinov2.embeddings.patch_embeddings.projection.weight".into(),
+            t(&[2, 3, 14, 14]),
+        );
         assert_eq!(detect_vit_format(&strip_common_prefix(hf)).unwrap(), VitFormat::HuggingFace);
         let mut hub = TensorMap::new();
         hub.insert("patch_embed.proj.weight".into(), t(&[2, 3, 14, 14]));

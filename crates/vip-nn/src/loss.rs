@@ -19,7 +19,12 @@ pub const LOG_SIGMA_CLAMP: (f64, f64) = (-10.0, 10.0);
 /// - `log_sigma`: `[batch, steps]` (clamped to [`LOG_SIGMA_CLAMP`] here)
 /// - `valid`: `[batch, steps]`, 1 for a real step, 0 for padding
 /// - returns `[1]`
-pub fn laplace_nll(pred: Tensor<3>, log_sigma: Tensor<2>, target: Tensor<3>, valid: Tensor<2>) -> Tensor<1> {
+pub fn laplace_nll(
+    pred: Tensor<3>,
+    log_sigma: Tensor<2>,
+    target: Tensor<3>,
+    valid: Tensor<2>,
+) -> Tensor<1> {
     let [b, t, a] = pred.dims();
     assert_eq!(target.dims(), [b, t, a], "laplace_nll: target shape");
     assert_eq!(log_sigma.dims(), [b, t], "laplace_nll: log_sigma shape");
@@ -73,7 +78,8 @@ mod tests {
         let target = t3(vec![0.0, 2.0, 0.0, 0.0, 0.0, 0.0], [1, 3, 2], &d);
         let log_sigma = t2(vec![0.0, (2.0f32).ln(), 50.0], [1, 3], &d);
         let valid = t2(vec![1.0, 1.0, 0.0], [1, 3], &d);
-        let got = laplace_nll(pred.clone(), log_sigma, target.clone(), valid.clone()).into_scalar::<f32>();
+        let got = laplace_nll(pred.clone(), log_sigma, target.clone(), valid.clone())
+            .into_scalar::<f32>();
         // step 0: mean|Δ| = 0.5, σ = 1: √2·0.5 + 0; step 1: mean|Δ| = 0.75, σ = 2: √2·0.375 + ln 2
         let s2 = std::f32::consts::SQRT_2;
         let expect = (s2 * 0.5 + s2 * 0.375 + 2f32.ln()) / 2.0;

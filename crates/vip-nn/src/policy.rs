@@ -97,14 +97,22 @@ pub trait Policy: Module + Clone + Sized {
 
     /// Per-step uncertainty of the last prediction when the policy models one (VIRT's σ),
     /// `[batch, chunk]`. Default: none.
-    fn predict_sigma(&self, _observation: &Observation, _instruction: &Instruction) -> Option<Tensor<2>> {
+    fn predict_sigma(
+        &self,
+        _observation: &Observation,
+        _instruction: &Instruction,
+    ) -> Option<Tensor<2>> {
         None
     }
 
     /// Actions, σ and stage in one forward pass (what evaluators and servers call).
     /// Default: [`Policy::predict_chunk`] only.
     fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
-        Prediction { actions: self.predict_chunk(observation, instruction), sigma: None, stage_logits: None }
+        Prediction {
+            actions: self.predict_chunk(observation, instruction),
+            sigma: None,
+            stage_logits: None,
+        }
     }
 
     /// Called by the trainer after every optimiser step (Diffusion Policy's EMA lives here).
@@ -169,11 +177,19 @@ impl PolicyIo {
 
 impl PolicyIo {
     /// Checks an observation + instruction against these shapes (one error naming the tensor).
-    pub fn check_inputs(&self, observation: &Observation, instruction: &Instruction) -> crate::Result<()> {
+    pub fn check_inputs(
+        &self,
+        observation: &Observation,
+        instruction: &Instruction,
+    ) -> crate::Result<()> {
         let [b, c, ch, h, w] = observation.images.dims();
         let want = [b, self.cameras, 3, self.image_height, self.image_width];
         if [b, c, ch, h, w] != want {
-            return Err(NnError::Shape(format!("observation.images is {:?}, expected {:?}", [b, c, ch, h, w], want)));
+            return Err(NnError::Shape(format!(
+                "observation.images is {:?}, expected {:?}",
+                [b, c, ch, h, w],
+                want
+            )));
         }
         let p = observation.proprio.dims();
         if p != [b, self.history, self.proprio_dim] {
@@ -190,7 +206,10 @@ impl PolicyIo {
             )));
         }
         if instruction.boxes.dims() != [b, 4] {
-            return Err(NnError::Shape(format!("instruction.boxes is {:?}, expected [{b}, 4]", instruction.boxes.dims())));
+            return Err(NnError::Shape(format!(
+                "instruction.boxes is {:?}, expected [{b}, 4]",
+                instruction.boxes.dims()
+            )));
         }
         match (&instruction.flows, &instruction.flow_valid) {
             (None, None) => {}
@@ -205,7 +224,11 @@ impl PolicyIo {
                     )));
                 }
             }
-            _ => return Err(NnError::Shape("instruction.flows and flow_valid must be given together".into())),
+            _ => {
+                return Err(NnError::Shape(
+                    "instruction.flows and flow_valid must be given together".into(),
+                ))
+            }
         }
         Ok(())
     }
@@ -216,7 +239,10 @@ impl PolicyIo {
         let b = batch.actions.dims()[0];
         let want = [b, self.chunk, self.action_dim];
         if batch.actions.dims() != want {
-            return Err(NnError::Shape(format!("actions is {:?}, expected {want:?}", batch.actions.dims())));
+            return Err(NnError::Shape(format!(
+                "actions is {:?}, expected {want:?}",
+                batch.actions.dims()
+            )));
         }
         if batch.action_valid.dims() != [b, self.chunk] {
             return Err(NnError::Shape(format!(
@@ -244,7 +270,12 @@ pub fn adamw(weight_decay: f32, beta_2: f32, clip_norm: Option<f32>) -> ModuleOp
 
 /// One optimisation step: loss, backward, optimiser, [`Policy::after_step`].
 /// `policy` must live on an autodiff device.
-pub fn train_step<P: Policy>(policy: P, optim: &mut ModuleOptimizer, batch: &Batch, lr: f64) -> (P, LossOutput) {
+pub fn train_step<P: Policy>(
+    policy: P,
+    optim: &mut ModuleOptimizer,
+    batch: &Batch,
+    lr: f64,
+) -> (P, LossOutput) {
     let out = policy.loss(batch);
     let grads = GradientsParams::from_grads(out.total.backward(), &policy);
     let policy = optim.step(lr, policy, grads);
@@ -255,7 +286,13 @@ impl Batch {
     /// A random batch of the given shapes (for tests and benchmarks): normal images,
     /// proprio and actions, `flows` random flows of which the last one is padding, all steps
     /// valid but the last of the second sample, stages when `stages > 0`.
-    pub fn random(shapes: &PolicyIo, batch: usize, flows: usize, stages: usize, device: &Device) -> Batch {
+    pub fn random(
+        shapes: &PolicyIo,
+        batch: usize,
+        flows: usize,
+        stages: usize,
+        device: &Device,
+    ) -> Batch {
         use burn::tensor::Distribution::{Normal, Uniform};
         let s = shapes;
         let mut valid = vec![1f32; batch * s.chunk];
@@ -270,14 +307,30 @@ impl Batch {
         }
         Batch {
             observation: Observation {
-                images: Tensor::random([batch, s.cameras, 3, s.image_height, s.image_width], Normal(0.0, 1.0), device),
-                proprio: Tensor::random([batch, s.history, s.proprio_dim], Normal(0.0, 1.0), device),
+                images: Tensor::random(
+                    [batch, s.cameras, 3, s.image_height, s.image_width],
+                    Normal(0.0, 1.0),
+                    device,
+                ),
+                proprio: Tensor::random(
+                    [batch, s.history, s.proprio_dim],
+                    Normal(0.0, 1.0),
+                    device,
+                ),
             },
             instruction: Instruction {
-                image: Tensor::random([batch, 3, s.instruction_height, s.instruction_width], Normal(0.0, 1.0), device),
+                image: Tensor::random(
+                    [batch, 3, s.instruction_height, s.instruction_width],
+                    Normal(0.0, 1.0),
+                    device,
+                ),
                 boxes: Tensor::random([batch, 4], Uniform(0.0, 1.0), device),
-                flows: (flows > 0).then(|| Tensor::random([batch, flows, s.flow_frames, 3], Uniform(0.0, 1.0), device)),
-                flow_valid: (flows > 0).then(|| Tensor::from_data(TensorData::new(flow_valid, [batch, flows]), device)),
+                flows: (flows > 0).then(|| {
+                    Tensor::random([batch, flows, s.flow_frames, 3], Uniform(0.0, 1.0), device)
+                }),
+                flow_valid: (flows > 0).then(|| {
+                    Tensor::from_data(TensorData::new(flow_valid, [batch, flows]), device)
+                }),
             },
             actions: Tensor::random([batch, s.chunk, s.action_dim], Normal(0.0, 1.0), device),
             action_valid: Tensor::from_data(TensorData::new(valid, [batch, s.chunk]), device),
@@ -308,7 +361,11 @@ pub fn drop_flows(flow_valid: Tensor<2>, ratio: f64, rng: &mut impl Rng) -> Tens
     for row in valid.chunks_mut(n.max(1)) {
         let live: Vec<usize> = (0..row.len()).filter(|&i| row[i] > 0.5).collect();
         let drop = ((live.len() as f64) * ratio).round() as usize;
-        for &i in rand::seq::index::sample(rng, live.len(), drop.min(live.len())).iter().map(|k| &live[k]).collect::<Vec<_>>() {
+        for &i in rand::seq::index::sample(rng, live.len(), drop.min(live.len()))
+            .iter()
+            .map(|k| &live[k])
+            .collect::<Vec<_>>()
+        {
             row[i] = 0.0;
         }
     }
@@ -326,7 +383,8 @@ pub fn normalize_rgb(rgb: &[u8], height: usize, width: usize) -> Vec<f32> {
     let mut out = vec![0f32; 3 * height * width];
     for (i, px) in rgb.chunks_exact(3).take(height * width).enumerate() {
         for c in 0..3 {
-            out[c * height * width + i] = (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+            out[c * height * width + i] =
+                (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
         }
     }
     out
@@ -334,7 +392,13 @@ pub fn normalize_rgb(rgb: &[u8], height: usize, width: usize) -> Vec<f32> {
 
 /// Bilinear resize of interleaved RGB bytes (half-pixel centres, edge clamped, no
 /// antialiasing: PyTorch's `interpolate(mode="bilinear", align_corners=False)`).
-pub fn resize_bilinear_rgb(rgb: &[u8], width: usize, height: usize, out_width: usize, out_height: usize) -> Vec<u8> {
+pub fn resize_bilinear_rgb(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out_width: usize,
+    out_height: usize,
+) -> Vec<u8> {
     let mut out = vec![0u8; out_width * out_height * 3];
     let src = |x: usize, y: usize, c: usize| rgb[(y * width + x) * 3 + c] as f32;
     let coord = |o: usize, inp: usize, outp: usize| {
@@ -349,7 +413,8 @@ pub fn resize_bilinear_rgb(rgb: &[u8], width: usize, height: usize, out_width: u
             for c in 0..3 {
                 let top = src(x0, y0, c) * (1.0 - fx) + src(x1, y0, c) * fx;
                 let bottom = src(x0, y1, c) * (1.0 - fx) + src(x1, y1, c) * fx;
-                out[(oy * out_width + ox) * 3 + c] = (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
+                out[(oy * out_width + ox) * 3 + c] =
+                    (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -380,7 +445,10 @@ mod tests {
     #[test]
     fn drop_flows_keeps_padding_and_drops_the_ratio() {
         let d = Device::flex();
-        let valid = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0], [1, 6]), &d);
+        let valid = Tensor::<2>::from_data(
+            TensorData::new(vec![1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0], [1, 6]),
+            &d,
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let out = drop_flows(valid, 0.5, &mut rng).into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(out.iter().sum::<f32>(), 2.0);

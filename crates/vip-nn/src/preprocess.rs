@@ -6,7 +6,7 @@
 use burn::prelude::*;
 
 use crate::error::{NnError, Result};
-use crate::policy::{Instruction, Observation, PolicyIo, normalize_rgb, resize_bilinear_rgb};
+use crate::policy::{normalize_rgb, resize_bilinear_rgb, Instruction, Observation, PolicyIo};
 
 /// A borrowed interleaved-RGB image.
 #[derive(Debug, Clone, Copy)]
@@ -23,7 +23,10 @@ impl<'a> ImageRef<'a> {
     /// Wraps bytes, checking their length.
     pub fn new(rgb: &'a [u8], width: usize, height: usize) -> Result<Self> {
         if width == 0 || height == 0 || rgb.len() != width * height * 3 {
-            return Err(NnError::Shape(format!("image of {} bytes is not {width}x{height} RGB", rgb.len())));
+            return Err(NnError::Shape(format!(
+                "image of {} bytes is not {width}x{height} RGB",
+                rgb.len()
+            )));
         }
         Ok(Self { rgb, width, height })
     }
@@ -62,7 +65,10 @@ pub fn expand_box(bbox: [f32; 4], factor: f32) -> [f32; 4] {
 /// Whether a box from the dataset or a client marks a visible object (`-1` entries or an
 /// empty box mean "not visible").
 pub fn box_is_visible(bbox: &[f32]) -> bool {
-    bbox.len() == 4 && bbox.iter().all(|v| v.is_finite() && *v >= 0.0) && bbox[2] > bbox[0] && bbox[3] > bbox[1]
+    bbox.len() == 4
+        && bbox.iter().all(|v| v.is_finite() && *v >= 0.0)
+        && bbox[2] > bbox[0]
+        && bbox[3] > bbox[1]
 }
 
 /// Which camera to crop the target from: `preferred` when the target is visible there,
@@ -76,7 +82,12 @@ pub fn choose_crop(boxes: &[[f32; 4]], preferred: usize) -> Option<(usize, [f32;
 }
 
 /// The pixels of normalised box `bbox` of `image`, resized to `out_width x out_height`.
-pub fn crop_resize(image: ImageRef, bbox: [f32; 4], out_width: usize, out_height: usize) -> Vec<u8> {
+pub fn crop_resize(
+    image: ImageRef,
+    bbox: [f32; 4],
+    out_width: usize,
+    out_height: usize,
+) -> Vec<u8> {
     let px = |v: f32, n: usize| ((v * n as f32).clamp(0.0, n as f32)) as usize;
     let x1 = px(bbox[0], image.width).min(image.width - 1);
     let y1 = px(bbox[1], image.height).min(image.height - 1);
@@ -158,10 +169,19 @@ impl InputBatch {
     /// Adds one sample: its camera images (policy camera order, any size) and its already
     /// normalised proprioception history (`history * proprio_dim`, oldest first), and its
     /// instruction. Returns the box the instruction carries.
-    pub fn push(&mut self, cameras: &[ImageRef], proprio: &[f32], instruction: InstructionInput) -> Result<[f32; 4]> {
+    pub fn push(
+        &mut self,
+        cameras: &[ImageRef],
+        proprio: &[f32],
+        instruction: InstructionInput,
+    ) -> Result<[f32; 4]> {
         let io = &self.io;
         if cameras.len() != io.cameras {
-            return Err(NnError::Shape(format!("{} camera images given, the policy takes {}", cameras.len(), io.cameras)));
+            return Err(NnError::Shape(format!(
+                "{} camera images given, the policy takes {}",
+                cameras.len(),
+                io.cameras
+            )));
         }
         if proprio.len() != io.history * io.proprio_dim {
             return Err(NnError::Shape(format!(
@@ -211,11 +231,17 @@ impl InputBatch {
             )));
         }
         match self.flow_points {
-            Some(m) if m != n => return Err(NnError::Shape(format!("flows of {n} points in a batch of {m}-point flows"))),
+            Some(m) if m != n => {
+                return Err(NnError::Shape(format!(
+                    "flows of {n} points in a batch of {m}-point flows"
+                )))
+            }
             _ => self.flow_points = Some(n),
         }
         if self.flow_valid.len() / n.max(1) + 1 != self.len {
-            return Err(NnError::Shape("push_flows must follow the push of its sample, once".into()));
+            return Err(NnError::Shape(
+                "push_flows must follow the push of its sample, once".into(),
+            ));
         }
         self.flows.extend_from_slice(flows);
         self.flow_valid.extend_from_slice(valid);
@@ -233,18 +259,37 @@ impl InputBatch {
         let b = self.len;
         let flows = match self.flow_points {
             Some(n) if self.flow_valid.len() == b * n => Some(n),
-            Some(_) => return Err(NnError::Shape("some samples of the batch have flows and some do not".into())),
+            Some(_) => {
+                return Err(NnError::Shape(
+                    "some samples of the batch have flows and some do not".into(),
+                ))
+            }
             None => None,
         };
         let observation = Observation {
-            images: Tensor::from_data(TensorData::new(self.images, [b, io.cameras, 3, io.image_height, io.image_width]), device),
-            proprio: Tensor::from_data(TensorData::new(self.proprio, [b, io.history, io.proprio_dim]), device),
+            images: Tensor::from_data(
+                TensorData::new(self.images, [b, io.cameras, 3, io.image_height, io.image_width]),
+                device,
+            ),
+            proprio: Tensor::from_data(
+                TensorData::new(self.proprio, [b, io.history, io.proprio_dim]),
+                device,
+            ),
         };
         let instruction = Instruction {
-            image: Tensor::from_data(TensorData::new(self.instruction, [b, 3, io.instruction_height, io.instruction_width]), device),
+            image: Tensor::from_data(
+                TensorData::new(
+                    self.instruction,
+                    [b, 3, io.instruction_height, io.instruction_width],
+                ),
+                device,
+            ),
             boxes: Tensor::from_data(TensorData::new(self.boxes, [b, 4]), device),
-            flows: flows.map(|n| Tensor::from_data(TensorData::new(self.flows, [b, n, io.flow_frames, 3]), device)),
-            flow_valid: flows.map(|n| Tensor::from_data(TensorData::new(self.flow_valid, [b, n]), device)),
+            flows: flows.map(|n| {
+                Tensor::from_data(TensorData::new(self.flows, [b, n, io.flow_frames, 3]), device)
+            }),
+            flow_valid: flows
+                .map(|n| Tensor::from_data(TensorData::new(self.flow_valid, [b, n]), device)),
         };
         Ok((observation, instruction))
     }
@@ -289,7 +334,9 @@ mod tests {
         let img = ImageRef::new(&rgb, 4, 2).unwrap();
         assert_eq!(crop_resize(img, [0.5, 0.0, 1.0, 1.0], 3, 3), vec![255u8; 27]);
         assert_eq!(crop_resize(img, [0.0, 0.0, 0.5, 1.0], 2, 2), vec![0u8; 12]);
-        assert!(box_is_visible(&[0.1, 0.1, 0.2, 0.3]) && !box_is_visible(&[-1.0, -1.0, -1.0, -1.0]));
+        assert!(
+            box_is_visible(&[0.1, 0.1, 0.2, 0.3]) && !box_is_visible(&[-1.0, -1.0, -1.0, -1.0])
+        );
     }
 
     #[test]
@@ -300,7 +347,13 @@ mod tests {
         let mut batch = InputBatch::new(&io);
         let proprio = vec![0.0; io.history * io.proprio_dim];
         assert!(batch.push(&[img], &proprio, InstructionInput::Blank).is_err());
-        batch.push(&[img, img], &proprio, InstructionInput::Crop { image: img, bbox: [0.2, 0.2, 0.4, 0.4], expand: 1.5 }).unwrap();
+        batch
+            .push(
+                &[img, img],
+                &proprio,
+                InstructionInput::Crop { image: img, bbox: [0.2, 0.2, 0.4, 0.4], expand: 1.5 },
+            )
+            .unwrap();
         batch.push(&[img, img], &proprio, InstructionInput::Blank).unwrap();
         let (obs, ins) = batch.to_tensors(&Device::flex()).unwrap();
         assert_eq!(obs.images.dims(), [2, 2, 3, 28, 42]);

@@ -45,7 +45,10 @@ impl ResNetConfig {
     pub fn init(&self, device: &Device) -> ResNet {
         let w = self.widths;
         let stage = |cin: usize, cout: usize, stride: usize| {
-            vec![BasicBlockConfig::new(cin, cout, stride, self.norm).init(device), BasicBlockConfig::new(cout, cout, 1, self.norm).init(device)]
+            vec![
+                BasicBlockConfig::new(cin, cout, stride, self.norm).init(device),
+                BasicBlockConfig::new(cout, cout, 1, self.norm).init(device),
+            ]
         };
         ResNet {
             conv1: Conv2dConfig::new([3, w[0]], [7, 7])
@@ -54,7 +57,10 @@ impl ResNetConfig {
                 .with_bias(false)
                 .init(device),
             bn1: norm2d(self.norm, w[0], device),
-            maxpool: MaxPool2dConfig::new([3, 3]).with_strides([2, 2]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(),
+            maxpool: MaxPool2dConfig::new([3, 3])
+                .with_strides([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(),
             layer1: stage(w[0], w[0], 1),
             layer2: stage(w[0], w[1], 2),
             layer3: stage(w[1], w[2], 2),
@@ -86,7 +92,9 @@ impl Norm2d {
 fn norm2d(kind: NormKind, channels: usize, device: &Device) -> Norm2d {
     match kind {
         NormKind::Batch => Norm2d::Batch(BatchNormConfig::new(channels).init(device)),
-        NormKind::Group => Norm2d::Group(GroupNormConfig::new((channels / 16).max(1), channels).init(device)),
+        NormKind::Group => {
+            Norm2d::Group(GroupNormConfig::new((channels / 16).max(1), channels).init(device))
+        }
     }
 }
 
@@ -185,7 +193,8 @@ impl ResNet {
     /// - `images`: `[batch, 3, H, W]` → `[batch, widths[3], ~H/32, ~W/32]`.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
         let mut x = self.maxpool.forward(relu(self.bn1.forward(self.conv1.forward(images))));
-        for block in self.layer1.iter().chain(&self.layer2).chain(&self.layer3).chain(&self.layer4) {
+        for block in self.layer1.iter().chain(&self.layer2).chain(&self.layer3).chain(&self.layer4)
+        {
             x = block.forward(x);
         }
         x
@@ -224,7 +233,9 @@ impl SpatialSoftmax {
         let device = f.device();
         let attn = burn::tensor::activation::softmax(f.reshape([b, k, h * w]), 2);
         let lin = |n: usize| -> Vec<f32> {
-            (0..n).map(|i| if n == 1 { 0.0 } else { -1.0 + 2.0 * i as f32 / (n - 1) as f32 }).collect()
+            (0..n)
+                .map(|i| if n == 1 { 0.0 } else { -1.0 + 2.0 * i as f32 / (n - 1) as f32 })
+                .collect()
         };
         let (xs, ys) = (lin(w), lin(h));
         let mut grid = Vec::with_capacity(h * w * 2);

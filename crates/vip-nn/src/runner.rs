@@ -112,7 +112,8 @@ impl PolicyRunner {
         let actions = stats.denormalize_actions(pred.actions);
         let actions = host_vec(actions.into_data())?;
         let sigma = pred.sigma.map(|s| host_vec(s.into_data())).transpose()?;
-        let stage: Option<Vec<i64>> = pred.stage_logits.map(|l| host_vec(l.argmax(1).into_data())).transpose()?;
+        let stage: Option<Vec<i64>> =
+            pred.stage_logits.map(|l| host_vec(l.argmax(1).into_data())).transpose()?;
         let per = io.chunk * io.action_dim;
         let mut actions = actions;
         if let Some(off) = self.checkpoint.spec.as_ref().and_then(|s| s.relative_position_offset) {
@@ -138,5 +139,7 @@ impl PolicyRunner {
 }
 
 fn host_vec<T: burn::tensor::Element>(data: TensorData) -> Result<Vec<T>> {
-    data.convert::<T>().try_into_vec::<T>().map_err(|e| NnError::Format(format!("reading a prediction: {e:?}")))
+    data.convert::<T>()
+        .try_into_vec::<T>()
+        .map_err(|e| NnError::Format(format!("reading a prediction: {e:?}")))
 }

@@ -3,8 +3,8 @@
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
+use burn::tensor::Distribution;
 
 /// Point-flow encoder: an MLP over each flattened `(x, y, visibility)` trajectory.
 #[derive(Config, Debug, PartialEq)]
@@ -57,9 +57,15 @@ impl FlowEncoder {
     /// # Shapes
     /// - `flows`: `[batch, points, frames, 3]`, `valid`: `[batch, points]`
     /// - returns `[batch, points, d_model]` and `[batch, points]`
-    pub fn tokens(&self, flows: &Option<Tensor<4>>, valid: &Option<Tensor<2>>) -> Option<(Tensor<3>, Tensor<2, Bool>)> {
+    pub fn tokens(
+        &self,
+        flows: &Option<Tensor<4>>,
+        valid: &Option<Tensor<2>>,
+    ) -> Option<(Tensor<3>, Tensor<2, Bool>)> {
         match (flows, valid) {
-            (Some(f), Some(v)) if f.dims()[1] > 0 => Some((self.forward(f.clone()), v.clone().lower_equal_elem(0.5))),
+            (Some(f), Some(v)) if f.dims()[1] > 0 => {
+                Some((self.forward(f.clone()), v.clone().lower_equal_elem(0.5)))
+            }
             _ => None,
         }
     }
@@ -77,7 +83,14 @@ pub fn masked_mean_tokens(tokens: Tensor<3>, pad: Tensor<2, Bool>) -> Tensor<2> 
 }
 
 /// Pooled flow feature `[batch, d]`: masked mean of the flow tokens, zeros without flows.
-pub fn pooled_flows(encoder: &FlowEncoder, flows: &Option<Tensor<4>>, valid: &Option<Tensor<2>>, batch: usize, d: usize, device: &Device) -> Tensor<2> {
+pub fn pooled_flows(
+    encoder: &FlowEncoder,
+    flows: &Option<Tensor<4>>,
+    valid: &Option<Tensor<2>>,
+    batch: usize,
+    d: usize,
+    device: &Device,
+) -> Tensor<2> {
     match encoder.tokens(flows, valid) {
         Some((tokens, pad)) => masked_mean_tokens(tokens, pad),
         None => Tensor::zeros([batch, d], device),
@@ -108,10 +121,20 @@ impl BoxEmbed {
     /// - `boxes`: `[batch, 4]` → `[batch, 1, d_model]`.
     pub fn forward(&self, boxes: Tensor<2>) -> Tensor<3> {
         let [b, _] = boxes.dims();
-        let freqs: Vec<f32> = (0..BOX_FREQUENCIES).map(|k| (1u32 << k) as f32 * std::f32::consts::PI).collect();
-        let freqs = Tensor::<1>::from_data(TensorData::new(freqs, [BOX_FREQUENCIES]), &boxes.device()).reshape([1, 1, BOX_FREQUENCIES]);
+        let freqs: Vec<f32> =
+            (0..BOX_FREQUENCIES).map(|k| (1u32 << k) as f32 * std::f32::consts::PI).collect();
+        let freqs =
+            Tensor::<1>::from_data(TensorData::new(freqs, [BOX_FREQUENCIES]), &boxes.device())
+                .reshape([1, 1, BOX_FREQUENCIES]);
         let angles = boxes.clone().unsqueeze_dim::<3>(2) * freqs; // [b, 4, F]
-        let features = Tensor::cat(vec![boxes, angles.clone().sin().reshape([b, 4 * BOX_FREQUENCIES]), angles.cos().reshape([b, 4 * BOX_FREQUENCIES])], 1);
+        let features = Tensor::cat(
+            vec![
+                boxes,
+                angles.clone().sin().reshape([b, 4 * BOX_FREQUENCIES]),
+                angles.cos().reshape([b, 4 * BOX_FREQUENCIES]),
+            ],
+            1,
+        );
         self.proj.forward(features).unsqueeze_dim(1)
     }
 }
@@ -131,7 +154,15 @@ pub enum PixelMaskKind {
 }
 
 /// A `[n, 1, height, width]` 0/1 keep-mask that hides about `ratio` of the pixels.
-pub fn pixel_keep_mask(kind: PixelMaskKind, ratio: f64, cell: usize, n: usize, height: usize, width: usize, device: &Device) -> Option<Tensor<4>> {
+pub fn pixel_keep_mask(
+    kind: PixelMaskKind,
+    ratio: f64,
+    cell: usize,
+    n: usize,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Option<Tensor<4>> {
     if ratio <= 0.0 || kind == PixelMaskKind::None {
         return None;
     }
@@ -143,7 +174,8 @@ pub fn pixel_keep_mask(kind: PixelMaskKind, ratio: f64, cell: usize, n: usize, h
         }
         PixelMaskKind::Patch => {
             let (gh, gw) = (height.div_ceil(14), width.div_ceil(14));
-            let patches = Tensor::<4>::random([n, 1, gh, gw], Distribution::Bernoulli(1.0 - ratio), device);
+            let patches =
+                Tensor::<4>::random([n, 1, gh, gw], Distribution::Bernoulli(1.0 - ratio), device);
             let up = patches
                 .reshape([n, 1, gh, 1, gw, 1])
                 .expand([n, 1, gh, 14, gw, 14])
@@ -153,11 +185,12 @@ pub fn pixel_keep_mask(kind: PixelMaskKind, ratio: f64, cell: usize, n: usize, h
         PixelMaskKind::Grid => {
             let cell = cell.max(2);
             let side = ((cell as f64) * ratio.sqrt()).round() as usize;
-            let offsets = Tensor::<2>::random([n, 2], Distribution::Uniform(0.0, cell as f64), device)
-                .into_data()
-                .convert::<f32>()
-                .try_to_vec::<f32>()
-                .unwrap_or_default();
+            let offsets =
+                Tensor::<2>::random([n, 2], Distribution::Uniform(0.0, cell as f64), device)
+                    .into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .unwrap_or_default();
             let mut keep = vec![1f32; n * height * width];
             for i in 0..n {
                 let (oy, ox) = (offsets[2 * i] as usize, offsets[2 * i + 1] as usize);

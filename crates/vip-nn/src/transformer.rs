@@ -103,7 +103,8 @@ impl DecoderLayer {
         }
         let attn = self.cross_attn.forward(input).context;
         let tgt = self.norm2.forward(tgt + self.dropout.forward(attn));
-        let ffn = self.linear2.forward(self.dropout.forward(relu(self.linear1.forward(tgt.clone()))));
+        let ffn =
+            self.linear2.forward(self.dropout.forward(relu(self.linear1.forward(tgt.clone()))));
         self.norm3.forward(tgt + self.dropout.forward(ffn))
     }
 }

@@ -37,8 +37,12 @@ impl Unet1dConfig {
     /// Builds the U-Net.
     pub fn init(&self, device: &Device) -> Unet1d {
         let cond = self.step_embed_dim + self.global_cond_dim;
-        let res = |cin: usize, cout: usize| ResidualBlock1dConfig::new(cin, cout, cond, self.kernel_size, self.n_groups).init(device);
-        let dims: Vec<usize> = std::iter::once(self.action_dim).chain(self.down_dims.iter().copied()).collect();
+        let res = |cin: usize, cout: usize| {
+            ResidualBlock1dConfig::new(cin, cout, cond, self.kernel_size, self.n_groups)
+                .init(device)
+        };
+        let dims: Vec<usize> =
+            std::iter::once(self.action_dim).chain(self.down_dims.iter().copied()).collect();
         let pairs: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
         let n = pairs.len();
         let down = pairs
@@ -62,7 +66,10 @@ impl Unet1dConfig {
             .map(|&(din, dout)| UpStage {
                 res1: res(2 * dout, din),
                 res2: res(din, din),
-                upsample: ConvTranspose1dConfig::new([din, din], 4).with_stride(2).with_padding(1).init(device),
+                upsample: ConvTranspose1dConfig::new([din, din], 4)
+                    .with_stride(2)
+                    .with_padding(1)
+                    .init(device),
             })
             .collect();
         let d0 = self.down_dims[0];
@@ -74,7 +81,8 @@ impl Unet1dConfig {
             mid1: res(mid, mid),
             mid2: res(mid, mid),
             up,
-            final_block: Conv1dBlockConfig::new(d0, d0, self.kernel_size, self.n_groups).init(device),
+            final_block: Conv1dBlockConfig::new(d0, d0, self.kernel_size, self.n_groups)
+                .init(device),
             final_conv: Conv1dConfig::new(d0, self.action_dim, 1).init(device),
             step_embed_dim: e,
         }
@@ -142,7 +150,10 @@ pub struct ResidualBlock1dConfig {
 impl ResidualBlock1dConfig {
     /// Builds the block.
     pub fn init(&self, device: &Device) -> ResidualBlock1d {
-        let block = |cin| Conv1dBlockConfig::new(cin, self.out_channels, self.kernel_size, self.n_groups).init(device);
+        let block = |cin| {
+            Conv1dBlockConfig::new(cin, self.out_channels, self.kernel_size, self.n_groups)
+                .init(device)
+        };
         ResidualBlock1d {
             block1: block(self.in_channels),
             block2: block(self.out_channels),

@@ -105,12 +105,9 @@ impl VitConfig {
             pos_embed: Initializer::Normal { mean: 0.0, std: 0.02 }
                 .init([1, 1 + grid * grid, d], device),
             patch_embed: PatchEmbed {
-                proj: Conv2dConfig::new(
-                    [self.in_channels, d],
-                    [self.patch_size, self.patch_size],
-                )
-                .with_stride([self.patch_size, self.patch_size])
-                .init(device),
+                proj: Conv2dConfig::new([self.in_channels, d], [self.patch_size, self.patch_size])
+                    .with_stride([self.patch_size, self.patch_size])
+                    .init(device),
             },
             blocks: (0..self.depth)
                 .map(|_| {
@@ -361,8 +358,7 @@ impl Vit {
         let cls_pos = pos.clone().narrow(1, 0, 1);
         let patch_pos = pos.narrow(1, 1, m * m).reshape([m * m, d]);
         let scale = |n: usize| {
-            (self.interpolate_offset > 0.0)
-                .then(|| (n as f64 + self.interpolate_offset) / m as f64)
+            (self.interpolate_offset > 0.0).then(|| (n as f64 + self.interpolate_offset) / m as f64)
         };
         let wr = bicubic_weights(m, rows, scale(rows));
         let wc = bicubic_weights(m, cols, scale(cols));

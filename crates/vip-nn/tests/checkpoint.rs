@@ -73,7 +73,10 @@ fn wrong_shape_is_refused_with_its_name_and_shapes() {
         x.data = vec![0.0; 160];
     });
     let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
-    assert!(err.contains("action_head.weight") && err.contains("[5, 32]") && err.contains("[4, 32]"), "{err}");
+    assert!(
+        err.contains("action_head.weight") && err.contains("[5, 32]") && err.contains("[4, 32]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -96,7 +99,8 @@ fn partial_load_takes_only_the_selected_prefixes() {
 
 #[test]
 fn non_checkpoint_file_is_refused() {
-    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2_tiny_timm.safetensors");
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/dinov2_tiny_timm.safetensors");
     let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
     assert!(err.contains("not a vip-nn policy checkpoint"), "{err}");
 }

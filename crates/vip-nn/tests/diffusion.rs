@@ -4,7 +4,7 @@ use burn::prelude::*;
 use vip_nn::import::module_tensors;
 use vip_nn::policies::diffusion::squared_cosine_alphas_cumprod;
 use vip_nn::policies::{Diffusion, DiffusionConfig};
-use vip_nn::policy::{Batch, adamw, train_step};
+use vip_nn::policy::{adamw, train_step, Batch};
 
 fn trained(steps: usize, batch_size: usize, lr: f64) -> (Diffusion, Diffusion, Batch) {
     let config = DiffusionConfig::tiny();
@@ -25,7 +25,11 @@ fn ema_is_updated_and_differs_from_the_raw_weights() {
     let (initial, policy, _) = trained(5, 2, 1e-3);
     assert_eq!(policy.ema_updates, 5);
     let key = "unet.final_conv.weight";
-    let (raw, ema, ema0) = (module_tensors(&policy.net).unwrap(), module_tensors(&policy.ema).unwrap(), module_tensors(&initial.ema).unwrap());
+    let (raw, ema, ema0) = (
+        module_tensors(&policy.net).unwrap(),
+        module_tensors(&policy.ema).unwrap(),
+        module_tensors(&initial.ema).unwrap(),
+    );
     // the EMA starts equal to the model ...
     assert_eq!(ema0[key], module_tensors(&initial.net).unwrap()[key]);
     // ... moves with it, but lags behind it
@@ -45,7 +49,8 @@ fn predict_samples_with_the_ema_weights() {
     let predicted = policy.predict_with_noise(obs, ins, noise.clone());
     let with_ema = policy.sample(&policy.ema, obs, ins, noise.clone());
     let with_raw = policy.sample(&policy.net, obs, ins, noise);
-    let diff = |a: &Tensor<3>, b: &Tensor<3>| (a.clone() - b.clone()).abs().max().into_scalar::<f32>();
+    let diff =
+        |a: &Tensor<3>, b: &Tensor<3>| (a.clone() - b.clone()).abs().max().into_scalar::<f32>();
     assert_eq!(diff(&predicted, &with_ema), 0.0);
     assert!(diff(&predicted, &with_raw) > 1e-6);
 }

@@ -4,7 +4,7 @@
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;
 use vip_nn::policies::{Diffusion, DiffusionConfig};
-use vip_nn::policy::{Batch, Policy, adamw, scalar, train_step};
+use vip_nn::policy::{adamw, scalar, train_step, Batch, Policy};
 
 /// Mean of `n` draws of the (stochastic) training loss.
 fn mean_loss(p: &Diffusion, batch: &Batch, n: usize) -> f32 {
@@ -34,7 +34,14 @@ fn diffusion_training_reduces_the_denoising_loss() {
     }
     let (loss_after, l1_after) = (mean_loss(&policy, &batch, 32), sample_l1(&policy));
     eprintln!("diffusion: eps-MSE {loss_before} -> {loss_after}, DDIM/EMA sample L1 {l1_before} -> {l1_after}");
-    let zeros_l1 = scalar(&masked_l1(batch.actions.zeros_like(), batch.actions.clone(), batch.action_valid.clone()));
+    let zeros_l1 = scalar(&masked_l1(
+        batch.actions.zeros_like(),
+        batch.actions.clone(),
+        batch.action_valid.clone(),
+    ));
     assert!(loss_after * 10.0 <= loss_before, "eps-MSE {loss_before} -> {loss_after}");
-    assert!(l1_after < 0.5 * zeros_l1 && l1_after < l1_before, "sample L1 {l1_before} -> {l1_after} (zeros: {zeros_l1})");
+    assert!(
+        l1_after < 0.5 * zeros_l1 && l1_after < l1_before,
+        "sample L1 {l1_before} -> {l1_after} (zeros: {zeros_l1})"
+    );
 }

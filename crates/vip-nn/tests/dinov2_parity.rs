@@ -73,20 +73,27 @@ fn interpolation_offset_is_what_separates_hub_from_hf() {
 #[test]
 fn config_inferred_from_weights() {
     let d = Device::flex();
-    let (config, vit, format) = import::vit_from_file(&fixture("dinov2_tiny_hf.safetensors"), None, Some(2), &d).unwrap();
+    let (config, vit, format) =
+        import::vit_from_file(&fixture("dinov2_tiny_hf.safetensors"), None, Some(2), &d).unwrap();
     assert_eq!((config, format), (tiny(0.0), VitFormat::HuggingFace));
     let io = io();
-    let got = vit.forward(to_tensor4(&io["input_a"], &d)).into_data().try_into_vec::<f32>().unwrap();
+    let got =
+        vit.forward(to_tensor4(&io["input_a"], &d)).into_data().try_into_vec::<f32>().unwrap();
     assert!(rel_err(&got, &io["hf_a"].data) < 1e-4);
-    let (config, _, format) = import::vit_from_file(&fixture("dinov2_tiny_hub.pth"), None, Some(2), &d).unwrap();
+    let (config, _, format) =
+        import::vit_from_file(&fixture("dinov2_tiny_hub.pth"), None, Some(2), &d).unwrap();
     assert_eq!((config, format), (tiny(0.1), VitFormat::TorchHub));
 }
 
 #[test]
 fn wrong_format_flag_is_refused() {
-    let err = import::load_vit(tiny(0.1).init(&Device::flex()), &fixture("dinov2_tiny_hf.safetensors"), Some(VitFormat::TorchHub))
-        .unwrap_err()
-        .to_string();
+    let err = import::load_vit(
+        tiny(0.1).init(&Device::flex()),
+        &fixture("dinov2_tiny_hf.safetensors"),
+        Some(VitFormat::TorchHub),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("hf layout"), "{err}");
 }
 
@@ -94,12 +101,23 @@ fn wrong_format_flag_is_refused() {
 fn wrong_model_size_names_the_key_and_shapes() {
     // ViT with 3 blocks and width 24 against a 2-block checkpoint: the first missing block.
     let d = Device::flex();
-    let err = import::load_vit(VitConfig::new(24, 3, 2).with_pretrain_image_size(56).init(&d), &fixture("dinov2_tiny_timm.safetensors"), None)
-        .unwrap_err()
-        .to_string();
+    let err = import::load_vit(
+        VitConfig::new(24, 3, 2).with_pretrain_image_size(56).init(&d),
+        &fixture("dinov2_tiny_timm.safetensors"),
+        None,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("blocks.2."), "{err}");
-    let err = import::load_vit(VitConfig::new(48, 2, 2).with_pretrain_image_size(56).init(&d), &fixture("dinov2_tiny_hf.safetensors"), None)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("blocks.0.attn.proj.bias") && err.contains("[24]") && err.contains("[48]"), "{err}");
+    let err = import::load_vit(
+        VitConfig::new(48, 2, 2).with_pretrain_image_size(56).init(&d),
+        &fixture("dinov2_tiny_hf.safetensors"),
+        None,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("blocks.0.attn.proj.bias") && err.contains("[24]") && err.contains("[48]"),
+        "{err}"
+    );
 }

@@ -40,11 +40,26 @@ fn laplace_nll_gradients() {
     let target = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &d);
     let pred = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &d);
     let log_sigma = Tensor::<2>::random([2, 4], Distribution::Uniform(-1.0, 1.0), &d);
-    let valid = Tensor::<2>::from_data(TensorData::new(vec![1.0f64, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0], [2, 4]), &d);
+    let valid = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f64, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0], [2, 4]),
+        &d,
+    );
     let (t, ls, v) = (target.clone(), log_sigma.clone(), valid.clone());
-    let r = check_input_gradient(pred.clone(), |p| laplace_nll(p, ls.clone(), t.clone(), v.clone()), 20, 1e-6, 2);
+    let r = check_input_gradient(
+        pred.clone(),
+        |p| laplace_nll(p, ls.clone(), t.clone(), v.clone()),
+        20,
+        1e-6,
+        2,
+    );
     assert!(r.max_rel_err < TOL, "d/d pred: {r:?}");
-    let r = check_input_gradient(log_sigma, |s| laplace_nll(pred.clone(), s, target.clone(), valid.clone()), 8, 1e-6, 3);
+    let r = check_input_gradient(
+        log_sigma,
+        |s| laplace_nll(pred.clone(), s, target.clone(), valid.clone()),
+        8,
+        1e-6,
+        3,
+    );
     assert!(r.max_rel_err < TOL, "d/d log_sigma: {r:?}");
 }
 
@@ -81,7 +96,11 @@ fn detr_decoder_layer_gradients() {
     let layer = TransformerLayerConfig::new(8, 2, 16).with_dropout(0.0).init_decoder(&d);
     let rnd = |s: [usize; 3]| Tensor::<3>::random(s, Distribution::Normal(0.0, 1.0), &d);
     let (tgt, qpos, mem, mpos) = (rnd([2, 3, 8]), rnd([2, 3, 8]), rnd([2, 5, 8]), rnd([2, 5, 8]));
-    let pad = Tensor::<2>::from_data(TensorData::new(vec![0.0f64, 0., 0., 0., 1., 0., 0., 0., 0., 0.], [2, 5]), &d).greater_elem(0.5);
+    let pad = Tensor::<2>::from_data(
+        TensorData::new(vec![0.0f64, 0., 0., 0., 1., 0., 0., 0., 0., 0.], [2, 5]),
+        &d,
+    )
+    .greater_elem(0.5);
     let f = |l: &vip_nn::transformer::DecoderLayer, mem: Tensor<3>| {
         project3(l.forward(tgt.clone(), qpos.clone(), mem, mpos.clone(), Some(pad.clone())), 13)
     };
@@ -109,7 +128,8 @@ fn resnet_basic_block_gradients() {
         let block = BasicBlockConfig::new(4, 16, 2, norm).init(&d);
         let x = Tensor::<4>::random([2, 4, 6, 6], Distribution::Normal(0.0, 1.0), &d);
         let xi = x.clone();
-        let r = check_param_gradients(&block, |b| project4(b.forward(xi.clone()), 18), 30, 1e-6, 19);
+        let r =
+            check_param_gradients(&block, |b| project4(b.forward(xi.clone()), 18), 30, 1e-6, 19);
         assert!(r.max_rel_err < TOL, "{norm:?} params: {r:?}");
         let r = check_input_gradient(x, |x| project4(block.forward(x), 18), 10, 1e-6, 20);
         assert!(r.max_rel_err < TOL, "{norm:?} input: {r:?}");
@@ -127,7 +147,13 @@ fn unet_residual_block_gradients() {
     let x = Tensor::<3>::random([2, 4, 8], Distribution::Normal(0.0, 1.0), &d);
     let cond = Tensor::<2>::random([2, 6], Distribution::Normal(0.0, 1.0), &d);
     let (xi, ci) = (x.clone(), cond.clone());
-    let r = check_param_gradients(&block, |b| project3(b.forward(xi.clone(), ci.clone()), 22), 30, 1e-6, 23);
+    let r = check_param_gradients(
+        &block,
+        |b| project3(b.forward(xi.clone(), ci.clone()), 22),
+        30,
+        1e-6,
+        23,
+    );
     assert!(r.max_rel_err < TOL, "params: {r:?}");
     let r = check_input_gradient(x, |x| project3(block.forward(x, cond.clone()), 22), 10, 1e-6, 24);
     assert!(r.max_rel_err < TOL, "input: {r:?}");

@@ -12,7 +12,7 @@
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;
 use vip_nn::policies::PolicyConfig;
-use vip_nn::policy::{Batch, Policy, adamw, scalar, train_step};
+use vip_nn::policy::{adamw, scalar, train_step, Batch, Policy};
 
 fn predict_l1<P: Policy>(p: &P, batch: &Batch) -> f32 {
     let pred = p.predict_chunk(&batch.observation, &batch.instruction);
@@ -20,7 +20,13 @@ fn predict_l1<P: Policy>(p: &P, batch: &Batch) -> f32 {
 }
 
 /// Trains `steps` steps and returns (L1 before, L1 after).
-fn overfit(config: &PolicyConfig, steps: usize, lr: f64, stages: usize, clip: Option<f32>) -> (f32, f32) {
+fn overfit(
+    config: &PolicyConfig,
+    steps: usize,
+    lr: f64,
+    stages: usize,
+    clip: Option<f32>,
+) -> (f32, f32) {
     let device = Device::flex().autodiff();
     device.seed(7);
     let mut policy = config.init(&device).unwrap();
@@ -33,7 +39,11 @@ fn overfit(config: &PolicyConfig, steps: usize, lr: f64, stages: usize, clip: Op
         let (p, out) = train_step(policy, &mut optim, &batch, lr);
         policy = p;
         if step % 50 == 0 {
-            eprintln!("{} step {step}: {:?}", config.kind(), out.parts.iter().map(|(n, t)| (*n, scalar(t))).collect::<Vec<_>>());
+            eprintln!(
+                "{} step {step}: {:?}",
+                config.kind(),
+                out.parts.iter().map(|(n, t)| (*n, scalar(t))).collect::<Vec<_>>()
+            );
         }
     }
     let after = predict_l1(&policy, &batch);
@@ -48,9 +58,23 @@ fn policies_overfit_tiny_batches() {
     use vip_nn::policies::{ActConfig, ConvMlpConfig, VirtConfig};
     let cases = [
         // Laplace NLL (paper Eq. 1), pixel masking off
-        ("virt nll", PolicyConfig::Virt(VirtConfig::tiny().with_pixel_mask_ratio(0.0)), 800, 3e-3, 3, Some(1.0)),
+        (
+            "virt nll",
+            PolicyConfig::Virt(VirtConfig::tiny().with_pixel_mask_ratio(0.0)),
+            800,
+            3e-3,
+            3,
+            Some(1.0),
+        ),
         // pixel masking on (τ = 0.5, grid) with the plain-L1 ablation loss
-        ("virt l1 masked", PolicyConfig::Virt(VirtConfig::tiny().with_use_uncertainty(false)), 800, 3e-3, 3, Some(1.0)),
+        (
+            "virt l1 masked",
+            PolicyConfig::Virt(VirtConfig::tiny().with_use_uncertainty(false)),
+            800,
+            3e-3,
+            3,
+            Some(1.0),
+        ),
         ("convmlp", PolicyConfig::Convmlp(ConvMlpConfig::tiny()), 300, 1e-3, 0, None),
         ("act", PolicyConfig::Act(ActConfig::tiny()), 500, 1e-3, 0, None),
     ];

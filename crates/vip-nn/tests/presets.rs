@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use vip_nn::policies::{PRESETS, PolicyConfig, preset};
+use vip_nn::policies::{preset, PolicyConfig, PRESETS};
 
 fn configs_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs")
@@ -26,6 +26,7 @@ fn presets_match_code() {
 
 #[test]
 fn unknown_field_values_are_errors() {
-    let err = PolicyConfig::from_toml("kind = \"virt\"\n[model]\ncameras = 2\n").unwrap_err().to_string();
+    let err =
+        PolicyConfig::from_toml("kind = \"virt\"\n[model]\ncameras = 2\n").unwrap_err().to_string();
     assert!(err.contains("missing field"), "{err}");
 }

@@ -20,7 +20,8 @@ fn padded_flows_do_not_change_prediction() {
     let mut ins = batch.instruction.clone();
     let flows = ins.flows.clone().unwrap();
     let noise = Tensor::<4>::ones([2, 1, c.io.flow_frames, 3], &d) * 5.0;
-    ins.flows = Some(flows.clone().slice_assign([0..2, 2..3, 0..c.io.flow_frames, 0..3], noise.clone()));
+    ins.flows =
+        Some(flows.clone().slice_assign([0..2, 2..3, 0..c.io.flow_frames, 0..3], noise.clone()));
     assert!(max_abs_diff(base.clone(), virt.predict_chunk(&batch.observation, &ins)) < 1e-5);
     // ... while a valid flow does matter.
     ins.flows = Some(flows.slice_assign([0..2, 0..1, 0..c.io.flow_frames, 0..3], noise));
@@ -71,5 +72,8 @@ fn wrong_batch_shape_is_an_error_naming_the_tensor() {
 fn paper_config_grid_is_11_by_8() {
     let c = VirtConfig::paper();
     assert_eq!(c.encoder.grid_for(c.io.image_height, c.io.image_width), (8, 11));
-    assert_eq!((c.d_model, c.n_heads, c.d_ffn, c.decoder_layers, c.io.chunk), (512, 8, 3200, 3, 20));
+    assert_eq!(
+        (c.d_model, c.n_heads, c.d_ffn, c.decoder_layers, c.io.chunk),
+        (512, 8, 3200, 3, 20)
+    );
 }

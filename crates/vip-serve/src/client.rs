@@ -30,19 +30,33 @@ impl Connection {
     /// Connects to `url` (`ws://HOST:PORT`), sending `token` as `Authorization: Bearer` when
     /// given, and reads the server's metadata.
     pub fn open(url: &str, token: Option<&str>) -> Result<Self> {
-        let mut request = url.into_client_request().map_err(|e| ServeError::Config(format!("bad server url `{url}`: {e}")))?;
+        let mut request = url
+            .into_client_request()
+            .map_err(|e| ServeError::Config(format!("bad server url `{url}`: {e}")))?;
         if let Some(token) = token {
-            let value = HeaderValue::from_str(&format!("Bearer {token}")).map_err(|_| ServeError::Config("the token must be printable ASCII".into()))?;
+            let value = HeaderValue::from_str(&format!("Bearer {token}"))
+                .map_err(|_| ServeError::Config("the token must be printable ASCII".into()))?;
             request.headers_mut().insert("authorization", value);
         }
         // Replies are small; no size limit is needed on this side beyond tungstenite's default.
-        let (mut socket, _) = tungstenite::client::connect_with_config(request, Some(WebSocketConfig::default()), 0).map_err(|e| match e {
-            tungstenite::Error::Http(response) => {
-                let body = response.body().as_deref().map(String::from_utf8_lossy).unwrap_or_default().trim().to_string();
-                ServeError::Remote(format!("{url} refused the connection: HTTP {} {body}", response.status()))
-            }
-            e => ServeError::WebSocket(format!("{url}: {e}")),
-        })?;
+        let (mut socket, _) =
+            tungstenite::client::connect_with_config(request, Some(WebSocketConfig::default()), 0)
+                .map_err(|e| match e {
+                    tungstenite::Error::Http(response) => {
+                        let body = response
+                            .body()
+                            .as_deref()
+                            .map(String::from_utf8_lossy)
+                            .unwrap_or_default()
+                            .trim()
+                            .to_string();
+                        ServeError::Remote(format!(
+                            "{url} refused the connection: HTTP {} {body}",
+                            response.status()
+                        ))
+                    }
+                    e => ServeError::WebSocket(format!("{url}: {e}")),
+                })?;
         let info = match next_message(&mut socket)? {
             Message::Binary(bytes) => protocol::parse_metadata(&bytes)?,
             Message::Text(text) => return Err(ServeError::Remote(text.to_string())),
@@ -130,7 +144,10 @@ impl PolicyBackend for RemoteBackend {
     }
 
     fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
-        let mut connection = self.connection.lock().map_err(|_| NnError::Format("policy server connection poisoned by a panic".into()))?;
+        let mut connection = self
+            .connection
+            .lock()
+            .map_err(|_| NnError::Format("policy server connection poisoned by a panic".into()))?;
         inputs
             .iter()
             .map(|input| {

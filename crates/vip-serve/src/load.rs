@@ -88,16 +88,30 @@ pub struct LoadReport {
 
 /// A valid observation message for the server described by `info`: random camera images of
 /// `size` (default the policy input size), zero state, a box in the middle of the crop camera.
-pub fn sample_request(info: &PolicyInfo, size: Option<(usize, usize)>, seed: u64) -> Result<Vec<u8>> {
+pub fn sample_request(
+    info: &PolicyInfo,
+    size: Option<(usize, usize)>,
+    seed: u64,
+) -> Result<Vec<u8>> {
     let (w, h) = size.unwrap_or((info.io.image_width, info.io.image_height));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let frames: Vec<Vec<u8>> = (0..info.spec.cameras.len()).map(|_| (0..w * h * 3).map(|_| rng.gen()).collect()).collect();
-    let cameras = frames.iter().map(|f| ImageRef::new(f, w, h)).collect::<vip_nn::Result<Vec<_>>>()?;
+    let frames: Vec<Vec<u8>> =
+        (0..info.spec.cameras.len()).map(|_| (0..w * h * 3).map(|_| rng.gen()).collect()).collect();
+    let cameras =
+        frames.iter().map(|f| ImageRef::new(f, w, h)).collect::<vip_nn::Result<Vec<_>>>()?;
     let instruction = match info.spec.instruction {
         InstructionMode::None => InstructionInput::Blank,
-        _ => InstructionInput::Crop { image: cameras[info.spec.crop_camera], bbox: [0.4, 0.4, 0.6, 0.6], expand: info.spec.crop_expand },
+        _ => InstructionInput::Crop {
+            image: cameras[info.spec.crop_camera],
+            bbox: [0.4, 0.4, 0.6, 0.6],
+            expand: info.spec.crop_expand,
+        },
     };
-    let input = RunnerInput { cameras: cameras.clone(), proprio: vec![0.0; info.io.history * info.io.proprio_dim], instruction };
+    let input = RunnerInput {
+        cameras: cameras.clone(),
+        proprio: vec![0.0; info.io.history * info.io.proprio_dim],
+        instruction,
+    };
     protocol::encode_request(&input, &info.io, &info.spec)
 }
 
@@ -113,18 +127,30 @@ struct ClientResult {
 /// Runs the load test.
 pub fn run(config: &LoadConfig) -> Result<LoadReport> {
     if config.clients == 0 || config.clients > MAX_CLIENTS {
-        return Err(ServeError::Config(format!("clients must be 1..={MAX_CLIENTS}, not {}", config.clients)));
+        return Err(ServeError::Config(format!(
+            "clients must be 1..={MAX_CLIENTS}, not {}",
+            config.clients
+        )));
     }
     if config.duration.is_zero() || config.duration > MAX_DURATION {
-        return Err(ServeError::Config(format!("duration must be above 0 and at most {} s", MAX_DURATION.as_secs())));
+        return Err(ServeError::Config(format!(
+            "duration must be above 0 and at most {} s",
+            MAX_DURATION.as_secs()
+        )));
     }
-    let mut connections = (0..config.clients).map(|_| Connection::open(&config.url, config.token.as_deref())).collect::<Result<Vec<_>>>()?;
+    let mut connections = (0..config.clients)
+        .map(|_| Connection::open(&config.url, config.token.as_deref()))
+        .collect::<Result<Vec<_>>>()?;
     let info = connections[0].info().clone();
     let message = sample_request(&info, config.image_size, config.seed)?;
     for c in &mut connections {
         c.set_timeout(Some(Duration::from_secs(60)))?;
     }
-    let budget = Arc::new(AtomicUsize::new(if config.max_requests == 0 { usize::MAX } else { config.max_requests }));
+    let budget = Arc::new(AtomicUsize::new(if config.max_requests == 0 {
+        usize::MAX
+    } else {
+        config.max_requests
+    }));
     let start = Instant::now();
     let deadline = start + config.duration;
     let handles: Vec<_> = connections
@@ -132,10 +158,23 @@ pub fn run(config: &LoadConfig) -> Result<LoadReport> {
         .map(|mut connection| {
             let (message, budget) = (message.clone(), budget.clone());
             std::thread::spawn(move || {
-                let mut r = ClientResult { latencies_ms: Vec::new(), infer_ms: Vec::new(), queue_ms: Vec::new(), batch_sizes: Vec::new(), errors: 0, last_reply: Instant::now() };
-                while Instant::now() < deadline && budget.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
+                let mut r = ClientResult {
+                    latencies_ms: Vec::new(),
+                    infer_ms: Vec::new(),
+                    queue_ms: Vec::new(),
+                    batch_sizes: Vec::new(),
+                    errors: 0,
+                    last_reply: Instant::now(),
+                };
+                while Instant::now() < deadline
+                    && budget
+                        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1))
+                        .is_ok()
+                {
                     let sent = Instant::now();
-                    let reply = connection.call_raw(message.clone()).and_then(|bytes| protocol::parse_reply(&bytes, &connection.info().io));
+                    let reply = connection
+                        .call_raw(message.clone())
+                        .and_then(|bytes| protocol::parse_reply(&bytes, &connection.info().io));
                     r.last_reply = Instant::now();
                     match reply {
                         Ok((_, timing)) => {
@@ -155,15 +194,20 @@ pub fn run(config: &LoadConfig) -> Result<LoadReport> {
             })
         })
         .collect();
-    let results: Vec<ClientResult> = handles.into_iter().map(|h| h.join().map_err(|_| ServeError::Protocol("a load client panicked".into()))).collect::<Result<_>>()?;
+    let results: Vec<ClientResult> = handles
+        .into_iter()
+        .map(|h| h.join().map_err(|_| ServeError::Protocol("a load client panicked".into())))
+        .collect::<Result<_>>()?;
     let end = results.iter().map(|r| r.last_reply).max().unwrap_or(start);
     let duration_s = end.duration_since(start).as_secs_f64().max(1e-9);
-    let mut latencies: Vec<f64> = results.iter().flat_map(|r| r.latencies_ms.iter().copied()).collect();
+    let mut latencies: Vec<f64> =
+        results.iter().flat_map(|r| r.latencies_ms.iter().copied()).collect();
     latencies.sort_by(f64::total_cmp);
     let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
     let infer: Vec<f64> = results.iter().flat_map(|r| r.infer_ms.iter().copied()).collect();
     let queue: Vec<f64> = results.iter().flat_map(|r| r.queue_ms.iter().copied()).collect();
-    let batches: Vec<f64> = results.iter().flat_map(|r| r.batch_sizes.iter().map(|&b| b as f64)).collect();
+    let batches: Vec<f64> =
+        results.iter().flat_map(|r| r.batch_sizes.iter().map(|&b| b as f64)).collect();
     let (w, h) = config.image_size.unwrap_or((info.io.image_width, info.io.image_height));
     Ok(LoadReport {
         kind: info.kind.clone(),
@@ -175,7 +219,13 @@ pub fn run(config: &LoadConfig) -> Result<LoadReport> {
         errors: results.iter().map(|r| r.errors).sum(),
         duration_s,
         throughput_rps: latencies.len() as f64 / duration_s,
-        latency_ms: Latency { p50: percentile(&latencies, 50.0), p90: percentile(&latencies, 90.0), p99: percentile(&latencies, 99.0), max: latencies.last().copied().unwrap_or(0.0), mean: mean(&latencies) },
+        latency_ms: Latency {
+            p50: percentile(&latencies, 50.0),
+            p90: percentile(&latencies, 90.0),
+            p99: percentile(&latencies, 99.0),
+            max: latencies.last().copied().unwrap_or(0.0),
+            mean: mean(&latencies),
+        },
         server_infer_ms_mean: mean(&infer),
         server_queue_ms_mean: mean(&queue),
         mean_batch_size: mean(&batches),

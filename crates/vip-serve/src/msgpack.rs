@@ -42,11 +42,14 @@ impl DType {
     /// Parses a NumPy dtype string (`<f4`, `|u1`, `=i8`, or a name such as `float32`).
     /// Big-endian arrays are refused (NumPy writes native order, little-endian on every robot PC).
     pub fn parse(text: &str) -> Result<Self> {
-        let body = match text.as_bytes().first() {
-            Some(b'<' | b'|' | b'=') => &text[1..],
-            Some(b'>') => return Err(ServeError::Request(format!("big-endian dtype `{text}` is not supported; send native little-endian arrays"))),
-            _ => text,
-        };
+        let body =
+            match text.as_bytes().first() {
+                Some(b'<' | b'|' | b'=') => &text[1..],
+                Some(b'>') => return Err(ServeError::Request(format!(
+                    "big-endian dtype `{text}` is not supported; send native little-endian arrays"
+                ))),
+                _ => text,
+            };
         Ok(match body {
             "u1" | "uint8" | "B" => Self::U8,
             "i1" | "int8" | "b" => Self::I8,
@@ -58,7 +61,11 @@ impl DType {
             "i8" | "int64" => Self::I64,
             "f4" | "float32" => Self::F32,
             "f8" | "float64" => Self::F64,
-            _ => return Err(ServeError::Request(format!("unsupported dtype `{text}` (use uint8 for images, float32 for the rest)"))),
+            _ => {
+                return Err(ServeError::Request(format!(
+                    "unsupported dtype `{text}` (use uint8 for images, float32 for the rest)"
+                )))
+            }
         })
     }
 
@@ -159,13 +166,21 @@ impl<'a> NdArrayRef<'a> {
         let mut shape = [0usize; 4];
         let mut count = 1usize;
         for (i, d) in dims.iter().enumerate() {
-            let n = d.as_u64().and_then(|n| usize::try_from(n).ok()).ok_or_else(|| bad("sizes must be non-negative integers"))?;
+            let n = d
+                .as_u64()
+                .and_then(|n| usize::try_from(n).ok())
+                .ok_or_else(|| bad("sizes must be non-negative integers"))?;
             shape[i] = n;
             count = count.checked_mul(n).ok_or_else(|| bad("shape too large"))?;
         }
         let bytes = count.checked_mul(dtype.size()).ok_or_else(|| bad("shape too large"))?;
         if bytes != data.len() {
-            return Err(bad(&format!("shape {:?} of {} needs {bytes} bytes, `data` has {}", &shape[..dims.len()], dtype.name(), data.len())));
+            return Err(bad(&format!(
+                "shape {:?} of {} needs {bytes} bytes, `data` has {}",
+                &shape[..dims.len()],
+                dtype.name(),
+                data.len()
+            )));
         }
         Ok(Some(Self { dtype, data, shape, ndim: dims.len() }))
     }
@@ -175,7 +190,9 @@ impl<'a> NdArrayRef<'a> {
         let d = self.data;
         macro_rules! conv {
             ($t:ty, $n:expr) => {
-                d.chunks_exact($n).map(|c| <$t>::from_le_bytes(c.try_into().expect("chunk size")) as f32).collect()
+                d.chunks_exact($n)
+                    .map(|c| <$t>::from_le_bytes(c.try_into().expect("chunk size")) as f32)
+                    .collect()
             };
         }
         match self.dtype {
@@ -256,8 +273,18 @@ fn scalar(value: &ValueRef) -> Option<f32> {
     }
 }
 
-fn flatten(value: &ValueRef, depth: usize, out: &mut Vec<f32>, shape: &mut Vec<usize>, what: &str) -> Result<()> {
-    let not_numeric = || ServeError::Request(format!("{what}: expected numbers (a NumPy array or a list of numbers)"));
+fn flatten(
+    value: &ValueRef,
+    depth: usize,
+    out: &mut Vec<f32>,
+    shape: &mut Vec<usize>,
+    what: &str,
+) -> Result<()> {
+    let not_numeric = || {
+        ServeError::Request(format!(
+            "{what}: expected numbers (a NumPy array or a list of numbers)"
+        ))
+    };
     match value {
         ValueRef::Array(items) => {
             if depth >= 4 {
@@ -289,7 +316,10 @@ pub fn decode(bytes: &[u8]) -> Result<ValueRef<'_>> {
     let value = rmpv::decode::read_value_ref_with_max_depth(&mut rest, MAX_DEPTH)
         .map_err(|e| ServeError::Request(format!("not a MessagePack message: {e}")))?;
     if !rest.is_empty() {
-        return Err(ServeError::Request(format!("{} stray bytes after the MessagePack value", rest.len())));
+        return Err(ServeError::Request(format!(
+            "{} stray bytes after the MessagePack value",
+            rest.len()
+        )));
     }
     Ok(value)
 }
@@ -307,7 +337,10 @@ pub fn ndarray_value(dtype: DType, shape: &[usize], data: Vec<u8>) -> Value {
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data)),
         (Value::Binary(b"dtype".to_vec()), Value::from(dtype.numpy())),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&n| Value::from(n as u64)).collect())),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&n| Value::from(n as u64)).collect()),
+        ),
     ])
 }
 
@@ -346,7 +379,9 @@ pub fn from_json(value: &serde_json::Value) -> Value {
         },
         serde_json::Value::String(s) => Value::from(s.as_str()),
         serde_json::Value::Array(items) => Value::Array(items.iter().map(from_json).collect()),
-        serde_json::Value::Object(fields) => Value::Map(fields.iter().map(|(k, v)| (Value::from(k.as_str()), from_json(v))).collect()),
+        serde_json::Value::Object(fields) => Value::Map(
+            fields.iter().map(|(k, v)| (Value::from(k.as_str()), from_json(v))).collect(),
+        ),
     }
 }
 
@@ -360,20 +395,31 @@ pub fn to_json(value: &ValueRef) -> Result<serde_json::Value> {
             (None, Some(v)) => v.into(),
             _ => serde_json::Value::Null,
         },
-        ValueRef::F32(v) => serde_json::Number::from_f64(*v as f64).map_or(serde_json::Value::Null, Into::into),
-        ValueRef::F64(v) => serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, Into::into),
-        ValueRef::String(s) => serde_json::Value::String(s.as_str().unwrap_or_default().to_string()),
+        ValueRef::F32(v) => {
+            serde_json::Number::from_f64(*v as f64).map_or(serde_json::Value::Null, Into::into)
+        }
+        ValueRef::F64(v) => {
+            serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, Into::into)
+        }
+        ValueRef::String(s) => {
+            serde_json::Value::String(s.as_str().unwrap_or_default().to_string())
+        }
         ValueRef::Binary(b) => serde_json::Value::Array(b.iter().map(|&v| v.into()).collect()),
-        ValueRef::Array(items) => serde_json::Value::Array(items.iter().map(to_json).collect::<Result<_>>()?),
+        ValueRef::Array(items) => {
+            serde_json::Value::Array(items.iter().map(to_json).collect::<Result<_>>()?)
+        }
         ValueRef::Map(entries) => {
             let mut fields = serde_json::Map::new();
             for (k, v) in entries {
-                let key = text_of(k).ok_or_else(|| ServeError::Protocol("a map key is not a string".into()))?;
+                let key = text_of(k)
+                    .ok_or_else(|| ServeError::Protocol("a map key is not a string".into()))?;
                 fields.insert(key.to_string(), to_json(v)?);
             }
             serde_json::Value::Object(fields)
         }
-        ValueRef::Ext(..) => return Err(ServeError::Protocol("unexpected MessagePack extension value".into())),
+        ValueRef::Ext(..) => {
+            return Err(ServeError::Protocol("unexpected MessagePack extension value".into()))
+        }
     })
 }
 
@@ -400,9 +446,15 @@ mod tests {
 
     #[test]
     fn lists_and_scalars_are_numbers() {
-        let list = Value::Array(vec![Value::Array(vec![1.into(), 2.into()]), Value::Array(vec![Value::F64(3.5), 4.into()])]);
+        let list = Value::Array(vec![
+            Value::Array(vec![1.into(), 2.into()]),
+            Value::Array(vec![Value::F64(3.5), 4.into()]),
+        ]);
         let bytes = encode(&list);
-        assert_eq!(numbers(&decode(&bytes).unwrap(), "x").unwrap(), (vec![1.0, 2.0, 3.5, 4.0], vec![2, 2]));
+        assert_eq!(
+            numbers(&decode(&bytes).unwrap(), "x").unwrap(),
+            (vec![1.0, 2.0, 3.5, 4.0], vec![2, 2])
+        );
         let ragged = encode(&Value::Array(vec![Value::Array(vec![1.into()]), 2.into()]));
         assert!(numbers(&decode(&ragged).unwrap(), "x").is_err());
         assert_eq!(DType::parse("<f8").unwrap(), DType::F64);

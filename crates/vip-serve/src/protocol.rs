@@ -27,7 +27,9 @@
 use rmpv::{Value, ValueRef};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::policy::PolicyIo;
-use vip_nn::preprocess::{box_is_visible, choose_crop, crop_resize, expand_box, ImageRef, InstructionInput};
+use vip_nn::preprocess::{
+    box_is_visible, choose_crop, crop_resize, expand_box, ImageRef, InstructionInput,
+};
 use vip_nn::runner::{RunnerInput, RunnerOutput};
 
 use crate::error::{Result, ServeError};
@@ -70,14 +72,19 @@ pub struct PolicyInfo {
 }
 
 fn shape_entry(shape: &[i64], dtype: &str) -> Value {
-    map(vec![("shape", Value::Array(shape.iter().map(|&n| Value::from(n)).collect())), ("dtype", dtype.into())])
+    map(vec![
+        ("shape", Value::Array(shape.iter().map(|&n| Value::from(n)).collect())),
+        ("dtype", dtype.into()),
+    ])
 }
 
 /// The metadata map the server sends first. `-1` in a shape means any size.
 pub fn metadata(info: &PolicyInfo) -> Value {
     let (io, spec) = (&info.io, &info.spec);
-    let mut observation: Vec<(&str, Value)> = spec.cameras.iter().map(|c| (c.as_str(), shape_entry(&[-1, -1, 3], "uint8"))).collect();
-    observation.push((STATE_KEY, shape_entry(&[io.history as i64, io.proprio_dim as i64], "float32")));
+    let mut observation: Vec<(&str, Value)> =
+        spec.cameras.iter().map(|c| (c.as_str(), shape_entry(&[-1, -1, 3], "uint8"))).collect();
+    observation
+        .push((STATE_KEY, shape_entry(&[io.history as i64, io.proprio_dim as i64], "float32")));
     let forms: Vec<&str> = match spec.instruction {
         InstructionMode::None => vec![],
         _ => vec!["box", "image", "blank"],
@@ -85,13 +92,20 @@ pub fn metadata(info: &PolicyInfo) -> Value {
     let mut keys: Vec<(&str, Value)> = Vec::new();
     if spec.instruction != InstructionMode::None {
         keys.push((BOX_KEY, shape_entry(&[4], "float32")));
-        keys.push((CAMERA_KEY, map(vec![("shape", Value::Array(vec![])), ("dtype", "str".into())])));
+        keys.push((
+            CAMERA_KEY,
+            map(vec![("shape", Value::Array(vec![])), ("dtype", "str".into())]),
+        ));
         keys.push((EXPAND_KEY, shape_entry(&[], "float32")));
         keys.push((IMAGE_KEY, shape_entry(&[-1, -1, 3], "uint8")));
         keys.push((IMAGE_BOX_KEY, shape_entry(&[4], "float32")));
-        keys.push((BLANK_KEY, map(vec![("shape", Value::Array(vec![])), ("dtype", "bool".into())])));
+        keys.push((
+            BLANK_KEY,
+            map(vec![("shape", Value::Array(vec![])), ("dtype", "bool".into())]),
+        ));
     }
-    let mut outputs = vec![Value::from("actions"), Value::from("instruction_box"), Value::from("server_timing")];
+    let mut outputs =
+        vec![Value::from("actions"), Value::from("instruction_box"), Value::from("server_timing")];
     if info.has_sigma {
         outputs.push("sigma".into());
     }
@@ -100,23 +114,43 @@ pub fn metadata(info: &PolicyInfo) -> Value {
     }
     let vip = map(vec![
         ("policy_io", msgpack::from_json(&serde_json::to_value(io).expect("PolicyIo serialises"))),
-        ("data_spec", msgpack::from_json(&serde_json::to_value(spec).expect("DataSpec serialises"))),
+        (
+            "data_spec",
+            msgpack::from_json(&serde_json::to_value(spec).expect("DataSpec serialises")),
+        ),
     ]);
     map(vec![
         ("protocol", PROTOCOL.into()),
         ("server", concat!("vip-serve ", env!("CARGO_PKG_VERSION")).into()),
-        ("policy", map(vec![("kind", info.kind.as_str().into()), ("task", spec.task.as_deref().map_or(Value::Nil, Value::from))])),
+        (
+            "policy",
+            map(vec![
+                ("kind", info.kind.as_str().into()),
+                ("task", spec.task.as_deref().map_or(Value::Nil, Value::from)),
+            ]),
+        ),
         ("observation", map(observation)),
         ("cameras", Value::Array(spec.cameras.iter().map(|c| Value::from(c.as_str())).collect())),
-        ("image_size", map(vec![("height", (io.image_height as u64).into()), ("width", (io.image_width as u64).into())])),
+        (
+            "image_size",
+            map(vec![
+                ("height", (io.image_height as u64).into()),
+                ("width", (io.image_width as u64).into()),
+            ]),
+        ),
         (
             "source_image_size",
-            spec.source_size.map_or(Value::Nil, |(w, h)| map(vec![("height", (h as u64).into()), ("width", (w as u64).into())])),
+            spec.source_size.map_or(Value::Nil, |(w, h)| {
+                map(vec![("height", (h as u64).into()), ("width", (w as u64).into())])
+            }),
         ),
         (
             "state",
             map(vec![
-                ("features", Value::Array(spec.state_keys.iter().map(|k| Value::from(k.as_str())).collect())),
+                (
+                    "features",
+                    Value::Array(spec.state_keys.iter().map(|k| Value::from(k.as_str())).collect()),
+                ),
                 ("history", (io.history as u64).into()),
                 ("dim", (io.proprio_dim as u64).into()),
                 ("current_only_shape", Value::Array(vec![(io.proprio_dim as u64).into()])),
@@ -127,7 +161,10 @@ pub fn metadata(info: &PolicyInfo) -> Value {
             map(vec![
                 ("mode", spec.instruction.to_string().into()),
                 ("forms", Value::Array(forms.into_iter().map(Value::from).collect())),
-                ("crop_camera", spec.cameras.get(spec.crop_camera).map_or(Value::Nil, |c| c.as_str().into())),
+                (
+                    "crop_camera",
+                    spec.cameras.get(spec.crop_camera).map_or(Value::Nil, |c| c.as_str().into()),
+                ),
                 ("crop_expand", Value::F64(spec.crop_expand as f64)),
                 ("keys", map(keys)),
             ]),
@@ -136,32 +173,55 @@ pub fn metadata(info: &PolicyInfo) -> Value {
             "action",
             map(vec![
                 ("key", spec.action_key.as_str().into()),
-                ("shape", Value::Array(vec![(io.chunk as u64).into(), (io.action_dim as u64).into()])),
+                (
+                    "shape",
+                    Value::Array(vec![(io.chunk as u64).into(), (io.action_dim as u64).into()]),
+                ),
                 ("dtype", "float32".into()),
             ]),
         ),
         ("control_rate_hz", Value::F64(spec.fps)),
         ("outputs", Value::Array(outputs)),
-        ("limits", map(vec![("max_batch", (info.max_batch as u64).into()), ("max_message_bytes", (info.max_message_bytes as u64).into())])),
+        (
+            "limits",
+            map(vec![
+                ("max_batch", (info.max_batch as u64).into()),
+                ("max_message_bytes", (info.max_message_bytes as u64).into()),
+            ]),
+        ),
         ("vip", vip),
     ])
 }
 
 /// Reads [`PolicyInfo`] back from a metadata message (what [`crate::RemoteBackend`] does).
 pub fn parse_metadata(bytes: &[u8]) -> Result<PolicyInfo> {
-    let value = msgpack::decode(bytes).map_err(|e| ServeError::Protocol(format!("metadata: {e}")))?;
-    let missing = |what: &str| ServeError::Protocol(format!("metadata has no `{what}`; is this a vip-serve server?"));
+    let value =
+        msgpack::decode(bytes).map_err(|e| ServeError::Protocol(format!("metadata: {e}")))?;
+    let missing = |what: &str| {
+        ServeError::Protocol(format!("metadata has no `{what}`; is this a vip-serve server?"))
+    };
     let vip = get(&value, "vip").ok_or_else(|| missing("vip"))?;
-    let io: PolicyIo = serde_json::from_value(msgpack::to_json(get(vip, "policy_io").ok_or_else(|| missing("vip.policy_io"))?)?)
-        .map_err(|e| ServeError::Protocol(format!("metadata vip.policy_io: {e}")))?;
-    let spec: DataSpec = serde_json::from_value(msgpack::to_json(get(vip, "data_spec").ok_or_else(|| missing("vip.data_spec"))?)?)
-        .map_err(|e| ServeError::Protocol(format!("metadata vip.data_spec: {e}")))?;
-    let kind = get(&value, "policy").and_then(|p| get(p, "kind")).and_then(text_of).ok_or_else(|| missing("policy.kind"))?.to_string();
+    let io: PolicyIo = serde_json::from_value(msgpack::to_json(
+        get(vip, "policy_io").ok_or_else(|| missing("vip.policy_io"))?,
+    )?)
+    .map_err(|e| ServeError::Protocol(format!("metadata vip.policy_io: {e}")))?;
+    let spec: DataSpec = serde_json::from_value(msgpack::to_json(
+        get(vip, "data_spec").ok_or_else(|| missing("vip.data_spec"))?,
+    )?)
+    .map_err(|e| ServeError::Protocol(format!("metadata vip.data_spec: {e}")))?;
+    let kind = get(&value, "policy")
+        .and_then(|p| get(p, "kind"))
+        .and_then(text_of)
+        .ok_or_else(|| missing("policy.kind"))?
+        .to_string();
     let outputs: Vec<&str> = match get(&value, "outputs") {
         Some(ValueRef::Array(items)) => items.iter().filter_map(text_of).collect(),
         _ => Vec::new(),
     };
-    let limit = |name: &str| get(&value, "limits").and_then(|l| get(l, name)).and_then(|v| v.as_u64()).unwrap_or(0) as usize;
+    let limit = |name: &str| {
+        get(&value, "limits").and_then(|l| get(l, name)).and_then(|v| v.as_u64()).unwrap_or(0)
+            as usize
+    };
     Ok(PolicyInfo {
         kind,
         io,
@@ -228,13 +288,21 @@ impl Request {
     /// The request as the runner takes it.
     pub fn runner_input(&self) -> RunnerInput<'_> {
         let instruction = match &self.instruction {
-            OwnedInstruction::Crop { camera, bbox, expand } => {
-                InstructionInput::Crop { image: self.cameras[*camera].as_ref(), bbox: *bbox, expand: *expand }
+            OwnedInstruction::Crop { camera, bbox, expand } => InstructionInput::Crop {
+                image: self.cameras[*camera].as_ref(),
+                bbox: *bbox,
+                expand: *expand,
+            },
+            OwnedInstruction::Image { image, bbox } => {
+                InstructionInput::Image { image: image.as_ref(), bbox: *bbox }
             }
-            OwnedInstruction::Image { image, bbox } => InstructionInput::Image { image: image.as_ref(), bbox: *bbox },
             OwnedInstruction::Blank => InstructionInput::Blank,
         };
-        RunnerInput { cameras: self.cameras.iter().map(OwnedImage::as_ref).collect(), proprio: self.proprio.clone(), instruction }
+        RunnerInput {
+            cameras: self.cameras.iter().map(OwnedImage::as_ref).collect(),
+            proprio: self.proprio.clone(),
+            instruction,
+        }
     }
 }
 
@@ -243,13 +311,22 @@ fn bad(msg: String) -> ServeError {
 }
 
 fn image(value: &ValueRef, key: &str) -> Result<OwnedImage> {
-    let array = NdArrayRef::parse(value)?.ok_or_else(|| bad(format!("`{key}` must be a NumPy uint8 array [height, width, 3]")))?;
+    let array = NdArrayRef::parse(value)?
+        .ok_or_else(|| bad(format!("`{key}` must be a NumPy uint8 array [height, width, 3]")))?;
     if array.dtype != DType::U8 {
-        return Err(bad(format!("`{key}` has dtype {}, expected uint8 [height, width, 3] (HWC, 0..255)", array.dtype.name())));
+        return Err(bad(format!(
+            "`{key}` has dtype {}, expected uint8 [height, width, 3] (HWC, 0..255)",
+            array.dtype.name()
+        )));
     }
     match *array.shape() {
-        [h, w, 3] if h > 0 && w > 0 => Ok(OwnedImage { rgb: array.data.to_vec(), width: w, height: h }),
-        _ => Err(bad(format!("`{key}` has shape {:?}, expected [height, width, 3] (HWC)", array.shape()))),
+        [h, w, 3] if h > 0 && w > 0 => {
+            Ok(OwnedImage { rgb: array.data.to_vec(), width: w, height: h })
+        }
+        _ => Err(bad(format!(
+            "`{key}` has shape {:?}, expected [height, width, 3] (HWC)",
+            array.shape()
+        ))),
     }
 }
 
@@ -281,7 +358,8 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
         return Err(bad("the observation must be a map (a Python dict) of arrays".into()));
     };
     let mut cameras: Vec<Option<OwnedImage>> = vec![None; spec.cameras.len()];
-    let (mut state, mut bbox, mut expand, mut instr_image, mut image_box, mut blank) = (None, None, None, None, None, false);
+    let (mut state, mut bbox, mut expand, mut instr_image, mut image_box, mut blank) =
+        (None, None, None, None, None, false);
     let mut box_camera = None;
     let allow_instruction = spec.instruction != InstructionMode::None;
     for (k, v) in entries {
@@ -292,14 +370,22 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
         }
         match key {
             STATE_KEY => state = Some(numbers(v, key)?),
-            BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY if !allow_instruction => {
+            BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY
+                if !allow_instruction =>
+            {
                 return Err(bad(format!("`{key}`: this policy was trained without an instruction (mode none); send no instruction keys")));
             }
             BOX_KEY => bbox = Some(boxes(v, key, spec.cameras.len())?),
             CAMERA_KEY => {
-                let name = text_of(v).ok_or_else(|| bad(format!("`{key}` must be a camera name")))?;
+                let name =
+                    text_of(v).ok_or_else(|| bad(format!("`{key}` must be a camera name")))?;
                 let index = spec.cameras.iter().position(|c| c == name);
-                box_camera = Some(index.ok_or_else(|| bad(format!("`{key}`: unknown camera `{name}`; this policy takes {}", spec.cameras.join(", "))))?);
+                box_camera = Some(index.ok_or_else(|| {
+                    bad(format!(
+                        "`{key}`: unknown camera `{name}`; this policy takes {}",
+                        spec.cameras.join(", ")
+                    ))
+                })?);
             }
             EXPAND_KEY => {
                 let (values, _) = numbers(v, key)?;
@@ -312,7 +398,10 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
             IMAGE_BOX_KEY => image_box = Some(boxes(v, key, 0)?[0]),
             BLANK_KEY => blank = matches!(v, ValueRef::Boolean(true)),
             _ if key.starts_with("observation.images.") => {
-                return Err(bad(format!("unknown camera `{key}`; this policy takes {}", spec.cameras.join(", "))));
+                return Err(bad(format!(
+                    "unknown camera `{key}`; this policy takes {}",
+                    spec.cameras.join(", ")
+                )));
             }
             _ => {
                 return Err(bad(format!(
@@ -325,12 +414,18 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
     let cameras = cameras
         .into_iter()
         .zip(&spec.cameras)
-        .map(|(img, name)| img.ok_or_else(|| bad(format!("missing camera `{name}` (uint8 [height, width, 3])"))))
+        .map(|(img, name)| {
+            img.ok_or_else(|| bad(format!("missing camera `{name}` (uint8 [height, width, 3])")))
+        })
         .collect::<Result<Vec<_>>>()?;
-    let (values, shape) = state.ok_or_else(|| bad(format!("missing `{STATE_KEY}` (float32 [{}, {}])", io.history, io.proprio_dim)))?;
+    let (values, shape) = state.ok_or_else(|| {
+        bad(format!("missing `{STATE_KEY}` (float32 [{}, {}])", io.history, io.proprio_dim))
+    })?;
     let proprio = match shape.as_slice() {
         [h, d] if *h == io.history && *d == io.proprio_dim => values,
-        [d] if *d == io.proprio_dim => values.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
+        [d] if *d == io.proprio_dim => {
+            values.iter().copied().cycle().take(io.history * io.proprio_dim).collect()
+        }
         _ => {
             return Err(bad(format!(
                 "`{STATE_KEY}` has shape {shape:?}, expected [{}, {}] (history, oldest first) or [{}] (current state only)",
@@ -341,16 +436,24 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
     finite(&proprio, STATE_KEY)?;
     let given = [bbox.is_some(), instr_image.is_some(), blank].iter().filter(|&&b| b).count();
     if given > 1 {
-        return Err(bad(format!("give one instruction: `{BOX_KEY}`, `{IMAGE_KEY}` or `{BLANK_KEY}`")));
+        return Err(bad(format!(
+            "give one instruction: `{BOX_KEY}`, `{IMAGE_KEY}` or `{BLANK_KEY}`"
+        )));
     }
     let instruction = if let Some(given) = bbox {
         let expand = expand.unwrap_or(spec.crop_expand);
         if given.len() == 1 {
             let b = given[0];
             if !box_is_visible(&b) {
-                return Err(bad(format!("`{BOX_KEY}` {b:?} is not a visible box (x1 < x2, y1 < y2, all >= 0)")));
+                return Err(bad(format!(
+                    "`{BOX_KEY}` {b:?} is not a visible box (x1 < x2, y1 < y2, all >= 0)"
+                )));
             }
-            OwnedInstruction::Crop { camera: box_camera.unwrap_or(spec.crop_camera), bbox: b, expand }
+            OwnedInstruction::Crop {
+                camera: box_camera.unwrap_or(spec.crop_camera),
+                bbox: b,
+                expand,
+            }
         } else {
             if box_camera.is_some() {
                 return Err(bad(format!("`{CAMERA_KEY}` goes with a [4] box; a [cameras, 4] box names its camera by row")));
@@ -416,17 +519,28 @@ pub fn parse_reply(bytes: &[u8], io: &PolicyIo) -> Result<(RunnerOutput, ServerT
     let value = msgpack::decode(bytes).map_err(|e| ServeError::Protocol(format!("reply: {e}")))?;
     let proto = |m: String| ServeError::Protocol(format!("reply: {m}"));
     let floats = |key: &str| -> Result<Option<Vec<f32>>> {
-        get(&value, key).map(|v| numbers(v, key).map(|(vals, _)| vals).map_err(|e| proto(e.to_string()))).transpose()
+        get(&value, key)
+            .map(|v| numbers(v, key).map(|(vals, _)| vals).map_err(|e| proto(e.to_string())))
+            .transpose()
     };
     let actions = floats("actions")?.ok_or_else(|| proto("no `actions`".into()))?;
     if actions.len() != io.chunk * io.action_dim {
-        return Err(proto(format!("`actions` has {} values, expected {} x {}", actions.len(), io.chunk, io.action_dim)));
+        return Err(proto(format!(
+            "`actions` has {} values, expected {} x {}",
+            actions.len(),
+            io.chunk,
+            io.action_dim
+        )));
     }
     let b = floats("instruction_box")?.unwrap_or_else(|| vec![0.0; 4]);
     if b.len() != 4 {
         return Err(proto("`instruction_box` is not 4 numbers".into()));
     }
-    let stage = get(&value, "stage").map(|v| v.as_u64().map(|s| s as usize).ok_or_else(|| proto("`stage` is not an index".into()))).transpose()?;
+    let stage = get(&value, "stage")
+        .map(|v| {
+            v.as_u64().map(|s| s as usize).ok_or_else(|| proto("`stage` is not an index".into()))
+        })
+        .transpose()?;
     let timing = get(&value, "server_timing").map_or_else(ServerTiming::default, |t| {
         let num = |k: &str| get(t, k).and_then(msgpack::number);
         ServerTiming {
@@ -436,7 +550,15 @@ pub fn parse_reply(bytes: &[u8], io: &PolicyIo) -> Result<(RunnerOutput, ServerT
             prev_total_ms: num("prev_total_ms"),
         }
     });
-    Ok((RunnerOutput { actions, sigma: floats("sigma")?, stage, instruction_box: [b[0], b[1], b[2], b[3]] }, timing))
+    Ok((
+        RunnerOutput {
+            actions,
+            sigma: floats("sigma")?,
+            stage,
+            instruction_box: [b[0], b[1], b[2], b[3]],
+        },
+        timing,
+    ))
 }
 
 fn camera_value(image: ImageRef) -> Value {
@@ -448,18 +570,37 @@ fn camera_value(image: ImageRef) -> Value {
 /// camera (the server crops); a crop of any other image is made here and sent as an image with its box.
 pub fn encode_request(input: &RunnerInput, io: &PolicyIo, spec: &DataSpec) -> Result<Vec<u8>> {
     if input.cameras.len() != spec.cameras.len() {
-        return Err(ServeError::Request(format!("{} camera images given, the policy takes {}", input.cameras.len(), spec.cameras.len())));
+        return Err(ServeError::Request(format!(
+            "{} camera images given, the policy takes {}",
+            input.cameras.len(),
+            spec.cameras.len()
+        )));
     }
-    let mut entries: Vec<(&str, Value)> = spec.cameras.iter().zip(&input.cameras).map(|(name, img)| (name.as_str(), camera_value(*img))).collect();
+    let mut entries: Vec<(&str, Value)> = spec
+        .cameras
+        .iter()
+        .zip(&input.cameras)
+        .map(|(name, img)| (name.as_str(), camera_value(*img)))
+        .collect();
     if input.proprio.len() != io.history * io.proprio_dim {
-        return Err(ServeError::Request(format!("proprioception has {} values, the policy takes {}", input.proprio.len(), io.history * io.proprio_dim)));
+        return Err(ServeError::Request(format!(
+            "proprioception has {} values, the policy takes {}",
+            input.proprio.len(),
+            io.history * io.proprio_dim
+        )));
     }
     entries.push((STATE_KEY, f32_array(&[io.history, io.proprio_dim], &input.proprio)));
     match input.instruction {
         InstructionInput::Crop { image, bbox, expand } => {
-            let same = |s: &ImageRef| s.width == image.width && s.height == image.height && (std::ptr::eq(s.rgb, image.rgb) || s.rgb == image.rgb);
+            let same = |s: &ImageRef| {
+                s.width == image.width
+                    && s.height == image.height
+                    && (std::ptr::eq(s.rgb, image.rgb) || s.rgb == image.rgb)
+            };
             // The crop camera first, so identical frames on two cameras still name the usual one.
-            let source = std::iter::once(spec.crop_camera).chain(0..input.cameras.len()).find(|&i| input.cameras.get(i).is_some_and(same));
+            let source = std::iter::once(spec.crop_camera)
+                .chain(0..input.cameras.len())
+                .find(|&i| input.cameras.get(i).is_some_and(same));
             if let Some(camera) = source {
                 entries.push((BOX_KEY, f32_array(&[4], &bbox)));
                 entries.push((CAMERA_KEY, Value::from(spec.cameras[camera].as_str())));
@@ -467,7 +608,10 @@ pub fn encode_request(input: &RunnerInput, io: &PolicyIo, spec: &DataSpec) -> Re
             } else {
                 let b = expand_box(bbox, expand);
                 let crop = crop_resize(image, b, io.instruction_width, io.instruction_height);
-                entries.push((IMAGE_KEY, u8_array(&[io.instruction_height, io.instruction_width, 3], &crop)));
+                entries.push((
+                    IMAGE_KEY,
+                    u8_array(&[io.instruction_height, io.instruction_width, 3], &crop),
+                ));
                 entries.push((IMAGE_BOX_KEY, f32_array(&[4], &b)));
             }
         }

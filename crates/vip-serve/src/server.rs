@@ -14,8 +14,10 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{bounded, Receiver, Sender, SendTimeoutError};
-use tungstenite::handshake::server::{ErrorResponse, Request as HttpRequest, Response as HttpResponse};
+use crossbeam_channel::{bounded, Receiver, SendTimeoutError, Sender};
+use tungstenite::handshake::server::{
+    ErrorResponse, Request as HttpRequest, Response as HttpResponse,
+};
 use tungstenite::http::StatusCode;
 use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
@@ -129,13 +131,21 @@ pub struct ServerHandle {
 
 fn warm_up_request(info: &PolicyInfo) -> Request {
     let io = &info.io;
-    let frame = OwnedImage { rgb: vec![128; io.image_width * io.image_height * 3], width: io.image_width, height: io.image_height };
+    let frame = OwnedImage {
+        rgb: vec![128; io.image_width * io.image_height * 3],
+        width: io.image_width,
+        height: io.image_height,
+    };
     Request {
         cameras: vec![frame; io.cameras],
         proprio: vec![0.0; io.history * io.proprio_dim],
         instruction: match info.spec.instruction {
             InstructionMode::None => OwnedInstruction::Blank,
-            _ => OwnedInstruction::Crop { camera: info.spec.crop_camera, bbox: [0.25, 0.25, 0.75, 0.75], expand: info.spec.crop_expand },
+            _ => OwnedInstruction::Crop {
+                camera: info.spec.crop_camera,
+                bbox: [0.25, 0.25, 0.75, 0.75],
+                expand: info.spec.crop_expand,
+            },
         },
     }
 }
@@ -144,16 +154,33 @@ impl Server {
     /// Binds `addr` for `backend`: checks the policy's description, runs one warm-up
     /// inference (which also tells whether replies carry `sigma` and `stage`) and starts the
     /// policy thread.
-    pub fn bind(addr: impl ToSocketAddrs, backend: Arc<dyn PolicyBackend>, config: ServerConfig) -> Result<Server> {
-        if config.max_batch == 0 || config.queue == 0 || config.max_clients == 0 || config.max_message_bytes == 0 {
-            return Err(ServeError::Config("max batch, queue, max clients and max message bytes must be at least 1".into()));
+    pub fn bind(
+        addr: impl ToSocketAddrs,
+        backend: Arc<dyn PolicyBackend>,
+        config: ServerConfig,
+    ) -> Result<Server> {
+        if config.max_batch == 0
+            || config.queue == 0
+            || config.max_clients == 0
+            || config.max_message_bytes == 0
+        {
+            return Err(ServeError::Config(
+                "max batch, queue, max clients and max message bytes must be at least 1".into(),
+            ));
         }
         let (io, spec) = (backend.io().clone(), backend.spec().clone());
         if spec.cameras.len() != io.cameras {
-            return Err(ServeError::Config(format!("the checkpoint names {} cameras but the policy takes {}", spec.cameras.len(), io.cameras)));
+            return Err(ServeError::Config(format!(
+                "the checkpoint names {} cameras but the policy takes {}",
+                spec.cameras.len(),
+                io.cameras
+            )));
         }
         if spec.instruction != InstructionMode::None && spec.crop_camera >= spec.cameras.len() {
-            return Err(ServeError::Config(format!("the checkpoint's crop camera {} is not one of its {} cameras", spec.crop_camera, io.cameras)));
+            return Err(ServeError::Config(format!(
+                "the checkpoint's crop camera {} is not one of its {} cameras",
+                spec.crop_camera, io.cameras
+            )));
         }
         let mut info = PolicyInfo {
             kind: backend.kind().to_string(),
@@ -166,19 +193,33 @@ impl Server {
         };
         let warm = warm_up_request(&info);
         let out = backend.infer(&[warm.runner_input()])?;
-        let first = out.first().ok_or_else(|| ServeError::Protocol("the policy answered the warm-up with nothing".into()))?;
+        let first = out.first().ok_or_else(|| {
+            ServeError::Protocol("the policy answered the warm-up with nothing".into())
+        })?;
         info.has_sigma = first.sigma.is_some();
         info.has_stage = first.stage.is_some();
-        let listener = TcpListener::bind(addr).map_err(|e| ServeError::Config(format!("cannot listen: {e}")))?;
+        let listener = TcpListener::bind(addr)
+            .map_err(|e| ServeError::Config(format!("cannot listen: {e}")))?;
         let counters = Arc::new(Counters::default());
         let (jobs, queue) = bounded(config.queue);
-        let (policy_counters, max_batch, batch_wait) = (counters.clone(), config.max_batch, config.batch_wait);
+        let (policy_counters, max_batch, batch_wait) =
+            (counters.clone(), config.max_batch, config.batch_wait);
         std::thread::Builder::new()
             .name("vip-serve-policy".into())
             .spawn(move || run_policy(backend, queue, policy_counters, max_batch, batch_wait))
             .map_err(|e| ServeError::Config(format!("cannot start the policy thread: {e}")))?;
         let metadata = msgpack::encode(&protocol::metadata(&info));
-        Ok(Server { listener, shared: Arc::new(Shared { info, metadata, config, counters, jobs, stop: AtomicBool::new(false) }) })
+        Ok(Server {
+            listener,
+            shared: Arc::new(Shared {
+                info,
+                metadata,
+                config,
+                counters,
+                jobs,
+                stop: AtomicBool::new(false),
+            }),
+        })
     }
 
     /// The address it listens on (useful after binding port 0).
@@ -200,7 +241,10 @@ impl Server {
     pub fn spawn(self) -> ServerHandle {
         let addr = self.local_addr();
         let shared = self.shared.clone();
-        let thread = std::thread::Builder::new().name("vip-serve-accept".into()).spawn(move || self.run()).expect("spawning the accept thread");
+        let thread = std::thread::Builder::new()
+            .name("vip-serve-accept".into())
+            .spawn(move || self.run())
+            .expect("spawning the accept thread");
         ServerHandle { addr, shared, thread: Some(thread) }
     }
 }
@@ -273,7 +317,9 @@ fn accept_loop(listener: TcpListener, shared: Arc<Shared>) -> Result<()> {
             }
         };
         let shared = shared.clone();
-        let spawned = std::thread::Builder::new().name("vip-serve-conn".into()).spawn(move || serve_connection(stream, shared));
+        let spawned = std::thread::Builder::new()
+            .name("vip-serve-conn".into())
+            .spawn(move || serve_connection(stream, shared));
         if let Err(e) = spawned {
             tracing::warn!("cannot start a connection thread: {e}");
         }
@@ -288,9 +334,12 @@ fn same_secret(a: &[u8], b: &[u8]) -> bool {
 
 /// Whether a request carries the token (`Authorization: Bearer T` or `Api-Key T`).
 fn authorised(request: &HttpRequest, token: &str) -> bool {
-    let Some(value) = request.headers().get("authorization").and_then(|v| v.to_str().ok()) else { return false };
+    let Some(value) = request.headers().get("authorization").and_then(|v| v.to_str().ok()) else {
+        return false;
+    };
     let Some((scheme, given)) = value.trim().split_once(' ') else { return false };
-    (scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key")) && same_secret(given.trim().as_bytes(), token.as_bytes())
+    (scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key"))
+        && same_secret(given.trim().as_bytes(), token.as_bytes())
 }
 
 fn refusal(status: StatusCode, text: &str) -> ErrorResponse {
@@ -330,7 +379,10 @@ fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
         }
         if over_limit {
             counters.refused.fetch_add(1, Ordering::Relaxed);
-            return Err(refusal(StatusCode::SERVICE_UNAVAILABLE, "too many clients; try again later"));
+            return Err(refusal(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "too many clients; try again later",
+            ));
         }
         Ok(response)
     };
@@ -351,7 +403,12 @@ fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
     loop {
         let message = match ws.read() {
             Ok(m) => m,
-            Err(WsError::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+            Err(WsError::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
                 // Idle: ping, so a vanished peer shows up as a failed write.
                 if ws.send(Message::Ping(Default::default())).is_err() {
                     break;
@@ -361,7 +418,10 @@ fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
             Err(WsError::Capacity(e)) => {
                 // The rest of the oversized frame is still on the wire: say why, then close.
                 counters.bad_requests.fetch_add(1, Ordering::Relaxed);
-                let text = format!("bad request: {e} (limit {} bytes, `--max-message-bytes`); closing", config.max_message_bytes);
+                let text = format!(
+                    "bad request: {e} (limit {} bytes, `--max-message-bytes`); closing",
+                    config.max_message_bytes
+                );
                 let _ = ws.send(Message::text(text));
                 close(&mut ws, CloseCode::Size, "message too big");
                 drain(ws.get_mut(), config.max_message_bytes);
@@ -435,8 +495,12 @@ fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message 
     let job = Job { request, enqueued: Instant::now(), reply };
     match shared.jobs.send_timeout(job, shared.config.queue_timeout) {
         Ok(()) => {}
-        Err(SendTimeoutError::Timeout(_)) => return fail("server busy: the request queue stayed full; try again".into()),
-        Err(SendTimeoutError::Disconnected(_)) => return fail("server error: the policy thread has stopped".into()),
+        Err(SendTimeoutError::Timeout(_)) => {
+            return fail("server busy: the request queue stayed full; try again".into())
+        }
+        Err(SendTimeoutError::Disconnected(_)) => {
+            return fail("server error: the policy thread has stopped".into())
+        }
     }
     match answered.recv() {
         Ok(Ok((out, mut timing))) => {
@@ -449,22 +513,39 @@ fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message 
     }
 }
 
-fn infer_guarded(backend: &dyn PolicyBackend, jobs: &[Job]) -> std::result::Result<Vec<RunnerOutput>, String> {
+fn infer_guarded(
+    backend: &dyn PolicyBackend,
+    jobs: &[Job],
+) -> std::result::Result<Vec<RunnerOutput>, String> {
     let inputs: Vec<_> = jobs.iter().map(|j| j.request.runner_input()).collect();
     match catch_unwind(AssertUnwindSafe(|| backend.infer(&inputs))) {
         Ok(Ok(out)) if out.len() == jobs.len() => Ok(out),
-        Ok(Ok(out)) => Err(format!("server error: the policy gave {} answers for {} requests", out.len(), jobs.len())),
+        Ok(Ok(out)) => Err(format!(
+            "server error: the policy gave {} answers for {} requests",
+            out.len(),
+            jobs.len()
+        )),
         Ok(Err(e)) => Err(format!("policy error: {e}")),
         Err(_) => Err("server error: the policy panicked on this request".into()),
     }
 }
 
-fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: Arc<Counters>, max_batch: usize, batch_wait: Duration) {
+fn run_policy(
+    backend: Arc<dyn PolicyBackend>,
+    queue: Receiver<Job>,
+    counters: Arc<Counters>,
+    max_batch: usize,
+    batch_wait: Duration,
+) {
     while let Ok(first) = queue.recv() {
         let mut batch = vec![first];
         let deadline = Instant::now() + batch_wait;
         while batch.len() < max_batch {
-            let next = if batch_wait.is_zero() { queue.try_recv().ok() } else { queue.recv_deadline(deadline).ok() };
+            let next = if batch_wait.is_zero() {
+                queue.try_recv().ok()
+            } else {
+                queue.recv_deadline(deadline).ok()
+            };
             match next {
                 Some(job) => batch.push(job),
                 None => break,
@@ -480,7 +561,8 @@ fn run_policy(backend: Arc<dyn PolicyBackend>, queue: Receiver<Job>, counters: A
                 let size = batch.len();
                 for (job, out) in batch.into_iter().zip(outputs) {
                     let queue_ms = start.duration_since(job.enqueued).as_secs_f64() * 1e3;
-                    let timing = ServerTiming { infer_ms, queue_ms, batch_size: size, prev_total_ms: None };
+                    let timing =
+                        ServerTiming { infer_ms, queue_ms, batch_size: size, prev_total_ms: None };
                     let _ = job.reply.try_send(Ok((out, timing)));
                 }
             }
@@ -511,7 +593,8 @@ mod tests {
 
     #[test]
     fn tokens_are_read_from_either_scheme() {
-        let req = |value: &str| HttpRequest::builder().header("Authorization", value).body(()).unwrap();
+        let req =
+            |value: &str| HttpRequest::builder().header("Authorization", value).body(()).unwrap();
         assert!(authorised(&req("Bearer s3cret"), "s3cret"));
         assert!(authorised(&req("Api-Key s3cret"), "s3cret"));
         assert!(!authorised(&req("Bearer wrong"), "s3cret"));

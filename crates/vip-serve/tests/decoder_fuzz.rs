@@ -13,7 +13,10 @@ fn valid_message(io: &PolicyIo) -> Vec<u8> {
     msgpack::encode(&map(vec![
         ("observation.images.front", u8_array(&[6, 5, 3], &[7; 90])),
         ("observation.images.hand", u8_array(&[4, 4, 3], &[9; 48])),
-        ("state", f32_array(&[io.history, io.proprio_dim], &vec![0.5; io.history * io.proprio_dim])),
+        (
+            "state",
+            f32_array(&[io.history, io.proprio_dim], &vec![0.5; io.history * io.proprio_dim]),
+        ),
         ("instruction.box", f32_array(&[4], &[0.1, 0.2, 0.6, 0.7])),
         ("instruction.expand", f32_array(&[], &[1.5])),
     ]))

@@ -14,20 +14,57 @@ use vip_nn::runner::{PolicyBackend, PolicyRunner, RunnerInput};
 use vip_serve::msgpack::{self, f32_array, get, map, u8_array};
 use vip_serve::{Connection, RemoteBackend, ServeError, ServerConfig};
 
-fn inputs<'a>(front: &'a [u8], hand: &'a [u8], small: &'a [u8], runner: &PolicyRunner) -> Vec<RunnerInput<'a>> {
+fn inputs<'a>(
+    front: &'a [u8],
+    hand: &'a [u8],
+    small: &'a [u8],
+    runner: &PolicyRunner,
+) -> Vec<RunnerInput<'a>> {
     let io = runner.io();
     let f = ImageRef::new(front, 64, 48).unwrap();
     let h = ImageRef::new(hand, 42, 28).unwrap();
     let s = ImageRef::new(small, 20, 20).unwrap();
     vec![
         // The crop camera's own image: sent as a box, cropped on the server.
-        RunnerInput { cameras: vec![f, h], proprio: proprio(io, 0.0), instruction: InstructionInput::Crop { image: f, bbox: [0.3, 0.2, 0.5, 0.6], expand: 1.5 } },
+        RunnerInput {
+            cameras: vec![f, h],
+            proprio: proprio(io, 0.0),
+            instruction: InstructionInput::Crop {
+                image: f,
+                bbox: [0.3, 0.2, 0.5, 0.6],
+                expand: 1.5,
+            },
+        },
         // Another camera: sent as a box with `instruction.camera`.
-        RunnerInput { cameras: vec![f, h], proprio: proprio(io, 1.0), instruction: InstructionInput::Crop { image: h, bbox: [0.1, 0.1, 0.4, 0.5], expand: 2.0 } },
+        RunnerInput {
+            cameras: vec![f, h],
+            proprio: proprio(io, 1.0),
+            instruction: InstructionInput::Crop {
+                image: h,
+                bbox: [0.1, 0.1, 0.4, 0.5],
+                expand: 2.0,
+            },
+        },
         // An image that is no camera: cropped by the client, sent as an image with its box.
-        RunnerInput { cameras: vec![f, h], proprio: proprio(io, 0.5), instruction: InstructionInput::Crop { image: s, bbox: [0.2, 0.3, 0.6, 0.9], expand: 1.2 } },
-        RunnerInput { cameras: vec![h, f], proprio: proprio(io, -1.0), instruction: InstructionInput::Image { image: s, bbox: [0.0, 0.0, 1.0, 1.0] } },
-        RunnerInput { cameras: vec![f, f], proprio: proprio(io, 2.0), instruction: InstructionInput::Blank },
+        RunnerInput {
+            cameras: vec![f, h],
+            proprio: proprio(io, 0.5),
+            instruction: InstructionInput::Crop {
+                image: s,
+                bbox: [0.2, 0.3, 0.6, 0.9],
+                expand: 1.2,
+            },
+        },
+        RunnerInput {
+            cameras: vec![h, f],
+            proprio: proprio(io, -1.0),
+            instruction: InstructionInput::Image { image: s, bbox: [0.0, 0.0, 1.0, 1.0] },
+        },
+        RunnerInput {
+            cameras: vec![f, f],
+            proprio: proprio(io, 2.0),
+            instruction: InstructionInput::Blank,
+        },
     ]
 }
 
@@ -64,10 +101,22 @@ fn metadata_tells_a_client_how_to_build_a_request() {
     };
     let meta = msgpack::decode(&bytes).unwrap();
     let text = |v: Option<&ValueRef>| v.and_then(msgpack::text_of).map(str::to_string);
-    let shape = |v: &ValueRef| -> Vec<i64> { get(v, "shape").unwrap().as_array().unwrap().iter().map(|d| msgpack::number(d).unwrap() as i64).collect() };
+    let shape = |v: &ValueRef| -> Vec<i64> {
+        get(v, "shape")
+            .unwrap()
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| msgpack::number(d).unwrap() as i64)
+            .collect()
+    };
     assert_eq!(text(get(&meta, "policy").and_then(|p| get(p, "kind"))).as_deref(), Some("virt"));
     let obs = get(&meta, "observation").unwrap();
-    let keys: Vec<String> = msgpack::entries(obs).unwrap().iter().map(|(k, _)| msgpack::text_of(k).unwrap().to_string()).collect();
+    let keys: Vec<String> = msgpack::entries(obs)
+        .unwrap()
+        .iter()
+        .map(|(k, _)| msgpack::text_of(k).unwrap().to_string())
+        .collect();
     assert_eq!(keys, ["observation.images.front", "observation.images.hand", "state"]);
     let front = get(obs, "observation.images.front").unwrap();
     assert_eq!(shape(front), [-1, -1, 3]);
@@ -81,11 +130,26 @@ fn metadata_tells_a_client_how_to_build_a_request() {
     let instruction = get(&meta, "instruction").unwrap();
     assert_eq!(text(get(instruction, "mode")).as_deref(), Some("crop"));
     assert_eq!(text(get(instruction, "crop_camera")).as_deref(), Some("observation.images.front"));
-    let forms: Vec<_> = get(instruction, "forms").unwrap().as_array().unwrap().iter().map(|f| msgpack::text_of(f).unwrap().to_string()).collect();
+    let forms: Vec<_> = get(instruction, "forms")
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| msgpack::text_of(f).unwrap().to_string())
+        .collect();
     assert_eq!(forms, ["box", "image", "blank"]);
-    let outputs: Vec<_> = get(&meta, "outputs").unwrap().as_array().unwrap().iter().map(|f| msgpack::text_of(f).unwrap().to_string()).collect();
+    let outputs: Vec<_> = get(&meta, "outputs")
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| msgpack::text_of(f).unwrap().to_string())
+        .collect();
     assert!(outputs.contains(&"sigma".to_string()) && outputs.contains(&"stage".to_string()));
-    assert_eq!(get(&meta, "limits").and_then(|l| get(l, "max_batch")).and_then(|v| v.as_u64()), Some(5));
+    assert_eq!(
+        get(&meta, "limits").and_then(|l| get(l, "max_batch")).and_then(|v| v.as_u64()),
+        Some(5)
+    );
 }
 
 /// A request built by hand, as a Python client would (str keys, `[proprio_dim]` state).
@@ -116,14 +180,21 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
         .infer(&[RunnerInput {
             cameras: vec![f, ImageRef::new(&hand, 42, 28).unwrap()],
             proprio: current.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
-            instruction: InstructionInput::Crop { image: f, bbox: [0.2, 0.2, 0.4, 0.5], expand: 1.5 },
+            instruction: InstructionInput::Crop {
+                image: f,
+                bbox: [0.2, 0.2, 0.4, 0.5],
+                expand: 1.5,
+            },
         }])
         .unwrap();
     assert_close(&got, &local[0]);
     // The reply carries openpi's keys: numpy arrays with bin keys, server_timing.
     let value = msgpack::decode(&reply).unwrap();
     let actions = get(&value, "actions").unwrap();
-    assert!(msgpack::entries(actions).unwrap().iter().any(|(k, _)| matches!(k, ValueRef::Binary(b) if *b == b"__ndarray__")));
+    assert!(msgpack::entries(actions)
+        .unwrap()
+        .iter()
+        .any(|(k, _)| matches!(k, ValueRef::Binary(b) if *b == b"__ndarray__")));
     assert!(get(&value, "server_timing").and_then(|t| get(t, "infer_ms")).is_some());
 
     // Per-camera boxes where the crop camera does not see the target: the first camera that
@@ -134,13 +205,21 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
         ("state", f32_array(&[io.proprio_dim], &current)),
         ("instruction.box", f32_array(&[2, 4], &[-1.0, -1.0, -1.0, -1.0, 0.5, 0.4, 0.8, 0.9])),
     ];
-    let (got, _) = vip_serve::protocol::parse_reply(&connection.call_raw(msgpack::encode(&map(entries.clone()))).unwrap(), io).unwrap();
+    let (got, _) = vip_serve::protocol::parse_reply(
+        &connection.call_raw(msgpack::encode(&map(entries.clone()))).unwrap(),
+        io,
+    )
+    .unwrap();
     let h = ImageRef::new(&hand, 42, 28).unwrap();
     let local = runner
         .infer(&[RunnerInput {
             cameras: vec![f, h],
             proprio: current.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
-            instruction: InstructionInput::Crop { image: h, bbox: [0.5, 0.4, 0.8, 0.9], expand: 1.5 },
+            instruction: InstructionInput::Crop {
+                image: h,
+                bbox: [0.5, 0.4, 0.8, 0.9],
+                expand: 1.5,
+            },
         }])
         .unwrap();
     assert_close(&got, &local[0]);
@@ -154,7 +233,11 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
 #[test]
 fn concurrent_clients_are_batched_and_each_gets_its_own_answer() {
     let runner = runner();
-    let recording = Arc::new(Recording { inner: runner.clone(), batches: Mutex::new(Vec::new()), delay: Duration::from_millis(300) });
+    let recording = Arc::new(Recording {
+        inner: runner.clone(),
+        batches: Mutex::new(Vec::new()),
+        delay: Duration::from_millis(300),
+    });
     let server = serve(recording.clone(), ServerConfig { max_batch: 8, ..ServerConfig::default() });
     let clients = 6;
     let barrier = Arc::new(Barrier::new(clients));
@@ -173,20 +256,30 @@ fn concurrent_clients_are_batched_and_each_gets_its_own_answer() {
     let replies: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
     for (c, (got, _)) in replies.iter().enumerate() {
         let mut conn = Connection::open(&server.url(), None).unwrap();
-        let alone = vip_serve::protocol::parse_reply(&conn.call_raw(python_style_request(&runner, c as f32)).unwrap(), runner.io()).unwrap().0;
+        let alone = vip_serve::protocol::parse_reply(
+            &conn.call_raw(python_style_request(&runner, c as f32)).unwrap(),
+            runner.io(),
+        )
+        .unwrap()
+        .0;
         assert_close(got, &alone);
     }
     let batches = recording.batches.lock().unwrap().clone();
     // batches[0] is the warm-up; then the 6 concurrent requests, then 6 answered alone.
     let concurrent: Vec<usize> = batches[1..batches.len() - clients].to_vec();
     assert_eq!(concurrent.iter().sum::<usize>(), clients);
-    assert!(concurrent.len() < clients && concurrent.iter().any(|&b| b > 1), "no batching happened: {concurrent:?}");
+    assert!(
+        concurrent.len() < clients && concurrent.iter().any(|&b| b > 1),
+        "no batching happened: {concurrent:?}"
+    );
     assert!(replies.iter().any(|(_, t)| t.batch_size > 1));
 }
 
 fn expect_error(connection: &mut Connection, message: Vec<u8>, needle: &str) {
     match connection.call_raw(message) {
-        Err(ServeError::Remote(text)) => assert!(text.contains(needle), "error `{text}` does not mention `{needle}`"),
+        Err(ServeError::Remote(text)) => {
+            assert!(text.contains(needle), "error `{text}` does not mention `{needle}`")
+        }
         other => panic!("expected an error about `{needle}`, got {:?}", other.map(|b| b.len())),
     }
 }
@@ -195,7 +288,10 @@ fn expect_error(connection: &mut Connection, message: Vec<u8>, needle: &str) {
 fn bad_input_gets_an_error_and_the_server_keeps_serving() {
     let runner = runner();
     let io = runner.io().clone();
-    let server = serve(runner.clone(), ServerConfig { max_message_bytes: 64 * 1024, ..ServerConfig::default() });
+    let server = serve(
+        runner.clone(),
+        ServerConfig { max_message_bytes: 64 * 1024, ..ServerConfig::default() },
+    );
     let mut c = Connection::open(&server.url(), None).unwrap();
     let good = |extra: Vec<(&str, Value)>, drop: &[&str]| {
         let mut entries = vec![
@@ -214,31 +310,83 @@ fn bad_input_gets_an_error_and_the_server_keeps_serving() {
     expect_error(&mut c, b"\xdd\xff\xff\xff\xff\x01".to_vec(), "not a MessagePack message");
     expect_error(&mut c, b"\x01 garbage".to_vec(), "stray bytes");
     expect_error(&mut c, msgpack::encode(&Value::from(3)), "must be a map");
-    expect_error(&mut c, good(vec![], &["observation.images.hand"]), "missing camera `observation.images.hand`");
-    expect_error(&mut c, good(vec![("observation.images.left", u8_array(&[2, 2, 3], &[0; 12]))], &[]), "unknown camera `observation.images.left`");
-    expect_error(&mut c, good(vec![("prompt", Value::from("pick the red box"))], &[]), "unknown key `prompt`");
-    expect_error(&mut c, good(vec![("observation.images.front", u8_array(&[3, 28, 42], &frame(42, 28, 1)))], &[]), "expected [height, width, 3]");
-    expect_error(&mut c, good(vec![("observation.images.front", f32_array(&[2, 2, 3], &[0.0; 12]))], &[]), "dtype float32, expected uint8");
-    expect_error(&mut c, good(vec![("state", f32_array(&[5], &[0.0; 5]))], &[]), "`state` has shape [5]");
-    expect_error(&mut c, good(vec![("state", f32_array(&[io.proprio_dim], &vec![f32::NAN; io.proprio_dim]))], &[]), "NaN");
+    expect_error(
+        &mut c,
+        good(vec![], &["observation.images.hand"]),
+        "missing camera `observation.images.hand`",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("observation.images.left", u8_array(&[2, 2, 3], &[0; 12]))], &[]),
+        "unknown camera `observation.images.left`",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("prompt", Value::from("pick the red box"))], &[]),
+        "unknown key `prompt`",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("observation.images.front", u8_array(&[3, 28, 42], &frame(42, 28, 1)))], &[]),
+        "expected [height, width, 3]",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("observation.images.front", f32_array(&[2, 2, 3], &[0.0; 12]))], &[]),
+        "dtype float32, expected uint8",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("state", f32_array(&[5], &[0.0; 5]))], &[]),
+        "`state` has shape [5]",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("state", f32_array(&[io.proprio_dim], &vec![f32::NAN; io.proprio_dim]))], &[]),
+        "NaN",
+    );
     expect_error(&mut c, good(vec![], &["state"]), "missing `state`");
     expect_error(&mut c, good(vec![], &["instruction.box"]), "missing instruction");
-    expect_error(&mut c, good(vec![("instruction.box", f32_array(&[4], &[0.5, 0.5, 0.2, 0.2]))], &[]), "not a visible box");
-    expect_error(&mut c, good(vec![("instruction.box", f32_array(&[3], &[0.5, 0.5, 0.2]))], &[]), "expected [4]");
-    expect_error(&mut c, good(vec![("instruction.camera", Value::from("left"))], &[]), "unknown camera `left`");
+    expect_error(
+        &mut c,
+        good(vec![("instruction.box", f32_array(&[4], &[0.5, 0.5, 0.2, 0.2]))], &[]),
+        "not a visible box",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("instruction.box", f32_array(&[3], &[0.5, 0.5, 0.2]))], &[]),
+        "expected [4]",
+    );
+    expect_error(
+        &mut c,
+        good(vec![("instruction.camera", Value::from("left"))], &[]),
+        "unknown camera `left`",
+    );
     let lying = msgpack::ndarray_value(msgpack::DType::U8, &[100, 100, 3], vec![0; 10]);
     expect_error(&mut c, good(vec![("observation.images.front", lying)], &[]), "needs 30000 bytes");
-    assert!(c.call_raw(good(vec![], &[])).is_ok(), "the connection stays usable after bad requests");
+    assert!(
+        c.call_raw(good(vec![], &[])).is_ok(),
+        "the connection stays usable after bad requests"
+    );
 
     // A text frame is refused, politely.
     let (mut raw, _) = tungstenite::connect(server.url()).unwrap();
     let _metadata = raw.read().unwrap();
     raw.send(tungstenite::Message::text("{\"state\": [1, 2]}")).unwrap();
-    assert!(matches!(raw.read().unwrap(), tungstenite::Message::Text(t) if t.contains("binary MessagePack")));
+    assert!(
+        matches!(raw.read().unwrap(), tungstenite::Message::Text(t) if t.contains("binary MessagePack"))
+    );
 
     // An oversized message: an error, then a clean close of that connection only.
     let mut big = Connection::open(&server.url(), None).unwrap();
-    expect_error(&mut big, good(vec![("observation.images.front", u8_array(&[200, 200, 3], &frame(200, 200, 1)))], &[]), "max-message-bytes");
+    expect_error(
+        &mut big,
+        good(
+            vec![("observation.images.front", u8_array(&[200, 200, 3], &frame(200, 200, 1)))],
+            &[],
+        ),
+        "max-message-bytes",
+    );
     assert!(big.call_raw(good(vec![], &[])).is_err(), "the oversized connection is closed");
 
     // A client that connected but never speaks, and one that never reads its replies, stall no one.
@@ -263,7 +411,10 @@ fn bad_input_gets_an_error_and_the_server_keeps_serving() {
 #[test]
 fn a_token_is_required_when_set() {
     let runner = runner();
-    let server = serve(runner.clone(), ServerConfig { token: Some("s3cret".into()), ..ServerConfig::default() });
+    let server = serve(
+        runner.clone(),
+        ServerConfig { token: Some("s3cret".into()), ..ServerConfig::default() },
+    );
     for token in [None, Some("wrong")] {
         match RemoteBackend::connect(&server.url(), token) {
             Err(ServeError::Remote(text)) => assert!(text.contains("401"), "{text}"),

@@ -16,7 +16,8 @@ use vip_sim::SimError;
 
 fn main() -> Result<(), SimError> {
     let mut args = std::env::args().skip(1);
-    let out = PathBuf::from(args.next().unwrap_or_else(|| "docs/contact_sheet_pretrain_mix.png".into()));
+    let out =
+        PathBuf::from(args.next().unwrap_or_else(|| "docs/contact_sheet_pretrain_mix.png".into()));
     let episodes: u64 = args.next().map_or(6, |a| a.parse().expect("EPISODES is a number"));
     let first: u64 = args.next().map_or(0, |a| a.parse().expect("FIRST_SEED is a number"));
     let (w, h, gap) = (192, 140, 2);
@@ -42,7 +43,11 @@ fn main() -> Result<(), SimError> {
             }
             Ok(())
         })?;
-        println!("seed {seed}: {} — expert {}", env.layout().text(), if outcome.success { "succeeded" } else { "failed" });
+        println!(
+            "seed {seed}: {} — expert {}",
+            env.layout().text(),
+            if outcome.success { "succeeded" } else { "failed" }
+        );
     }
     sheet.save_png(&out)?;
     println!("{}", out.display());

@@ -31,7 +31,12 @@ pub struct SimBench {
 }
 
 /// Runs the benchmark for `steps` control steps per measurement.
-pub fn run(task: TaskKind, width: usize, height: usize, steps: usize) -> Result<SimBench, SimError> {
+pub fn run(
+    task: TaskKind,
+    width: usize,
+    height: usize,
+    steps: usize,
+) -> Result<SimBench, SimError> {
     let mut env = TabletopEnv::with_offscreen(task, (width.max(640), height.max(480)))?;
     env.reset(0);
     let t = Instant::now();
@@ -73,7 +78,8 @@ pub fn run(task: TaskKind, width: usize, height: usize, steps: usize) -> Result<
     };
     let ms_per_observation = time_obs(&mut env, &mut rig)?;
     drop(rig);
-    let mut rig_all = CameraRig::new(&mut env, width, height, RenderOptions { depth: true, segmentation: true })?;
+    let mut rig_all =
+        CameraRig::new(&mut env, width, height, RenderOptions { depth: true, segmentation: true })?;
     let ms_per_observation_depth_seg = time_obs(&mut env, &mut rig_all)?;
     Ok(SimBench {
         task: task.name().to_string(),

@@ -136,7 +136,9 @@ pub fn camera_model(env: &TabletopEnv, index: usize, width: usize, height: usize
 }
 
 fn camera_ids(model: &MjModel) -> [usize; 4] {
-    CAMERA_NAMES.map(|n| model.name_to_id(MjtObjBase::mjOBJ_CAMERA, n).expect("scene defines the four cameras"))
+    CAMERA_NAMES.map(|n| {
+        model.name_to_id(MjtObjBase::mjOBJ_CAMERA, n).expect("scene defines the four cameras")
+    })
 }
 
 /// Renders the four cameras of one environment.
@@ -170,7 +172,12 @@ pub struct CameraRig {
 
 impl CameraRig {
     /// A rig rendering `width` x `height` images of `env`'s scene on this thread.
-    pub fn new(env: &mut TabletopEnv, width: usize, height: usize, options: RenderOptions) -> Result<Self, SimError> {
+    pub fn new(
+        env: &mut TabletopEnv,
+        width: usize,
+        height: usize,
+        options: RenderOptions,
+    ) -> Result<Self, SimError> {
         validate_image_size(width, height)?;
         let (ow, oh) = {
             let g = &env.model().vis().global;
@@ -221,7 +228,9 @@ impl CameraRig {
         if Arc::ptr_eq(&self.model, env.model()) {
             return Ok(());
         }
-        self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
+        self.gl
+            .update_hfields_from(&self.gl_model)
+            .map_err(|e| SimError::Render(format!("{e:?}")))?;
         // SAFETY: the line above made this rig's GL context current on this thread; the old
         // context is dropped below while it still is.
         let parts = unsafe { RenderParts::new(env.model(), self.options) };
@@ -254,12 +263,18 @@ impl CameraRig {
     }
 
     /// Renders camera `index` (in [`CAMERA_NAMES`] order).
-    pub fn render_camera(&mut self, env: &mut TabletopEnv, index: usize) -> Result<CameraImage, SimError> {
+    pub fn render_camera(
+        &mut self,
+        env: &mut TabletopEnv,
+        index: usize,
+    ) -> Result<CameraImage, SimError> {
         let _gl = GL_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         self.follow_model_locked(env)?;
         // Make this rig's GL context current: the scene has no height fields, so this
         // "upload" does nothing else. Several rigs may then share one thread.
-        self.gl.update_hfields_from(&self.gl_model).map_err(|e| SimError::Render(format!("{e:?}")))?;
+        self.gl
+            .update_hfields_from(&self.gl_model)
+            .map_err(|e| SimError::Render(format!("{e:?}")))?;
         let (w, h) = (self.width, self.height);
         let vp = MjrRectangle::new(0, 0, w as i32, h as i32);
         let mut cam = MjvCamera::new_fixed(self.camera_ids[index]);
@@ -343,7 +358,12 @@ impl RenderParts {
         });
         let (vis, stat) = (model.vis(), model.stat());
         let extent = stat.extent as f32;
-        Self { context, scene, segmentation_scene, near_far: (vis.map.znear * extent, vis.map.zfar * extent) }
+        Self {
+            context,
+            scene,
+            segmentation_scene,
+            near_far: (vis.map.znear * extent, vis.map.zfar * extent),
+        }
     }
 }
 
@@ -357,7 +377,13 @@ fn flip_rows<T: Copy>(src: &[T], rows: usize, row_len: usize) -> Vec<T> {
 }
 
 /// Decodes MuJoCo's id colours (segid + 1 in 24 bits, bottom row first) to body ids.
-fn decode_segmentation(buffer: &[u8], scene: &MjvScene, model: &MjModel, width: usize, height: usize) -> Vec<i32> {
+fn decode_segmentation(
+    buffer: &[u8],
+    scene: &MjvScene,
+    model: &MjModel,
+    width: usize,
+    height: usize,
+) -> Vec<i32> {
     let geoms = scene.geoms();
     let geom_body = model.geom_bodyid();
     let mut out = vec![-1i32; width * height];
@@ -365,7 +391,8 @@ fn decode_segmentation(buffer: &[u8], scene: &MjvScene, model: &MjModel, width: 
         let src_row = height - 1 - row;
         for col in 0..width {
             let k = (src_row * width + col) * 3;
-            let seg = (buffer[k] as i32) | ((buffer[k + 1] as i32) << 8) | ((buffer[k + 2] as i32) << 16);
+            let seg =
+                (buffer[k] as i32) | ((buffer[k + 1] as i32) << 8) | ((buffer[k + 2] as i32) << 16);
             if seg == 0 {
                 continue;
             }

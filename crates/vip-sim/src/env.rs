@@ -14,9 +14,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::ik::{quat_from_xmat, IkSolver};
+use crate::object::ObjectGeometry;
 use crate::robot::{ARM_DOF, GRIPPER_MAX_WIDTH, HOME_QPOS};
 use crate::scene::{scene_xml, BoxColor, SceneSpec};
-use crate::object::ObjectGeometry;
 use crate::task::{sample_layout, EpisodeLayout, Instruction, TaskKind};
 use crate::SimError;
 
@@ -138,7 +138,8 @@ fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, SimError> 
 /// Compiles the scene of `spec` and looks up the indices the env needs.
 fn build_scene(spec: &SceneSpec) -> Result<(Arc<MjModel>, SceneIds), SimError> {
     let xml = scene_xml(spec);
-    let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(e.to_string()))?);
+    let model =
+        Arc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Model(e.to_string()))?);
     let m: &MjModel = &model;
     let mut qpos_adr = [0; ARM_DOF];
     let mut dof_adr = [0; ARM_DOF];
@@ -166,7 +167,10 @@ fn build_scene(spec: &SceneSpec) -> Result<(Arc<MjModel>, SceneIds), SimError> {
         cube_bodies,
         cube_qpos_adr,
         cube_dof_adr,
-        finger_bodies: [id(m, MjtObjBase::mjOBJ_BODY, "left_finger")?, id(m, MjtObjBase::mjOBJ_BODY, "right_finger")?],
+        finger_bodies: [
+            id(m, MjtObjBase::mjOBJ_BODY, "left_finger")?,
+            id(m, MjtObjBase::mjOBJ_BODY, "right_finger")?,
+        ],
     };
     Ok((model, ids))
 }
@@ -185,8 +189,19 @@ impl TabletopEnv {
         let (model, ids) = build_scene(&spec)?;
         let data = MjData::new(model.clone());
         let ik = IkSolver::new(model.clone(), ids.tcp_site, ids.qpos_adr, ids.dof_adr);
-        let mut env =
-            Self { task, spec, model, data, ik, ids, layout, joint_target: HOME_QPOS, step: 0, reward: 0, success: false };
+        let mut env = Self {
+            task,
+            spec,
+            model,
+            data,
+            ik,
+            ids,
+            layout,
+            joint_target: HOME_QPOS,
+            step: 0,
+            reward: 0,
+            success: false,
+        };
         env.reset(0);
         Ok(env)
     }
@@ -209,7 +224,8 @@ impl TabletopEnv {
     pub fn reset_to(&mut self, layout: EpisodeLayout) {
         let spec = SceneSpec::for_layout(&layout, self.spec.offscreen);
         if spec != self.spec {
-            let (model, ids) = build_scene(&spec).unwrap_or_else(|e| panic!("scene of a {} layout: {e}", layout.task));
+            let (model, ids) = build_scene(&spec)
+                .unwrap_or_else(|e| panic!("scene of a {} layout: {e}", layout.task));
             self.data = MjData::new(model.clone());
             self.ik = IkSolver::new(model.clone(), ids.tcp_site, ids.qpos_adr, ids.dof_adr);
             self.model = model;
@@ -243,7 +259,12 @@ impl TabletopEnv {
 
     /// Puts the scene in a recorded state (arm joints, gripper opening, cube poses as
     /// `[x, y, z, qw, qx, qy, qz]`) with zero velocity, for replaying a dataset's frames.
-    pub fn set_state(&mut self, joint_pos: &[f64; ARM_DOF], gripper: f64, cubes: &[(BoxColor, [f64; 7])]) {
+    pub fn set_state(
+        &mut self,
+        joint_pos: &[f64; ARM_DOF],
+        gripper: f64,
+        cubes: &[(BoxColor, [f64; 7])],
+    ) {
         {
             let qpos = self.data.qpos_mut();
             for (i, adr) in self.ids.qpos_adr.iter().enumerate() {
@@ -277,8 +298,13 @@ impl TabletopEnv {
         let gripper = match *action {
             Action::EndEffector { pos, quat, gripper } => {
                 let n = quat.iter().map(|v| v * v).sum::<f64>().sqrt();
-                if !(n > 1e-6) || pos.iter().chain(quat.iter()).any(|v| !v.is_finite()) || !gripper.is_finite() {
-                    return Err(SimError::BadAction(format!("end-effector target {pos:?} {quat:?} {gripper}")));
+                if !(n > 1e-6)
+                    || pos.iter().chain(quat.iter()).any(|v| !v.is_finite())
+                    || !gripper.is_finite()
+                {
+                    return Err(SimError::BadAction(format!(
+                        "end-effector target {pos:?} {quat:?} {gripper}"
+                    )));
                 }
                 let quat = quat.map(|v| v / n);
                 let (q, _err) = self.ik.solve(&self.joint_target, pos, quat);
@@ -339,7 +365,8 @@ impl TabletopEnv {
         self.data.contact().iter().any(|c| {
             let b0 = geom_body[c.geom[0] as usize] as usize;
             let b1 = geom_body[c.geom[1] as usize] as usize;
-            (b0 == body && self.ids.finger_bodies.contains(&b1)) || (b1 == body && self.ids.finger_bodies.contains(&b0))
+            (b0 == body && self.ids.finger_bodies.contains(&b1))
+                || (b1 == body && self.ids.finger_bodies.contains(&b0))
         })
     }
 

@@ -4,10 +4,14 @@
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// A task name that is not one of the known tasks.
-    #[error("unknown task '{0}': expected one of move_box, transport_box, stack_boxes, pretrain_mix")]
+    #[error(
+        "unknown task '{0}': expected one of move_box, transport_box, stack_boxes, pretrain_mix"
+    )]
     UnknownTask(String),
     /// An image size the renderer cannot produce.
-    #[error("invalid image size {width}x{height}: width and height must be between 16 and {max} pixels")]
+    #[error(
+        "invalid image size {width}x{height}: width and height must be between 16 and {max} pixels"
+    )]
     BadImageSize {
         /// Requested width.
         width: usize,

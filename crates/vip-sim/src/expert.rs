@@ -190,7 +190,11 @@ impl Expert {
                 let s = min_jerk(*k as f64 / m.steps as f64);
                 let lerp = |a: f64, b: f64| a + (b - a) * s;
                 let pose = HandPose {
-                    pos: [lerp(m.from.pos[0], m.to.pos[0]), lerp(m.from.pos[1], m.to.pos[1]), lerp(m.from.pos[2], m.to.pos[2])],
+                    pos: [
+                        lerp(m.from.pos[0], m.to.pos[0]),
+                        lerp(m.from.pos[1], m.to.pos[1]),
+                        lerp(m.from.pos[2], m.to.pos[2]),
+                    ],
                     yaw: lerp(m.from.yaw, m.to.yaw),
                     gripper: lerp(m.from.gripper, m.to.gripper),
                 };
@@ -237,7 +241,8 @@ impl Expert {
     fn maybe_pause(&mut self) {
         if self.rng.gen_bool(self.config.pause_probability) {
             let to = self.queue.back().map(|(m, _)| m.to).unwrap_or(self.commanded);
-            let t = self.rng.gen_range(self.config.pause_duration[0]..self.config.pause_duration[1]);
+            let t =
+                self.rng.gen_range(self.config.pause_duration[0]..self.config.pause_duration[1]);
             self.push(to, t, 1.0);
         }
     }
@@ -264,12 +269,17 @@ impl Expert {
         let cube = env.cube_pos(color);
         let (yaw, width) = self.choose_grasp(env, color);
         self.grasp_width = width;
-        let open = (width + self.rng.gen_range(cfg.open_margin[0]..cfg.open_margin[1])).min(GRIPPER_MAX_WIDTH);
+        let open = (width + self.rng.gen_range(cfg.open_margin[0]..cfg.open_margin[1]))
+            .min(GRIPPER_MAX_WIDTH);
         let start = self.last_pose();
         // Lift first if the hand is low (e.g. after a failed grasp).
         let safe_z = TABLE_TOP_Z + 0.12;
         if start.pos[2] < safe_z {
-            self.push(HandPose { pos: [start.pos[0], start.pos[1], safe_z + 0.02], ..start }, 0.5, 0.5);
+            self.push(
+                HandPose { pos: [start.pos[0], start.pos[1], safe_z + 0.02], ..start },
+                0.5,
+                0.5,
+            );
         }
         let h = self.rng.gen_range(cfg.approach_height[0]..cfg.approach_height[1]);
         let jitter = |rng: &mut ChaCha8Rng| rng.gen_range(-0.003..0.003);
@@ -278,7 +288,11 @@ impl Expert {
         self.maybe_pause();
         // Never so low that the finger pads (1.2 cm below the TCP) touch the table.
         let grasp_z = (cube[2] + self.rng.gen_range(-0.006..0.004)).max(TABLE_TOP_Z + 0.014);
-        let at = HandPose { pos: [cube[0] + jitter(&mut self.rng), cube[1] + jitter(&mut self.rng), grasp_z], yaw, gripper: open };
+        let at = HandPose {
+            pos: [cube[0] + jitter(&mut self.rng), cube[1] + jitter(&mut self.rng), grasp_z],
+            yaw,
+            gripper: open,
+        };
         let descend_t = self.rng.gen_range(0.35..0.6) + h * 1.5;
         self.push(at, descend_t, 0.25);
         let closed = HandPose { gripper: 0.0, ..at };
@@ -302,7 +316,11 @@ impl Expert {
             let here = self.last_pose();
             self.push(HandPose { gripper: GRIPPER_MAX_WIDTH, ..here }, 0.3, 0.3);
             let attempt = attempt + 1;
-            self.mode = if attempt < cfg.max_attempts { Mode::Pick { color, attempt } } else { Mode::Finished };
+            self.mode = if attempt < cfg.max_attempts {
+                Mode::Pick { color, attempt }
+            } else {
+                Mode::Finished
+            };
             return;
         }
         let here = self.last_pose();
@@ -311,12 +329,17 @@ impl Expert {
         let (target_xy, cube_z) = if self.stage == 0 {
             let (centre, floor, spread) = match env.layout().mix.as_ref() {
                 Some(mix) => (mix.goal, TABLE_TOP_Z, [cfg.mark_offset; 2]),
-                None => (CONTAINER_CENTER, TABLE_TOP_Z + CONTAINER_WALL_THICKNESS, cfg.place_offset),
+                None => {
+                    (CONTAINER_CENTER, TABLE_TOP_Z + CONTAINER_WALL_THICKNESS, cfg.place_offset)
+                }
             };
             let ox = self.rng.gen_range(-spread[0]..spread[0]);
             let oy = self.rng.gen_range(-spread[1]..spread[1]);
             let half_height = env.object_geometry(color).half_height();
-            ([centre[0] + ox, centre[1] + oy], floor + half_height + self.rng.gen_range(0.006..0.016))
+            (
+                [centre[0] + ox, centre[1] + oy],
+                floor + half_height + self.rng.gen_range(0.006..0.016),
+            )
         } else {
             let a = env.cube_pos(self.objects[0]);
             ([a[0], a[1]], a[2] + CUBE_SIZE + self.rng.gen_range(0.004..0.009))
@@ -332,7 +355,11 @@ impl Expert {
             let turn = wrap_quarter_turn(a_yaw - b_yaw);
             here.yaw + turn
         };
-        let over = HandPose { pos: [target_xy[0] + offset[0], target_xy[1] + offset[1], here.pos[2]], yaw: place_yaw, gripper: 0.0 };
+        let over = HandPose {
+            pos: [target_xy[0] + offset[0], target_xy[1] + offset[1], here.pos[2]],
+            yaw: place_yaw,
+            gripper: 0.0,
+        };
         self.push_move(over, 0.8);
         self.maybe_pause();
         let down = HandPose { pos: [over.pos[0], over.pos[1], cube_z + offset[2]], ..over };
@@ -343,7 +370,10 @@ impl Expert {
         let open = HandPose { gripper: (self.grasp_width + 0.025).min(GRIPPER_MAX_WIDTH), ..down };
         let t = self.rng.gen_range(0.25..0.4);
         self.push(open, t, 0.1);
-        let up = HandPose { pos: [down.pos[0], down.pos[1], down.pos[2] + self.rng.gen_range(0.06..0.1)], ..open };
+        let up = HandPose {
+            pos: [down.pos[0], down.pos[1], down.pos[2] + self.rng.gen_range(0.06..0.1)],
+            ..open
+        };
         let t = self.rng.gen_range(0.4..0.7);
         self.push(up, t, 0.5);
         self.mode = Mode::Settle { color };
@@ -374,7 +404,12 @@ impl Expert {
         let cube = env.cube_pos(color);
         let cube_yaw = env.cube_yaw(color);
         let geometry = env.object_geometry(color);
-        let others: Vec<[f64; 3]> = env.cube_colors().into_iter().filter(|c| *c != color).map(|c| env.cube_pos(c)).collect();
+        let others: Vec<[f64; 3]> = env
+            .cube_colors()
+            .into_iter()
+            .filter(|c| *c != color)
+            .map(|c| env.cube_pos(c))
+            .collect();
         let clearance = |yaw: f64, width: f64| {
             let reach = width / 2.0 + 0.03;
             // Finger axis is perpendicular to the hand yaw direction: hand y in the world.
@@ -388,8 +423,11 @@ impl Expert {
             }
             best
         };
-        let options: Vec<(f64, f64)> =
-            geometry.grasp_options().iter().map(|g| (wrap_half_turn(cube_yaw + g.yaw_offset), g.width)).collect();
+        let options: Vec<(f64, f64)> = geometry
+            .grasp_options()
+            .iter()
+            .map(|g| (wrap_half_turn(cube_yaw + g.yaw_offset), g.width))
+            .collect();
         let c: Vec<f64> = options.iter().map(|&(yaw, width)| clearance(yaw, width)).collect();
         let need = geometry.footprint_radius() + 0.012;
         let fitting: Vec<usize> = (0..options.len()).filter(|&i| c[i] > need).collect();

@@ -33,7 +33,14 @@ pub struct IkConfig {
 
 impl Default for IkConfig {
     fn default() -> Self {
-        Self { damping: 0.02, max_iterations: 12, tolerance: 1e-4, rotation_weight: 0.3, posture_gain: 0.05, max_step: 0.2 }
+        Self {
+            damping: 0.02,
+            max_iterations: 12,
+            tolerance: 1e-4,
+            rotation_weight: 0.3,
+            posture_gain: 0.05,
+            max_step: 0.2,
+        }
     }
 }
 
@@ -48,7 +55,12 @@ pub struct IkSolver {
 
 impl IkSolver {
     /// A solver for `model`'s arm joints `joint1..joint7` and the site `tcp`.
-    pub fn new(model: Arc<MjModel>, site: usize, qpos_adr: [usize; ARM_DOF], dof_adr: [usize; ARM_DOF]) -> Self {
+    pub fn new(
+        model: Arc<MjModel>,
+        site: usize,
+        qpos_adr: [usize; ARM_DOF],
+        dof_adr: [usize; ARM_DOF],
+    ) -> Self {
         let data = MjData::new(model);
         Self { data, site, qpos_adr, dof_adr, config: IkConfig::default() }
     }
@@ -62,9 +74,16 @@ impl IkSolver {
 
     /// Joint positions, starting from `q_start`, that put the TCP at `pos` with orientation
     /// `quat` (w, x, y, z); limits are respected. Returns the joints and the final error norm.
-    pub fn solve(&mut self, q_start: &[f64; ARM_DOF], pos: [f64; 3], quat: [f64; 4]) -> ([f64; ARM_DOF], f64) {
+    pub fn solve(
+        &mut self,
+        q_start: &[f64; ARM_DOF],
+        pos: [f64; 3],
+        quat: [f64; 4],
+    ) -> ([f64; ARM_DOF], f64) {
         let target_p = Vector3::from(pos);
-        let target_q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(quat[0], quat[1], quat[2], quat[3]));
+        let target_q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            quat[0], quat[1], quat[2], quat[3],
+        ));
         let cfg = self.config;
         let mut q = SVector::<f64, ARM_DOF>::from_column_slice(q_start);
         let home = SVector::<f64, ARM_DOF>::from_column_slice(&HOME_QPOS);

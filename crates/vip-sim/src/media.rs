@@ -71,7 +71,8 @@ impl RgbImage {
         ensure_parent(path)?;
         let tmp = temp_path(path);
         let file = std::fs::File::create(&tmp).map_err(|e| output_err(path, e))?;
-        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width as u32, self.height as u32);
+        let mut enc =
+            png::Encoder::new(std::io::BufWriter::new(file), self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut w = enc.write_header().map_err(|e| output_err(path, e))?;
@@ -119,7 +120,9 @@ impl VideoCodec {
     fn encoder_args(self) -> &'static [&'static str] {
         match self {
             VideoCodec::H264 => &["-c:v", "libx264", "-preset", "veryfast", "-crf", "18"],
-            VideoCodec::Av1 => &["-c:v", "libaom-av1", "-cpu-used", "8", "-row-mt", "1", "-crf", "30", "-b:v", "0"],
+            VideoCodec::Av1 => {
+                &["-c:v", "libaom-av1", "-cpu-used", "8", "-row-mt", "1", "-crf", "30", "-b:v", "0"]
+            }
         }
     }
 }
@@ -143,7 +146,13 @@ impl Mp4Writer {
     }
 
     /// As [`Mp4Writer::create`] with a chosen codec.
-    pub fn create_with(path: &Path, width: usize, height: usize, fps: f64, codec: VideoCodec) -> Result<Self, SimError> {
+    pub fn create_with(
+        path: &Path,
+        width: usize,
+        height: usize,
+        fps: f64,
+        codec: VideoCodec,
+    ) -> Result<Self, SimError> {
         ensure_parent(path)?;
         let tmp = temp_path(path).with_extension("partial.mp4");
         let child = Command::new("ffmpeg")
@@ -174,9 +183,13 @@ impl Mp4Writer {
     /// Appends one frame (`height * width * 3` RGB bytes).
     pub fn write_frame(&mut self, rgb: &[u8]) -> Result<(), SimError> {
         if rgb.len() != self.width * self.height * 3 {
-            return Err(output_err(&self.path, format!("frame has {} bytes, expected {}", rgb.len(), self.width * self.height * 3)));
+            return Err(output_err(
+                &self.path,
+                format!("frame has {} bytes, expected {}", rgb.len(), self.width * self.height * 3),
+            ));
         }
-        let stdin = self.child.stdin.as_mut().ok_or_else(|| output_err(&self.path, "encoder closed"))?;
+        let stdin =
+            self.child.stdin.as_mut().ok_or_else(|| output_err(&self.path, "encoder closed"))?;
         stdin.write_all(rgb).map_err(|e| output_err(&self.path, format!("ffmpeg stopped: {e}")))?;
         self.frames += 1;
         Ok(())
@@ -199,7 +212,10 @@ impl Mp4Writer {
         if !out.status.success() {
             let _ = std::fs::remove_file(&self.tmp);
             let msg = String::from_utf8_lossy(&out.stderr);
-            return Err(output_err(&self.path, format!("ffmpeg failed: {}", msg.lines().next().unwrap_or("no message"))));
+            return Err(output_err(
+                &self.path,
+                format!("ffmpeg failed: {}", msg.lines().next().unwrap_or("no message")),
+            ));
         }
         std::fs::rename(&self.tmp, &self.path).map_err(|e| output_err(&self.path, e))?;
         Ok(self.frames)
@@ -214,7 +230,8 @@ mod tests {
     #[test]
     fn tiling_places_cameras_on_a_grid() {
         let cam = |v: u8| CameraImage { rgb: vec![v; 4 * 3 * 3], depth: None, segmentation: None };
-        let frames = Frames { width: 4, height: 3, cameras: vec![cam(10), cam(20), cam(30), cam(40)] };
+        let frames =
+            Frames { width: 4, height: 3, cameras: vec![cam(10), cam(20), cam(30), cam(40)] };
         let img = tile_frames(&frames, 2);
         assert_eq!((img.width, img.height), (10, 8));
         let px = |x: usize, y: usize| img.data[(y * img.width + x) * 3];

@@ -16,7 +16,9 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::object::{ObjectGeometry, ObjectShape};
-use crate::scene::{BoxColor, CameraPlacement, CONTAINER_CENTER, CONTAINER_SIZE, PERIPHERAL_CAMERAS};
+use crate::scene::{
+    BoxColor, CameraPlacement, CONTAINER_CENTER, CONTAINER_SIZE, PERIPHERAL_CAMERAS,
+};
 use crate::task::{EpisodeLayout, Instruction, TaskKind};
 
 /// Most objects in one scene (the slots of the cube tasks).
@@ -66,8 +68,12 @@ pub struct Lighting {
 
 impl Lighting {
     /// The evaluation tasks' lights.
-    pub const DEFAULT: Lighting =
-        Lighting { ambient: [0.35; 3], headlight: [0.45; 3], sun_dir: [0.05, -0.1, -1.0], sun: [0.55; 3] };
+    pub const DEFAULT: Lighting = Lighting {
+        ambient: [0.35; 3],
+        headlight: [0.45; 3],
+        sun_dir: [0.05, -0.1, -1.0],
+        sun: [0.55; 3],
+    };
 }
 
 /// A peripheral camera's pose: position and the point it looks at (m).
@@ -103,7 +109,11 @@ pub struct MixScene {
 impl MixScene {
     /// The peripheral cameras as placed in the scene.
     pub fn camera_placements(&self) -> [CameraPlacement; 3] {
-        std::array::from_fn(|i| CameraPlacement { pos: self.cameras[i].pos, look_at: self.cameras[i].look_at, ..PERIPHERAL_CAMERAS[i] })
+        std::array::from_fn(|i| CameraPlacement {
+            pos: self.cameras[i].pos,
+            look_at: self.cameras[i].look_at,
+            ..PERIPHERAL_CAMERAS[i]
+        })
     }
 
     /// Is object `slot`, with centre `p`, placed on the mark: within [`GOAL_TOLERANCE`] of it
@@ -181,7 +191,11 @@ fn sample_color(rng: &mut impl Rng, table: [f32; 3]) -> ([f32; 4], &'static str)
 fn sample_geometry(rng: &mut impl Rng) -> ObjectGeometry {
     let shape = *ObjectShape::ALL.choose(rng).expect("four shapes");
     let half_extents: [f64; 3] = match shape {
-        ObjectShape::Box => [rng.gen_range(0.0175..0.0275), rng.gen_range(0.0175..0.0275), rng.gen_range(0.0175..0.03)],
+        ObjectShape::Box => [
+            rng.gen_range(0.0175..0.0275),
+            rng.gen_range(0.0175..0.0275),
+            rng.gen_range(0.0175..0.03),
+        ],
         ObjectShape::Cylinder => {
             let r = rng.gen_range(0.0175..0.0275);
             [r, r, rng.gen_range(0.0175..0.03)]
@@ -209,7 +223,10 @@ fn clear_of_container(x: f64, y: f64, r: f64) -> bool {
 
 /// A uniformly random point of the mix region.
 fn sample_point(rng: &mut impl Rng) -> (f64, f64) {
-    (rng.gen_range(MIX_REGION_X[0]..MIX_REGION_X[1]), rng.gen_range(MIX_REGION_Y[0]..MIX_REGION_Y[1]))
+    (
+        rng.gen_range(MIX_REGION_X[0]..MIX_REGION_X[1]),
+        rng.gen_range(MIX_REGION_Y[0]..MIX_REGION_Y[1]),
+    )
 }
 
 /// Centres (x, y) for objects of footprint `radii`, each pair at least the sum of their
@@ -219,7 +236,10 @@ fn place_objects(rng: &mut impl Rng, radii: &[f64], container: bool) -> Option<V
     for &r in radii {
         let spot = (0..300).map(|_| sample_point(rng)).find(|&(x, y)| {
             (!container || clear_of_container(x, y, r))
-                && placed.iter().zip(radii).all(|(&(px, py), &pr)| (x - px).hypot(y - py) >= r + pr + MIX_CLEARANCE)
+                && placed
+                    .iter()
+                    .zip(radii)
+                    .all(|(&(px, py), &pr)| (x - px).hypot(y - py) >= r + pr + MIX_CLEARANCE)
         })?;
         placed.push(spot);
     }
@@ -269,7 +289,13 @@ fn instruction_text(rng: &mut impl Rng, color: &str, shape: ObjectShape) -> Stri
 
 /// A free spot for the target's mark: clear of the other objects (with room for the target),
 /// of the container, and away from where the target starts so that it has to be carried.
-fn sample_goal(rng: &mut impl Rng, centres: &[(f64, f64)], radii: &[f64], target: usize, container: bool) -> Option<[f64; 2]> {
+fn sample_goal(
+    rng: &mut impl Rng,
+    centres: &[(f64, f64)],
+    radii: &[f64],
+    target: usize,
+    container: bool,
+) -> Option<[f64; 2]> {
     let rt = radii[target];
     (0..300).map(|_| sample_point(rng)).find_map(|(x, y)| {
         let free = centres.iter().zip(radii).enumerate().all(|(k, (&(cx, cy), &r))| {
@@ -288,7 +314,8 @@ fn sample_goal(rng: &mut impl Rng, centres: &[(f64, f64)], radii: &[f64], target
 /// mark and the looks of the scene, all from `rng`.
 pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
     let brightness: f32 = rng.gen_range(0.75..1.2);
-    let table_rgb = [0.62f32, 0.48, 0.34].map(|c| (c * brightness * rng.gen_range(0.9..1.1)).min(1.0));
+    let table_rgb =
+        [0.62f32, 0.48, 0.34].map(|c| (c * brightness * rng.gen_range(0.9..1.1)).min(1.0));
     let lighting = sample_lighting(rng);
     let cameras = std::array::from_fn(|i| jitter_camera(rng, &PERIPHERAL_CAMERAS[i]));
     let container = rng.gen_bool(0.5);
@@ -302,7 +329,12 @@ pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
             if objects.iter().any(|o| o.color_name == name && o.geometry.shape == geometry.shape) {
                 continue;
             }
-            objects.push(MixObject { geometry, rgba, color_name: name.to_string(), mass: rng.gen_range(0.03..0.08) });
+            objects.push(MixObject {
+                geometry,
+                rgba,
+                color_name: name.to_string(),
+                mass: rng.gen_range(0.03..0.08),
+            });
         }
         let radii: Vec<f64> = objects.iter().map(|o| o.geometry.footprint_radius()).collect();
         let Some(centres) = place_objects(rng, &radii, container) else { continue };
@@ -319,7 +351,16 @@ pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
     let mark = sample_color(rng, table_rgb).0;
     let t = &objects[target];
     let text = instruction_text(rng, &t.color_name, t.geometry.shape);
-    let mix = MixScene { objects, lighting, cameras, table_rgb, container, goal, mark_rgba: [mark[0], mark[1], mark[2], 1.0], text };
+    let mix = MixScene {
+        objects,
+        lighting,
+        cameras,
+        table_rgb,
+        container,
+        goal,
+        mark_rgba: [mark[0], mark[1], mark[2], 1.0],
+        text,
+    };
     EpisodeLayout {
         task: TaskKind::PretrainMix,
         cubes,
@@ -358,22 +399,37 @@ mod tests {
             assert!(target < l.cubes.len());
             for (i, (_, p)) in l.cubes.iter().enumerate() {
                 let ri = mix.objects[i].geometry.footprint_radius();
-                assert!(p[0] >= MIX_REGION_X[0] && p[0] < MIX_REGION_X[1] && p[1] >= MIX_REGION_Y[0] && p[1] < MIX_REGION_Y[1]);
+                assert!(
+                    p[0] >= MIX_REGION_X[0]
+                        && p[0] < MIX_REGION_X[1]
+                        && p[1] >= MIX_REGION_Y[0]
+                        && p[1] < MIX_REGION_Y[1]
+                );
                 if mix.container {
                     assert!(clear_of_container(p[0], p[1], ri));
                 }
                 for (j, (_, q)) in l.cubes[..i].iter().enumerate() {
                     let rj = mix.objects[j].geometry.footprint_radius();
-                    assert!((p[0] - q[0]).hypot(p[1] - q[1]) >= ri + rj + MIX_CLEARANCE, "objects {i} and {j} overlap");
+                    assert!(
+                        (p[0] - q[0]).hypot(p[1] - q[1]) >= ri + rj + MIX_CLEARANCE,
+                        "objects {i} and {j} overlap"
+                    );
                 }
                 if i != target {
                     let rt = mix.objects[target].geometry.footprint_radius();
-                    assert!((p[0] - mix.goal[0]).hypot(p[1] - mix.goal[1]) >= ri + rt + MIX_CLEARANCE, "goal on object {i}");
+                    assert!(
+                        (p[0] - mix.goal[0]).hypot(p[1] - mix.goal[1]) >= ri + rt + MIX_CLEARANCE,
+                        "goal on object {i}"
+                    );
                 }
             }
             for o in &mix.objects {
                 let widths: Vec<f64> = o.geometry.grasp_options().iter().map(|g| g.width).collect();
-                assert!(widths.iter().all(|w| (0.035..=0.055).contains(w)), "{:?} widths {widths:?}", o.geometry);
+                assert!(
+                    widths.iter().all(|w| (0.035..=0.055).contains(w)),
+                    "{:?} widths {widths:?}",
+                    o.geometry
+                );
             }
         }
     }

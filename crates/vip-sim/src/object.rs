@@ -26,7 +26,8 @@ pub enum ObjectShape {
 
 impl ObjectShape {
     /// Every shape, in a fixed order.
-    pub const ALL: [ObjectShape; 4] = [ObjectShape::Box, ObjectShape::Cylinder, ObjectShape::Capsule, ObjectShape::Ellipsoid];
+    pub const ALL: [ObjectShape; 4] =
+        [ObjectShape::Box, ObjectShape::Cylinder, ObjectShape::Capsule, ObjectShape::Ellipsoid];
 
     /// English name, as used in instructions.
     pub fn name(self) -> &'static str {
@@ -71,7 +72,8 @@ pub struct ObjectGeometry {
 
 impl ObjectGeometry {
     /// The evaluation tasks' cube.
-    pub const CUBE: ObjectGeometry = ObjectGeometry { shape: ObjectShape::Box, half_extents: [CUBE_SIZE / 2.0; 3] };
+    pub const CUBE: ObjectGeometry =
+        ObjectGeometry { shape: ObjectShape::Box, half_extents: [CUBE_SIZE / 2.0; 3] };
 
     /// Height of the centre above the surface it rests on (m).
     pub fn half_height(&self) -> f64 {
@@ -105,7 +107,9 @@ impl ObjectGeometry {
                 GraspOption { yaw_offset: 0.0, width: 2.0 * hy },
                 GraspOption { yaw_offset: FRAC_PI_2, width: 2.0 * hx },
             ],
-            ObjectShape::Capsule | ObjectShape::Ellipsoid => vec![GraspOption { yaw_offset: 0.0, width: 2.0 * hy }],
+            ObjectShape::Capsule | ObjectShape::Ellipsoid => {
+                vec![GraspOption { yaw_offset: 0.0, width: 2.0 * hy }]
+            }
         }
     }
 

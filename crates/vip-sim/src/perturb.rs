@@ -74,15 +74,20 @@ impl FromStr for Perturbation {
             None => (s, None),
         };
         let num = |a: &str| a.parse::<f32>().ok().filter(|v| v.is_finite() && *v >= 0.0);
-        let bad_arg = || format!("bad value in perturbation '{s}': expected a non-negative number after ':'");
+        let bad_arg =
+            || format!("bad value in perturbation '{s}': expected a non-negative number after ':'");
         match (name, arg) {
             ("none", None) => Ok(Perturbation::None),
             ("blur", None) => Ok(Perturbation::Blur),
             ("brightness", None) => Ok(Perturbation::BRIGHTNESS),
-            ("brightness", Some(a)) => Ok(Perturbation::Brightness { factor: num(a).ok_or_else(bad_arg)? }),
+            ("brightness", Some(a)) => {
+                Ok(Perturbation::Brightness { factor: num(a).ok_or_else(bad_arg)? })
+            }
             ("noise", None) => Ok(Perturbation::NOISE),
             ("noise", Some(a)) => Ok(Perturbation::Noise { sigma: num(a).ok_or_else(bad_arg)? }),
-            _ => Err(format!("unknown perturbation '{s}': expected none, brightness[:F], noise[:SIGMA] or blur")),
+            _ => Err(format!(
+                "unknown perturbation '{s}': expected none, brightness[:F], noise[:SIGMA] or blur"
+            )),
         }
     }
 }
@@ -118,7 +123,12 @@ mod tests {
     #[test]
     fn brightness_scales() {
         let mut img = vec![100u8, 200, 255];
-        Perturbation::BRIGHTNESS.apply(&mut img, 1, 1, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+        Perturbation::BRIGHTNESS.apply(
+            &mut img,
+            1,
+            1,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(0),
+        );
         assert_eq!(img, vec![60, 120, 153]);
     }
 
@@ -138,7 +148,12 @@ mod tests {
     #[test]
     fn noise_has_the_requested_spread() {
         let mut img = vec![128u8; 100_000];
-        Perturbation::Noise { sigma: 10.0 }.apply(&mut img, 100_000 / 3, 1, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        Perturbation::Noise { sigma: 10.0 }.apply(
+            &mut img,
+            100_000 / 3,
+            1,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        );
         let mean = img.iter().map(|&v| v as f64).sum::<f64>() / img.len() as f64;
         let var = img.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / img.len() as f64;
         assert!((mean - 128.0).abs() < 0.3, "mean {mean}");

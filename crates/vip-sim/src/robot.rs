@@ -44,7 +44,8 @@ pub const JOINT_LIMITS: [(f64, f64); ARM_DOF] = [
 ];
 
 /// Ready pose with the hand pointing straight down over the table.
-pub const HOME_QPOS: [f64; ARM_DOF] = [0.0, -FRAC_PI_4, 0.0, -3.0 * FRAC_PI_4, 0.0, FRAC_PI_2, FRAC_PI_4];
+pub const HOME_QPOS: [f64; ARM_DOF] =
+    [0.0, -FRAC_PI_4, 0.0, -3.0 * FRAC_PI_4, 0.0, FRAC_PI_2, FRAC_PI_4];
 
 /// Maximum opening between the two fingers (m).
 pub const GRIPPER_MAX_WIDTH: f64 = 0.08;

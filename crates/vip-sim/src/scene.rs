@@ -50,7 +50,8 @@ pub enum BoxColor {
 
 impl BoxColor {
     /// All colours in their fixed order.
-    pub const ALL: [BoxColor; 5] = [BoxColor::Red, BoxColor::Green, BoxColor::Blue, BoxColor::Yellow, BoxColor::Purple];
+    pub const ALL: [BoxColor; 5] =
+        [BoxColor::Red, BoxColor::Green, BoxColor::Blue, BoxColor::Yellow, BoxColor::Purple];
 
     /// Lower-case English name, as used in instructions and body names.
     pub fn name(self) -> &'static str {
@@ -96,7 +97,11 @@ pub struct SceneSpec {
 impl SceneSpec {
     /// The scene an episode layout needs: its object slots, and its looks for `pretrain_mix`.
     pub fn for_layout(layout: &EpisodeLayout, offscreen: (usize, usize)) -> Self {
-        Self { cubes: layout.cubes.iter().map(|(c, _)| *c).collect(), offscreen, mix: layout.mix.clone() }
+        Self {
+            cubes: layout.cubes.iter().map(|(c, _)| *c).collect(),
+            offscreen,
+            mix: layout.mix.clone(),
+        }
     }
 }
 
@@ -115,9 +120,24 @@ pub struct CameraPlacement {
 
 /// The three peripheral cameras; the hand camera is attached to the gripper.
 pub const PERIPHERAL_CAMERAS: [CameraPlacement; 3] = [
-    CameraPlacement { name: "front", pos: [1.08, 0.0, 0.88], look_at: [0.42, -0.02, 0.45], fovy: 48.0 },
-    CameraPlacement { name: "left", pos: [0.62, 0.62, 0.82], look_at: [0.45, -0.02, 0.42], fovy: 52.0 },
-    CameraPlacement { name: "right", pos: [0.62, -0.72, 0.82], look_at: [0.45, 0.02, 0.42], fovy: 52.0 },
+    CameraPlacement {
+        name: "front",
+        pos: [1.08, 0.0, 0.88],
+        look_at: [0.42, -0.02, 0.45],
+        fovy: 48.0,
+    },
+    CameraPlacement {
+        name: "left",
+        pos: [0.62, 0.62, 0.82],
+        look_at: [0.45, -0.02, 0.42],
+        fovy: 52.0,
+    },
+    CameraPlacement {
+        name: "right",
+        pos: [0.62, -0.72, 0.82],
+        look_at: [0.45, 0.02, 0.42],
+        fovy: 52.0,
+    },
 ];
 
 /// MuJoCo `xyaxes` for a camera at `pos` looking at `target` with world z up.
@@ -177,7 +197,12 @@ impl Looks {
             headlight: rgb_str(&round3(l.headlight)),
             wood: rgb_str(&round3(wood)),
             wood_mark: rgb_str(&mark),
-            sun_dir: l.sun_dir.iter().map(|v| format!("{}", (v * 1000.0).round() / 1000.0)).collect::<Vec<_>>().join(" "),
+            sun_dir: l
+                .sun_dir
+                .iter()
+                .map(|v| format!("{}", (v * 1000.0).round() / 1000.0))
+                .collect::<Vec<_>>()
+                .join(" "),
             sun: rgb_str(&round3(l.sun)),
         }
     }
@@ -267,7 +292,13 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
     for (k, color) in spec.cubes.iter().enumerate() {
         match spec.mix.as_ref().and_then(|m| m.objects.get(k)) {
             Some(o) => write_object(&mut xml, &color.body_name(), &o.geometry, &o.rgba, o.mass),
-            None => write_object(&mut xml, &color.body_name(), &ObjectGeometry::CUBE, &color.rgba(), 0.05),
+            None => write_object(
+                &mut xml,
+                &color.body_name(),
+                &ObjectGeometry::CUBE,
+                &color.rgba(),
+                0.05,
+            ),
         }
     }
     write_arm(&mut xml);
@@ -278,7 +309,13 @@ pub fn scene_xml(spec: &SceneSpec) -> String {
 }
 
 /// A free-floating object: body `name` with one geom, resting on the table until placed.
-fn write_object(xml: &mut String, name: &str, geometry: &ObjectGeometry, rgba: &[f32; 4], mass: f64) {
+fn write_object(
+    xml: &mut String,
+    name: &str,
+    geometry: &ObjectGeometry,
+    rgba: &[f32; 4],
+    mass: f64,
+) {
     let quat = geometry.mjcf_quat().map(|q| format!(r#" quat="{q}""#)).unwrap_or_default();
     let _ = writeln!(
         xml,
@@ -325,7 +362,10 @@ fn write_container(xml: &mut String) {
 fn write_arm(xml: &mut String) {
     let mut indent = String::from("    ");
     let _ = writeln!(xml, r#"{indent}<body name="link0" pos="0 0 {TABLE_TOP_Z}">"#);
-    let _ = writeln!(xml, r#"{indent}  <geom class="link" type="cylinder" size="0.07 0.03" pos="0 0 0.03"/>"#);
+    let _ = writeln!(
+        xml,
+        r#"{indent}  <geom class="link" type="cylinder" size="0.07 0.03" pos="0 0 0.03"/>"#
+    );
     for (i, row) in PANDA_DH.iter().enumerate() {
         let (pos, quat) = dh_body_pose(row);
         // Capsule in the parent frame from its origin to this joint, drawn in the parent.
@@ -354,7 +394,10 @@ fn write_arm(xml: &mut String) {
         );
     }
     // Flange and hand, rotated -45 degrees about z as on the Panda.
-    let _ = writeln!(xml, r#"{indent}  <geom class="link" fromto="0 0 0 0 0 {FLANGE_D}" size="0.045"/>"#);
+    let _ = writeln!(
+        xml,
+        r#"{indent}  <geom class="link" fromto="0 0 0 0 0 {FLANGE_D}" size="0.045"/>"#
+    );
     let half = -std::f64::consts::FRAC_PI_8;
     let _ = writeln!(
         xml,

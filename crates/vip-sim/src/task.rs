@@ -32,7 +32,8 @@ pub enum TaskKind {
 
 impl TaskKind {
     /// The three evaluation tasks, in the paper's order.
-    pub const ALL: [TaskKind; 3] = [TaskKind::MoveBox, TaskKind::TransportBox, TaskKind::StackBoxes];
+    pub const ALL: [TaskKind; 3] =
+        [TaskKind::MoveBox, TaskKind::TransportBox, TaskKind::StackBoxes];
     /// Every task, the evaluation tasks first: what the command line accepts.
     pub const WITH_PRETRAIN: [TaskKind; 4] =
         [TaskKind::MoveBox, TaskKind::TransportBox, TaskKind::StackBoxes, TaskKind::PretrainMix];
@@ -149,7 +150,11 @@ pub fn stacked(a: [f64; 3], b: [f64; 3]) -> bool {
 /// Staged reward of an evaluation task's state: `pos(color)` gives a cube's centre.
 /// move/transport: 1 when the target is in the container. Stacking: +1 A in, +1 B in, +1 B on A.
 /// `pretrain_mix` needs its goal mark: use [`EpisodeLayout::reward`].
-pub fn staged_reward(task: TaskKind, instruction: &Instruction, pos: impl Fn(BoxColor) -> [f64; 3]) -> u32 {
+pub fn staged_reward(
+    task: TaskKind,
+    instruction: &Instruction,
+    pos: impl Fn(BoxColor) -> [f64; 3],
+) -> u32 {
     let a = pos(instruction.target);
     match (task, instruction.on_top) {
         (TaskKind::StackBoxes, Some(b_color)) => {
@@ -210,7 +215,9 @@ impl EpisodeLayout {
     /// the evaluation tasks, 1 for `pretrain_mix` when the target is on the mark.
     pub fn reward(&self, pos: impl Fn(BoxColor) -> [f64; 3]) -> u32 {
         match self.mix {
-            Some(_) => u32::from(self.at_place_goal(self.instruction.target, pos(self.instruction.target))),
+            Some(_) => {
+                u32::from(self.at_place_goal(self.instruction.target, pos(self.instruction.target)))
+            }
             None => staged_reward(self.task, &self.instruction, pos),
         }
     }
@@ -231,11 +238,12 @@ pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
             for _ in 0..200 {
                 let x = rng.gen_range(SPAWN_X[0]..SPAWN_X[1]);
                 let y = rng.gen_range(SPAWN_Y[0]..SPAWN_Y[1]);
-                let ok = cubes
-                    .iter()
-                    .all(|(_, p)| ((p[0] - x).powi(2) + (p[1] - y).powi(2)).sqrt() >= SPAWN_MIN_DIST);
+                let ok = cubes.iter().all(|(_, p)| {
+                    ((p[0] - x).powi(2) + (p[1] - y).powi(2)).sqrt() >= SPAWN_MIN_DIST
+                });
                 if ok {
-                    let yaw = rng.gen_range(-std::f64::consts::FRAC_PI_4..std::f64::consts::FRAC_PI_4);
+                    let yaw =
+                        rng.gen_range(-std::f64::consts::FRAC_PI_4..std::f64::consts::FRAC_PI_4);
                     cubes.push((c, [x, y, yaw]));
                     placed = true;
                     break;
@@ -249,7 +257,9 @@ pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
     }
     let instruction = match task {
         TaskKind::MoveBox => Instruction { target: BoxColor::Red, on_top: None },
-        TaskKind::TransportBox => Instruction { target: *colors.choose(rng).expect("five colours"), on_top: None },
+        TaskKind::TransportBox => {
+            Instruction { target: *colors.choose(rng).expect("five colours"), on_top: None }
+        }
         TaskKind::StackBoxes => {
             let mut pick = colors.clone();
             pick.shuffle(rng);
@@ -304,9 +314,8 @@ mod tests {
         let in_a = [0.5, -0.2, 0.4325];
         let on_a = [0.5, -0.2, 0.4775];
         let beside_a = [0.45, -0.2, 0.4325];
-        let pos = |a: [f64; 3], b: [f64; 3]| {
-            move |c: BoxColor| if c == BoxColor::Red { a } else { b }
-        };
+        let pos =
+            |a: [f64; 3], b: [f64; 3]| move |c: BoxColor| if c == BoxColor::Red { a } else { b };
         let t = TaskKind::StackBoxes;
         assert_eq!(staged_reward(t, &ins, pos(on_table, on_table)), 0);
         assert_eq!(staged_reward(t, &ins, pos(in_a, on_table)), 1);
@@ -328,7 +337,10 @@ mod tests {
                     assert!(p[0] >= SPAWN_X[0] && p[0] < SPAWN_X[1]);
                     assert!(p[1] >= SPAWN_Y[0] && p[1] < SPAWN_Y[1]);
                     for (_, q) in &l.cubes[..i] {
-                        assert!(((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= SPAWN_MIN_DIST);
+                        assert!(
+                            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
+                                >= SPAWN_MIN_DIST
+                        );
                     }
                 }
                 if let Some(b) = l.instruction.on_top {
@@ -344,7 +356,10 @@ mod tests {
             assert_eq!(t.name().parse::<TaskKind>().unwrap(), t);
         }
         let err = "stack".parse::<TaskKind>().unwrap_err().to_string();
-        assert!(err.contains("move_box") && err.contains("pretrain_mix") && err.contains("stack"), "{err}");
+        assert!(
+            err.contains("move_box") && err.contains("pretrain_mix") && err.contains("stack"),
+            "{err}"
+        );
         assert_eq!(TaskKind::ALL.len(), 3, "ALL means the evaluation tasks");
     }
 }

@@ -9,9 +9,14 @@ use vip_sim::scene::CUBE_SIZE;
 use vip_sim::task::TaskKind;
 
 /// Runs an expert episode, recording every robot state and the images every 25 steps.
-fn record(task: TaskKind, seed: u64, rig_size: (usize, usize)) -> (Vec<[f64; 10]>, Vec<Vec<u8>>, bool) {
+fn record(
+    task: TaskKind,
+    seed: u64,
+    rig_size: (usize, usize),
+) -> (Vec<[f64; 10]>, Vec<Vec<u8>>, bool) {
     let mut env = TabletopEnv::new(task).unwrap();
-    let mut rig = CameraRig::new(&mut env, rig_size.0, rig_size.1, RenderOptions::default()).unwrap();
+    let mut rig =
+        CameraRig::new(&mut env, rig_size.0, rig_size.1, RenderOptions::default()).unwrap();
     let mut states = Vec::new();
     let mut images = Vec::new();
     let outcome = run_expert_episode(&mut env, seed, |env, _, _| {
@@ -79,7 +84,8 @@ fn end_effector_and_joint_actions_reach_their_targets() {
     env.reset(0);
     let target = [0.45, 0.12, 0.55];
     for _ in 0..45 {
-        env.step(&Action::EndEffector { pos: target, quat: down_quat(0.3), gripper: 0.06 }).unwrap();
+        env.step(&Action::EndEffector { pos: target, quat: down_quat(0.3), gripper: 0.06 })
+            .unwrap();
     }
     let s = env.robot_state();
     let err: f64 = (0..3).map(|i| (s.ee_pos[i] - target[i]).powi(2)).sum::<f64>().sqrt();
@@ -98,9 +104,20 @@ fn end_effector_and_joint_actions_reach_their_targets() {
     }
     let s = env.robot_state();
     for i in 0..7 {
-        assert!((s.joint_pos[i] - q_target[i]).abs() < 0.01, "joint {i}: {} vs {}", s.joint_pos[i], q_target[i]);
+        assert!(
+            (s.joint_pos[i] - q_target[i]).abs() < 0.01,
+            "joint {i}: {} vs {}",
+            s.joint_pos[i],
+            q_target[i]
+        );
     }
-    assert!(env.step(&Action::EndEffector { pos: [f64::NAN, 0.0, 0.5], quat: [1.0, 0.0, 0.0, 0.0], gripper: 0.0 }).is_err());
+    assert!(env
+        .step(&Action::EndEffector {
+            pos: [f64::NAN, 0.0, 0.5],
+            quat: [1.0, 0.0, 0.0, 0.0],
+            gripper: 0.0
+        })
+        .is_err());
     assert!(Action::from_slice(&[0.0; 5], true).is_err());
 }
 
@@ -109,7 +126,8 @@ fn projection_agrees_with_segmentation_and_depth() {
     let mut env = TabletopEnv::new(TaskKind::StackBoxes).unwrap();
     env.reset(4);
     let (w, h) = (154, 112);
-    let mut rig = CameraRig::new(&mut env, w, h, RenderOptions { depth: true, segmentation: true }).unwrap();
+    let mut rig =
+        CameraRig::new(&mut env, w, h, RenderOptions { depth: true, segmentation: true }).unwrap();
     let frames = rig.render(&mut env).unwrap();
     let mut checked = 0;
     for (cam_index, image) in frames.cameras.iter().enumerate().take(3) {
@@ -128,9 +146,17 @@ fn projection_agrees_with_segmentation_and_depth() {
                 continue; // occluded by another cube or the arm
             }
             let measured = depth[py * w + px] as f64;
-            assert!((measured - d).abs() < 0.02, "cam {cam_index} {color:?}: depth {measured} vs projected {d}");
+            assert!(
+                (measured - d).abs() < 0.02,
+                "cam {cam_index} {color:?}: depth {measured} vs projected {d}"
+            );
             let bbox = body_bbox(seg, w, body).unwrap();
-            assert!(bbox[0] as usize <= px && px < bbox[2] as usize && bbox[1] as usize <= py && py < bbox[3] as usize);
+            assert!(
+                bbox[0] as usize <= px
+                    && px < bbox[2] as usize
+                    && bbox[1] as usize <= py
+                    && py < bbox[3] as usize
+            );
             checked += 1;
         }
     }
@@ -142,6 +168,7 @@ fn bad_image_sizes_are_refused() {
     let mut env = TabletopEnv::new(TaskKind::MoveBox).unwrap();
     let e = CameraRig::new(&mut env, 0, 112, RenderOptions::default()).err().unwrap().to_string();
     assert!(e.contains("between 16"), "{e}");
-    let e = CameraRig::new(&mut env, 5000, 112, RenderOptions::default()).err().unwrap().to_string();
+    let e =
+        CameraRig::new(&mut env, 5000, 112, RenderOptions::default()).err().unwrap().to_string();
     assert!(e.contains("5000x112"), "{e}");
 }

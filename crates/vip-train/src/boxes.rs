@@ -45,11 +45,16 @@ pub struct BoxRecord {
 
 /// Reads a box file.
 pub fn read_box_file(path: &Path) -> Result<Vec<BoxRecord>> {
-    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_path(path).map_err(|e| csv_error(path, e))?;
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .map_err(|e| csv_error(path, e))?;
     let mut out = Vec::new();
     for (i, rec) in reader.deserialize::<BoxRecord>().enumerate() {
         // Line numbers as an editor shows them: the header is line 1.
-        let rec = rec.map_err(|e| TrainError::Usage(format!("{}: line {}: {}", path.display(), i + 2, csv_message(&e))))?;
+        let rec = rec.map_err(|e| {
+            TrainError::Usage(format!("{}: line {}: {}", path.display(), i + 2, csv_message(&e)))
+        })?;
         let finite = [rec.x1, rec.y1, rec.x2, rec.y2].iter().all(|v| v.is_finite());
         if !finite || rec.x2 <= rec.x1 || rec.y2 <= rec.y1 {
             return Err(TrainError::Usage(format!(
@@ -73,7 +78,17 @@ pub fn write_box_file(path: &Path, records: &[BoxRecord]) -> Result<()> {
     {
         let mut w = csv::Writer::from_path(&tmp).map_err(|e| csv_error(&tmp, e))?;
         if records.is_empty() {
-            w.write_record(["episode_index", "frame_index", "camera", "x1", "y1", "x2", "y2", "score"]).map_err(|e| csv_error(&tmp, e))?;
+            w.write_record([
+                "episode_index",
+                "frame_index",
+                "camera",
+                "x1",
+                "y1",
+                "x2",
+                "y2",
+                "score",
+            ])
+            .map_err(|e| csv_error(&tmp, e))?;
         }
         for r in records {
             w.serialize(r).map_err(|e| csv_error(&tmp, e))?;
@@ -114,8 +129,15 @@ impl BoxTable {
     /// Matches `records` to the rows of `ds` for the policy `cameras` (full feature names).
     /// Lines for other cameras are skipped; lines naming an episode, frame or camera the
     /// dataset lacks are errors, and so is a file that covers no row.
-    pub fn build(ds: &LeRobotDataset, cameras: &[String], records: &[BoxRecord], file: &Path) -> Result<Self> {
-        let frame_index = ds.ints("frame_index").ok_or_else(|| TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display())))?;
+    pub fn build(
+        ds: &LeRobotDataset,
+        cameras: &[String],
+        records: &[BoxRecord],
+        file: &Path,
+    ) -> Result<Self> {
+        let frame_index = ds.ints("frame_index").ok_or_else(|| {
+            TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
+        })?;
         let mut row_of: HashMap<(i64, i64), usize> = HashMap::with_capacity(ds.num_frames());
         for (row, &f) in frame_index.iter().enumerate() {
             row_of.insert((ds.episodes[ds.episode_of(row)].episode_index, f), row);
@@ -131,7 +153,12 @@ impl BoxTable {
                 Some(c) => *c,
                 None => {
                     let full = ds.resolve_camera(&r.camera).ok_or_else(|| {
-                        TrainError::Usage(format!("{}: line {}: the dataset has no camera `{}`", file.display(), i + 2, r.camera))
+                        TrainError::Usage(format!(
+                            "{}: line {}: the dataset has no camera `{}`",
+                            file.display(),
+                            i + 2,
+                            r.camera
+                        ))
                     })?;
                     let c = cameras.iter().position(|p| *p == full);
                     resolved.insert(r.camera.as_str(), c);
@@ -150,7 +177,12 @@ impl BoxTable {
                 ))
             })?;
             let (w, h) = (sizes[cam].0 as f32, sizes[cam].1 as f32);
-            let b = [(r.x1 / w).clamp(0.0, 1.0), (r.y1 / h).clamp(0.0, 1.0), (r.x2 / w).clamp(0.0, 1.0), (r.y2 / h).clamp(0.0, 1.0)];
+            let b = [
+                (r.x1 / w).clamp(0.0, 1.0),
+                (r.y1 / h).clamp(0.0, 1.0),
+                (r.x2 / w).clamp(0.0, 1.0),
+                (r.y2 / h).clamp(0.0, 1.0),
+            ];
             if b[2] <= b[0] || b[3] <= b[1] {
                 return Err(TrainError::Usage(format!(
                     "{}: line {}: box [{}, {}, {}, {}] lies outside the {w}x{h} image of `{}`",
@@ -165,7 +197,10 @@ impl BoxTable {
             }
             boxes[row * cameras.len() + cam] = b;
         }
-        let covered_rows = boxes.chunks(cameras.len().max(1)).filter(|row| row.iter().any(|b| b[0] >= 0.0)).count();
+        let covered_rows = boxes
+            .chunks(cameras.len().max(1))
+            .filter(|row| row.iter().any(|b| b[0] >= 0.0))
+            .count();
         if covered_rows == 0 {
             return Err(TrainError::Usage(format!(
                 "{}: no box for the policy cameras {cameras:?} of {} (the crop instruction needs boxes; check the camera names)",
@@ -184,9 +219,15 @@ impl BoxTable {
 
 /// `(width, height)` of a camera feature's images.
 pub fn camera_size(ds: &LeRobotDataset, camera: &str) -> Result<(usize, usize)> {
-    let spec = ds.info.features.get(camera).ok_or_else(|| TrainError::Usage(format!("{}: no camera `{camera}`", ds.root.display())))?;
+    let spec =
+        ds.info.features.get(camera).ok_or_else(|| {
+            TrainError::Usage(format!("{}: no camera `{camera}`", ds.root.display()))
+        })?;
     match spec.shape.as_slice() {
         [h, w, 3] => Ok((*w, *h)),
-        other => Err(TrainError::Usage(format!("{}: camera `{camera}` has shape {other:?}, expected [H, W, 3]", ds.root.display()))),
+        other => Err(TrainError::Usage(format!(
+            "{}: camera `{camera}` has shape {other:?}, expected [H, W, 3]",
+            ds.root.display()
+        ))),
     }
 }

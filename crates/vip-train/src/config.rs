@@ -199,7 +199,10 @@ impl TrainConfig {
             return bad(format!("lr must be positive, got {}", self.lr));
         }
         if !(0.0..1.0).contains(&self.beta_1) || !(0.0..1.0).contains(&self.beta_2) {
-            return bad(format!("AdamW betas must be in [0, 1), got {} and {}", self.beta_1, self.beta_2));
+            return bad(format!(
+                "AdamW betas must be in [0, 1), got {} and {}",
+                self.beta_1, self.beta_2
+            ));
         }
         if self.checkpoint_every == 0 || self.log_every == 0 {
             return bad("checkpoint_every and log_every must be at least 1".into());
@@ -217,7 +220,13 @@ mod tests {
 
     #[test]
     fn warmup_then_cosine_down_to_the_floor() {
-        let c = TrainConfig { steps: 110, warmup_steps: 10, lr: 1.0, min_lr_ratio: 0.1, ..Default::default() };
+        let c = TrainConfig {
+            steps: 110,
+            warmup_steps: 10,
+            lr: 1.0,
+            min_lr_ratio: 0.1,
+            ..Default::default()
+        };
         assert!((c.lr_at(0) - 0.1).abs() < 1e-12);
         assert!((c.lr_at(9) - 1.0).abs() < 1e-12);
         assert!((c.lr_at(10) - 1.0).abs() < 1e-12);

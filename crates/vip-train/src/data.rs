@@ -86,12 +86,21 @@ impl TrainData {
     /// Opens the datasets (and their flow sidecars in pre-training), decodes the policy
     /// cameras once, resolves the policy shapes and lists the training samples.
     /// `io` comes from the policy preset; its data-dependent sizes are replaced.
-    pub fn open(paths: &[PathBuf], config: &TrainConfig, io: &PolicyIo, stages: usize, cache_dir: Option<&Path>) -> Result<Self> {
+    pub fn open(
+        paths: &[PathBuf],
+        config: &TrainConfig,
+        io: &PolicyIo,
+        stages: usize,
+        cache_dir: Option<&Path>,
+    ) -> Result<Self> {
         config.validate()?;
         if paths.is_empty() {
             return Err(TrainError::Usage("no dataset given".into()));
         }
-        let mut opened = paths.iter().map(|p| LeRobotDataset::open(p)).collect::<std::result::Result<Vec<_>, _>>()?;
+        let mut opened = paths
+            .iter()
+            .map(|p| LeRobotDataset::open(p))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
         let first = &opened[0];
         let cameras = resolve_cameras(first, &config.cameras, io.cameras)?;
         let state_keys = if config.state_keys.is_empty() {
@@ -137,7 +146,10 @@ impl TrainData {
         } else {
             let wanted = first.resolve_camera(&config.crop_camera);
             cameras.iter().position(|c| Some(c) == wanted.as_ref()).ok_or_else(|| {
-                TrainError::Usage(format!("crop camera `{}` is not one of the policy cameras {cameras:?}", config.crop_camera))
+                TrainError::Usage(format!(
+                    "crop camera `{}` is not one of the policy cameras {cameras:?}",
+                    config.crop_camera
+                ))
             })?
         };
         let instruction = match config.stage {
@@ -170,7 +182,8 @@ impl TrainData {
         let mut items = Vec::new();
         let mut flow_frames = None;
         for (i, (path, ds)) in paths.iter().zip(opened.drain(..)).enumerate() {
-            let sampler = WindowSampler::new(&ds, window.clone()).map_err(|e| TrainError::Usage(format!("{}: {e}", path.display())))?;
+            let sampler = WindowSampler::new(&ds, window.clone())
+                .map_err(|e| TrainError::Usage(format!("{}: {e}", path.display())))?;
             if (sampler.action_dim(), sampler.state_dim()) != (action_dim, proprio_dim) {
                 return Err(TrainError::Usage(format!(
                     "{}: actions/proprioception are {}/{}-dimensional, {} has {action_dim}/{proprio_dim}",
@@ -184,10 +197,14 @@ impl TrainData {
             let all = camera_features(&ds);
             for c in &cameras {
                 if !all.contains(c) {
-                    return Err(TrainError::Usage(format!("{}: has no camera `{c}` (it has {all:?})", path.display())));
+                    return Err(TrainError::Usage(format!(
+                        "{}: has no camera `{c}` (it has {all:?})",
+                        path.display()
+                    )));
                 }
             }
-            let box_camera = cameras.iter().map(|c| all.iter().position(|a| a == c).expect("checked")).collect();
+            let box_camera =
+                cameras.iter().map(|c| all.iter().position(|a| a == c).expect("checked")).collect();
             let use_flows = config.stage == Stage::Pretrain && config.use_flows;
             let flows = if use_flows {
                 Some(FlowSidecar::open(path).map_err(|e| {
@@ -200,7 +217,10 @@ impl TrainData {
                 Some(f) => {
                     let s = f.meta.config.time_samples;
                     if flow_frames.is_some_and(|k| k != s) {
-                        return Err(TrainError::Usage(format!("{}: flows have {s} time samples, the first dataset's differ", path.display())));
+                        return Err(TrainError::Usage(format!(
+                            "{}: flows have {s} time samples, the first dataset's differ",
+                            path.display()
+                        )));
                     }
                     flow_frames = Some(s);
                     cameras.iter().map(|c| f.meta.cameras.iter().position(|m| m == c)).collect()
@@ -211,11 +231,17 @@ impl TrainData {
                 Some(f) => f
                     .usable_rows()
                     .into_iter()
-                    .filter(|&r| flow_camera.iter().flatten().any(|&c| f.clips.get(&(r, c)).is_some_and(|clip| clip.usable)))
+                    .filter(|&r| {
+                        flow_camera
+                            .iter()
+                            .flatten()
+                            .any(|&c| f.clips.get(&(r, c)).is_some_and(|clip| clip.usable))
+                    })
                     .collect(),
                 None => (0..ds.num_frames()).collect(),
             };
-            let rows = if config.skip_idle { drop_idle_rows(&ds, &config.action_key, rows) } else { rows };
+            let rows =
+                if config.skip_idle { drop_idle_rows(&ds, &config.action_key, rows) } else { rows };
             if rows.is_empty() {
                 return Err(TrainError::Usage(format!(
                     "{}: no usable training rows (every flow clip of the policy cameras is static or unusable)",
@@ -223,7 +249,9 @@ impl TrainData {
                 )));
             }
             let box_table = match config.boxes.get(i) {
-                Some(file) if crop => Some(BoxTable::build(&ds, &cameras, &read_box_file(file)?, file)?),
+                Some(file) if crop => {
+                    Some(BoxTable::build(&ds, &cameras, &read_box_file(file)?, file)?)
+                }
                 _ => None,
             };
             if crop && box_table.is_none() && ds.vector(&config.box_key).is_none() {
@@ -269,15 +297,25 @@ impl TrainData {
         let mut flows_kept = (0, 0);
         let drop = self.config.flow_mask_at(step);
         // One sampler per dataset for the whole batch (features and normalisers looked up once).
-        let samplers = self.sets.iter().map(|s| WindowSampler::new(&s.ds, self.window.clone())).collect::<std::result::Result<Vec<_>, _>>()?;
+        let samplers = self
+            .sets
+            .iter()
+            .map(|s| WindowSampler::new(&s.ds, self.window.clone()))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
         for (k, &item) in samples.iter().enumerate() {
             let (set, row) = self.items[item];
             let src = &self.sets[set];
             let w = samplers[set].window(row);
             let mut rng = ChaCha8Rng::seed_from_u64(
-                self.config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (k as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9),
+                self.config.seed
+                    ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ (k as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9),
             );
-            let frame = |cam: usize, r: usize| ImageRef { rgb: src.frames.frame(cam, r), width: src.frames.width, height: src.frames.height };
+            let frame = |cam: usize, r: usize| ImageRef {
+                rgb: src.frames.frame(cam, r),
+                width: src.frames.width,
+                height: src.frames.height,
+            };
             let cameras: Vec<ImageRef> = (0..io.cameras).map(|c| frame(c, row)).collect();
             let mut proprio = w.proprio.clone();
             let ee: Option<[f32; 3]> = self.spec.relative_position_offset.map(|off| {
@@ -286,7 +324,8 @@ impl TrainData {
             });
             self.stats.normalize_proprio(&mut proprio)?;
             if cfg.proprio_noise > 0.0 {
-                let normal = rand_distr::Normal::new(0.0f32, cfg.proprio_noise).expect("positive std");
+                let normal =
+                    rand_distr::Normal::new(0.0f32, cfg.proprio_noise).expect("positive std");
                 for v in proprio.iter_mut() {
                     *v += rand_distr::Distribution::sample(&normal, &mut rng);
                 }
@@ -294,17 +333,30 @@ impl TrainData {
             match self.spec.instruction {
                 InstructionMode::Future => {
                     let cam = self.instruction_camera(src, row, &mut rng);
-                    inputs.push(&cameras, &proprio, InstructionInput::Image { image: frame(cam, w.future_row), bbox: [0.0, 0.0, 1.0, 1.0] })?;
+                    inputs.push(
+                        &cameras,
+                        &proprio,
+                        InstructionInput::Image {
+                            image: frame(cam, w.future_row),
+                            bbox: [0.0, 0.0, 1.0, 1.0],
+                        },
+                    )?;
                     if let Some(f) = &src.flows {
                         let budget = f.meta.config.budget;
                         let clip = src.flow_camera[cam].and_then(|c| f.clips.get(&(row, c)));
                         let (points, mut valid) = match clip {
-                            Some(c) if c.usable => (c.points.clone(), c.valid.iter().map(|&v| v as u8 as f32).collect::<Vec<_>>()),
+                            Some(c) if c.usable => (
+                                c.points.clone(),
+                                c.valid.iter().map(|&v| v as u8 as f32).collect::<Vec<_>>(),
+                            ),
                             _ => (vec![0.0; budget * io.flow_frames * 3], vec![0.0; budget]),
                         };
                         let live: Vec<usize> = (0..budget).filter(|&i| valid[i] > 0.5).collect();
                         let n_drop = ((live.len() as f64) * drop).round() as usize;
-                        for i in rand::seq::index::sample(&mut rng, live.len(), n_drop.min(live.len())).into_iter() {
+                        for i in
+                            rand::seq::index::sample(&mut rng, live.len(), n_drop.min(live.len()))
+                                .into_iter()
+                        {
                             valid[live[i]] = 0.0;
                         }
                         flows_kept.0 += live.len() - n_drop.min(live.len());
@@ -318,12 +370,19 @@ impl TrainData {
                         Some((cam, bbox)) => inputs.push(
                             &cameras,
                             &proprio,
-                            InstructionInput::Crop { image: cameras[cam], bbox, expand: self.spec.crop_expand },
+                            InstructionInput::Crop {
+                                image: cameras[cam],
+                                bbox,
+                                expand: self.spec.crop_expand,
+                            },
                         )?,
                         None => inputs.push(
                             &cameras,
                             &proprio,
-                            InstructionInput::Image { image: cameras[self.spec.crop_camera], bbox: [0.0, 0.0, 1.0, 1.0] },
+                            InstructionInput::Image {
+                                image: cameras[self.spec.crop_camera],
+                                bbox: [0.0, 0.0, 1.0, 1.0],
+                            },
                         )?,
                     };
                 }
@@ -356,7 +415,11 @@ impl TrainData {
         let n = self.io.cameras;
         let usable: Vec<usize> = match &src.flows {
             Some(f) => (0..n)
-                .filter(|&c| src.flow_camera[c].and_then(|fc| f.clips.get(&(row, fc))).is_some_and(|clip| clip.usable))
+                .filter(|&c| {
+                    src.flow_camera[c]
+                        .and_then(|fc| f.clips.get(&(row, fc)))
+                        .is_some_and(|clip| clip.usable)
+                })
                 .collect(),
             None => (0..n).collect(),
         };
@@ -383,7 +446,18 @@ impl TrainData {
         Ok(src
             .box_camera
             .iter()
-            .map(|&c| if (c + 1) * 4 <= dim { [row_boxes[4 * c], row_boxes[4 * c + 1], row_boxes[4 * c + 2], row_boxes[4 * c + 3]] } else { [-1.0; 4] })
+            .map(|&c| {
+                if (c + 1) * 4 <= dim {
+                    [
+                        row_boxes[4 * c],
+                        row_boxes[4 * c + 1],
+                        row_boxes[4 * c + 2],
+                        row_boxes[4 * c + 3],
+                    ]
+                } else {
+                    [-1.0; 4]
+                }
+            })
             .collect())
     }
 }
@@ -398,7 +472,10 @@ impl HostBatch {
         Ok(Batch {
             observation,
             instruction,
-            actions: Tensor::from_data(TensorData::new(self.actions, [b, chunk, action_dim]), device),
+            actions: Tensor::from_data(
+                TensorData::new(self.actions, [b, chunk, action_dim]),
+                device,
+            ),
             action_valid: Tensor::from_data(TensorData::new(self.action_valid, [b, chunk]), device),
             stage: self.stage.map(|s| Tensor::from_data(TensorData::new(s, [b]), device)),
         })
@@ -422,7 +499,12 @@ fn drop_idle_rows(ds: &LeRobotDataset, action_key: &str, rows: Vec<usize>) -> Ve
             return false;
         }
         let a0 = &actions[r * dim..(r + 1) * dim];
-        (r + 1..=end).all(|k| actions[k * dim..(k + 1) * dim].iter().zip(a0).all(|(a, b)| (a - b).abs() < IDLE_TOLERANCE))
+        (r + 1..=end).all(|k| {
+            actions[k * dim..(k + 1) * dim]
+                .iter()
+                .zip(a0)
+                .all(|(a, b)| (a - b).abs() < IDLE_TOLERANCE)
+        })
     };
     rows.into_iter().filter(|&r| !idle(r)).collect()
 }
@@ -437,8 +519,12 @@ fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<V
         return wanted
             .iter()
             .map(|w| {
-                ds.resolve_camera(w)
-                    .ok_or_else(|| TrainError::Usage(format!("camera `{w}` is not in {} (it has {all:?})", ds.root.display())))
+                ds.resolve_camera(w).ok_or_else(|| {
+                    TrainError::Usage(format!(
+                        "camera `{w}` is not in {} (it has {all:?})",
+                        ds.root.display()
+                    ))
+                })
             })
             .collect();
     }
@@ -458,11 +544,19 @@ fn sim_task(ds: &LeRobotDataset) -> Option<String> {
 
 /// Mean/std normalisation of the action and the concatenated state features.
 fn norm_stats(ds: &LeRobotDataset, window: &WindowConfig) -> Result<NormStats> {
-    let (_, action_dim) = ds.vector(&window.action_key).ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
+    let (_, action_dim) = ds
+        .vector(&window.action_key)
+        .ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
     let a = Normalizer::from_stats(ds.stats.get(&window.action_key), action_dim, NormMode::MeanStd);
-    let mut stats = NormStats { action_mean: a.shift, action_std: a.scale, proprio_mean: vec![], proprio_std: vec![] };
+    let mut stats = NormStats {
+        action_mean: a.shift,
+        action_std: a.scale,
+        proprio_mean: vec![],
+        proprio_std: vec![],
+    };
     for key in &window.state_keys {
-        let (_, d) = ds.vector(key).ok_or_else(|| TrainError::Usage(format!("no feature `{key}`")))?;
+        let (_, d) =
+            ds.vector(key).ok_or_else(|| TrainError::Usage(format!("no feature `{key}`")))?;
         let n = Normalizer::from_stats(ds.stats.get(key), d, NormMode::MeanStd);
         stats.proprio_mean.extend(n.shift);
         stats.proprio_std.extend(n.scale);
@@ -473,8 +567,12 @@ fn norm_stats(ds: &LeRobotDataset, window: &WindowConfig) -> Result<NormStats> {
 /// Replaces the position part of the action statistics by that of `action(t+k) − ee(t)` over
 /// the chunk (every 3rd row of the first dataset).
 fn relative_stats(ds: &LeRobotDataset, window: &WindowConfig, stats: &mut NormStats) -> Result<()> {
-    let (a, ad) = ds.vector(&window.action_key).ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
-    let (ee, ed) = ds.vector("observation.ee_pose").ok_or_else(|| TrainError::Usage("no feature `observation.ee_pose`".into()))?;
+    let (a, ad) = ds
+        .vector(&window.action_key)
+        .ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
+    let (ee, ed) = ds
+        .vector("observation.ee_pose")
+        .ok_or_else(|| TrainError::Usage("no feature `observation.ee_pose`".into()))?;
     let (mut sum, mut sq, mut n) = ([0f64; 3], [0f64; 3], 0usize);
     for e in &ds.episodes {
         for r in (e.from_index..e.to_index).step_by(3) {
@@ -510,7 +608,14 @@ pub struct Loader {
 
 impl Loader {
     /// Starts `workers` threads; worker `w` builds steps `start + w`, `start + w + workers`, ….
-    pub fn new(data: Arc<TrainData>, batch_size: usize, seed: u64, start: usize, workers: usize, prefetch: usize) -> Self {
+    pub fn new(
+        data: Arc<TrainData>,
+        batch_size: usize,
+        seed: u64,
+        start: usize,
+        workers: usize,
+        prefetch: usize,
+    ) -> Self {
         let workers = workers.max(1);
         let stop = Arc::new(AtomicBool::new(false));
         let mut receivers = Vec::new();

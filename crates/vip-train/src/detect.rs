@@ -60,7 +60,9 @@ impl std::str::FromStr for YoloLayout {
             "auto" => Ok(Self::Auto),
             "yolov8" | "v8" => Ok(Self::V8),
             "yolov10" | "v10" => Ok(Self::V10),
-            other => Err(format!("unknown detector layout `{other}`: expected auto, yolov8 or yolov10")),
+            other => {
+                Err(format!("unknown detector layout `{other}`: expected auto, yolov8 or yolov10"))
+            }
         }
     }
 }
@@ -106,10 +108,20 @@ impl Letterbox {
     pub fn new(source: (usize, usize), target: (usize, usize)) -> Self {
         let (w, h) = (source.0 as f32, source.1 as f32);
         let scale = (target.0 as f32 / w).min(target.1 as f32 / h);
-        let resized = (((w * scale).round() as usize).clamp(1, target.0), ((h * scale).round() as usize).clamp(1, target.1));
+        let resized = (
+            ((w * scale).round() as usize).clamp(1, target.0),
+            ((h * scale).round() as usize).clamp(1, target.1),
+        );
         let dw = (target.0 - resized.0) as f32 / 2.0;
         let dh = (target.1 - resized.1) as f32 / 2.0;
-        Self { scale, pad_x: (dw - 0.1).round().max(0.0), pad_y: (dh - 0.1).round().max(0.0), source, target, resized }
+        Self {
+            scale,
+            pad_x: (dw - 0.1).round().max(0.0),
+            pad_y: (dh - 0.1).round().max(0.0),
+            source,
+            target,
+            resized,
+        }
     }
 
     /// The model input for `image`: `[3, H, W]` RGB in 0..1, padded with grey 114.
@@ -157,12 +169,21 @@ pub fn iou(a: [f32; 4], b: [f32; 4]) -> f32 {
 }
 
 /// Decodes a raw output of `shape` into detections above `confidence` (model pixels).
-pub fn decode(shape: &[usize], data: &[f32], layout: YoloLayout, confidence: f32) -> Result<Vec<Detection>> {
+pub fn decode(
+    shape: &[usize],
+    data: &[f32],
+    layout: YoloLayout,
+    confidence: f32,
+) -> Result<Vec<Detection>> {
     let bad = |why: &str| TrainError::Usage(format!("detector output {shape:?}: {why}"));
     let dims: Vec<usize> = match shape {
         [1, a, b] => vec![*a, *b],
         [a, b] => vec![*a, *b],
-        _ => return Err(bad("expected [1, 4 + classes, anchors] (YOLOv8) or [1, detections, 6] (YOLOv10)")),
+        _ => {
+            return Err(bad(
+                "expected [1, 4 + classes, anchors] (YOLOv8) or [1, detections, 6] (YOLOv10)",
+            ))
+        }
     };
     let (a, b) = (dims[0], dims[1]);
     if data.len() != a * b {
@@ -176,7 +197,11 @@ pub fn decode(shape: &[usize], data: &[f32], layout: YoloLayout, confidence: f32
             }
             for r in data.chunks_exact(6) {
                 if r[4] >= confidence && r[5] >= 0.0 {
-                    out.push(Detection { bbox: [r[0], r[1], r[2], r[3]], score: r[4], class: r[5].round() as usize });
+                    out.push(Detection {
+                        bbox: [r[0], r[1], r[2], r[3]],
+                        score: r[4],
+                        class: r[5].round() as usize,
+                    });
                 }
             }
         }
@@ -187,10 +212,16 @@ pub fn decode(shape: &[usize], data: &[f32], layout: YoloLayout, confidence: f32
             let anchors = b;
             let at = |row: usize, k: usize| data[row * anchors + k];
             for k in 0..anchors {
-                let (class, score) = (4..a).map(|r| (r - 4, at(r, k))).fold((0, f32::MIN), |m, c| if c.1 > m.1 { c } else { m });
+                let (class, score) = (4..a)
+                    .map(|r| (r - 4, at(r, k)))
+                    .fold((0, f32::MIN), |m, c| if c.1 > m.1 { c } else { m });
                 if score >= confidence {
                     let (cx, cy, w, h) = (at(0, k), at(1, k), at(2, k), at(3, k));
-                    out.push(Detection { bbox: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0], score, class });
+                    out.push(Detection {
+                        bbox: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0],
+                        score,
+                        class,
+                    });
                 }
             }
         }
@@ -212,7 +243,12 @@ pub fn nms(mut dets: Vec<Detection>, iou_threshold: f32) -> Vec<Detection> {
 }
 
 /// Post-processing of one output: decode, NMS (YOLOv8), back to frame pixels.
-pub fn postprocess(shape: &[usize], data: &[f32], letterbox: &Letterbox, config: &DetectorConfig) -> Result<Vec<Detection>> {
+pub fn postprocess(
+    shape: &[usize],
+    data: &[f32],
+    letterbox: &Letterbox,
+    config: &DetectorConfig,
+) -> Result<Vec<Detection>> {
     let mut dets = decode(shape, data, config.layout, config.confidence)?;
     if config.layout.resolve(shape) == YoloLayout::V8 {
         dets = nms(dets, config.iou);
@@ -250,7 +286,9 @@ pub fn detect_dataset(
     if classes.is_empty() {
         return Err(TrainError::Usage("no target class given (--classes)".into()));
     }
-    let frame_index = ds.ints("frame_index").ok_or_else(|| TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display())))?;
+    let frame_index = ds.ints("frame_index").ok_or_else(|| {
+        TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
+    })?;
     let stages = ds.ints(stage_key);
     let mut out = Vec::new();
     let total = ds.num_frames() * cameras.len();
@@ -263,7 +301,8 @@ pub fn detect_dataset(
         for row in 0..ds.num_frames() {
             let stage = stages.map_or(0, |s| s[row].max(0) as usize);
             let class = classes[stage.min(classes.len() - 1)];
-            let dets = detector.detect(ImageRef { rgb: frames.frame(0, row), width: w, height: h })?;
+            let dets =
+                detector.detect(ImageRef { rgb: frames.frame(0, row), width: w, height: h })?;
             if let Some(d) = best_of_class(&dets, class) {
                 out.push(BoxRecord {
                     episode_index: ds.episodes[ds.episode_of(row)].episode_index,
@@ -294,7 +333,7 @@ mod onnx {
     use ort::value::{Tensor, ValueType};
     use vip_nn::preprocess::ImageRef;
 
-    use super::{postprocess, Detection, DetectorConfig, Detector, Letterbox};
+    use super::{postprocess, Detection, Detector, DetectorConfig, Letterbox};
     use crate::error::{Result, TrainError};
 
     /// A YOLOv8/YOLOv10 ONNX export run with ONNX Runtime (loaded at run time).
@@ -313,24 +352,49 @@ mod onnx {
         /// Loads `model` with the ONNX Runtime library at `library`. The model takes one
         /// `[1, 3, H, W]` float input (RGB in 0..1); `H`/`W` come from the model, or
         /// `input_size` (w, h) when they are dynamic (Ultralytics' default is 640).
-        pub fn load(library: &Path, model: &Path, config: DetectorConfig, input_size: Option<(usize, usize)>) -> Result<Self> {
+        pub fn load(
+            library: &Path,
+            model: &Path,
+            config: DetectorConfig,
+            input_size: Option<(usize, usize)>,
+        ) -> Result<Self> {
             if !model.is_file() {
                 return Err(TrainError::Usage(format!("ONNX model {} not found", model.display())));
             }
             let env = vip_flow::onnx::runtime(library)?;
-            let session = Session::builder(&env)
-                .map_err(err)?
-                .commit_from_file(model)
-                .map_err(|e| TrainError::Usage(format!("{}: not a loadable ONNX model ({e})", model.display())))?;
+            let session =
+                Session::builder(&env).map_err(err)?.commit_from_file(model).map_err(|e| {
+                    TrainError::Usage(format!(
+                        "{}: not a loadable ONNX model ({e})",
+                        model.display()
+                    ))
+                })?;
             let [input] = session.inputs() else {
-                return Err(TrainError::Usage(format!("{}: a detector takes one image input, this model has {}", model.display(), session.inputs().len())));
+                return Err(TrainError::Usage(format!(
+                    "{}: a detector takes one image input, this model has {}",
+                    model.display(),
+                    session.inputs().len()
+                )));
             };
             let shape: Vec<i64> = match input.dtype() {
-                ValueType::Tensor { shape, .. } if shape.len() == 4 => shape.iter().copied().collect(),
-                other => return Err(TrainError::Usage(format!("{}: input `{}` should be [1, 3, H, W], is {other:?}", model.display(), input.name()))),
+                ValueType::Tensor { shape, .. } if shape.len() == 4 => {
+                    shape.iter().copied().collect()
+                }
+                other => {
+                    return Err(TrainError::Usage(format!(
+                        "{}: input `{}` should be [1, 3, H, W], is {other:?}",
+                        model.display(),
+                        input.name()
+                    )))
+                }
             };
             if shape[1] != 3 && shape[1] > 0 {
-                return Err(TrainError::Usage(format!("{}: input `{}` has {} channels, expected 3 (RGB)", model.display(), input.name(), shape[1])));
+                return Err(TrainError::Usage(format!(
+                    "{}: input `{}` has {} channels, expected 3 (RGB)",
+                    model.display(),
+                    input.name(),
+                    shape[1]
+                )));
             }
             let size = match (shape[3], shape[2], input_size) {
                 (w, h, _) if w > 0 && h > 0 => (w as usize, h as usize),
@@ -338,7 +402,10 @@ mod onnx {
                 _ => (640, 640),
             };
             if session.outputs().is_empty() {
-                return Err(TrainError::Usage(format!("{}: the model has no output", model.display())));
+                return Err(TrainError::Usage(format!(
+                    "{}: the model has no output",
+                    model.display()
+                )));
             }
             Ok(Self { input: input.name().to_string(), session, size, config })
         }

@@ -13,8 +13,8 @@
 
 pub mod boxes;
 pub mod config;
-pub mod detect;
 pub mod data;
+pub mod detect;
 pub mod error;
 pub mod optim;
 pub mod run;

@@ -115,7 +115,10 @@ impl RunDir {
             )));
         }
         if root.exists() && fs::read_dir(root).map_err(io_err(root))?.next().is_some() {
-            return Err(TrainError::Usage(format!("{} exists and is not empty; choose another --out", root.display())));
+            return Err(TrainError::Usage(format!(
+                "{} exists and is not empty; choose another --out",
+                root.display()
+            )));
         }
         fs::create_dir_all(root.join("checkpoints")).map_err(io_err(root))?;
         write_synced(&root.join("run.json"), &json(meta))?;
@@ -126,11 +129,18 @@ impl RunDir {
     pub fn open(root: &Path) -> Result<(Self, RunMeta)> {
         let path = root.join("run.json");
         if !path.exists() {
-            return Err(TrainError::Usage(format!("{} is not a run folder (no run.json); nothing to resume", root.display())));
+            return Err(TrainError::Usage(format!(
+                "{} is not a run folder (no run.json); nothing to resume",
+                root.display()
+            )));
         }
         let meta: RunMeta = read_json(&path)?;
         if meta.format != RUN_FORMAT {
-            return Err(TrainError::Usage(format!("{}: run format {} (this vip writes {RUN_FORMAT})", path.display(), meta.format)));
+            return Err(TrainError::Usage(format!(
+                "{}: run format {} (this vip writes {RUN_FORMAT})",
+                path.display(),
+                meta.format
+            )));
         }
         Ok((Self { root: root.to_path_buf() }, meta))
     }
@@ -225,7 +235,12 @@ impl RunDir {
         if let Ok(text) = fs::read_to_string(&path) {
             let kept: String = text
                 .lines()
-                .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| (s as usize) <= step))
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v["step"].as_u64())
+                        .is_some_and(|s| (s as usize) <= step)
+                })
                 .map(|l| format!("{l}\n"))
                 .collect();
             write_synced(&path, kept.as_bytes())?;
@@ -244,10 +259,9 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
         return Ok(path.join(MODEL_FILE));
     }
     if path.join("run.json").is_file() {
-        return RunDir { root: path.to_path_buf() }
-            .last()
-            .map(|d| d.join(MODEL_FILE))
-            .ok_or_else(|| TrainError::Usage(format!("run {} has no complete checkpoint yet", path.display())));
+        return RunDir { root: path.to_path_buf() }.last().map(|d| d.join(MODEL_FILE)).ok_or_else(
+            || TrainError::Usage(format!("run {} has no complete checkpoint yet", path.display())),
+        );
     }
     Err(TrainError::Usage(format!(
         "{}: not a checkpoint (expected a model.safetensors file, a checkpoint folder or a run folder)",

@@ -128,13 +128,27 @@ pub fn default_init_prefixes(kind: &str) -> Vec<String> {
 
 /// Starts a new run (see [`TrainPlan`]); `stop_after` ends this call early after that many
 /// steps in total (the run can then be resumed).
-pub fn train(plan: &TrainPlan, stop_after: Option<usize>, on_event: &mut dyn FnMut(&TrainEvent)) -> Result<TrainSummary> {
+pub fn train(
+    plan: &TrainPlan,
+    stop_after: Option<usize>,
+    on_event: &mut dyn FnMut(&TrainEvent),
+) -> Result<TrainSummary> {
     let stages = plan.policy.stages();
-    let data = TrainData::open(&plan.datasets, &plan.train, plan.policy.io(), stages, plan.cache_dir.as_deref())?;
+    let data = TrainData::open(
+        &plan.datasets,
+        &plan.train,
+        plan.policy.io(),
+        stages,
+        plan.cache_dir.as_deref(),
+    )?;
     let mut policy_config = plan.policy.clone();
     *policy_config.io_mut() = data.io.clone();
     policy_config.validate()?;
-    let init_prefixes = if plan.init_prefixes.is_empty() { default_init_prefixes(policy_config.kind()) } else { plan.init_prefixes.clone() };
+    let init_prefixes = if plan.init_prefixes.is_empty() {
+        default_init_prefixes(policy_config.kind())
+    } else {
+        plan.init_prefixes.clone()
+    };
     let init_from = plan.init_from.as_ref().map(|p| resolve_checkpoint(p)).transpose()?;
     let meta = RunMeta {
         format: RUN_FORMAT,
@@ -152,7 +166,10 @@ pub fn train(plan: &TrainPlan, stop_after: Option<usize>, on_event: &mut dyn FnM
     if let Some(path) = &init_from {
         let prefixes: Vec<&str> = init_prefixes.iter().map(String::as_str).collect();
         policy = checkpoint::load_partial(policy, path, &prefixes).map_err(|e| {
-            TrainError::Usage(format!("initialising from {}: {e} (was it trained with the same preset?)", path.display()))
+            TrainError::Usage(format!(
+                "initialising from {}: {e} (was it trained with the same preset?)",
+                path.display()
+            ))
         })?;
     }
     let run = RunDir::create(&plan.out, &meta)?;
@@ -161,23 +178,52 @@ pub fn train(plan: &TrainPlan, stop_after: Option<usize>, on_event: &mut dyn FnM
 }
 
 /// Continues a run from its `last` checkpoint with the settings in its `run.json`.
-pub fn resume(root: &Path, cache_dir: Option<&Path>, stop_after: Option<usize>, on_event: &mut dyn FnMut(&TrainEvent)) -> Result<TrainSummary> {
+pub fn resume(
+    root: &Path,
+    cache_dir: Option<&Path>,
+    stop_after: Option<usize>,
+    on_event: &mut dyn FnMut(&TrainEvent),
+) -> Result<TrainSummary> {
     let (run, meta) = RunDir::open(root)?;
     run.clean_partial();
     let last = run.last().ok_or_else(|| {
-        TrainError::Usage(format!("{} has no complete checkpoint to resume from; start it again without --resume", root.display()))
+        TrainError::Usage(format!(
+            "{} has no complete checkpoint to resume from; start it again without --resume",
+            root.display()
+        ))
     })?;
     let state = RunDir::training_state(&last)?;
-    let data = TrainData::open(&meta.datasets, &meta.train, meta.policy.io(), meta.policy.stages(), cache_dir)?;
+    let data = TrainData::open(
+        &meta.datasets,
+        &meta.train,
+        meta.policy.io(),
+        meta.policy.stages(),
+        cache_dir,
+    )?;
     if &data.io != meta.policy.io() {
-        return Err(TrainError::Usage(format!("{}: the datasets no longer match the run's shapes", root.display())));
+        return Err(TrainError::Usage(format!(
+            "{}: the datasets no longer match the run's shapes",
+            root.display()
+        )));
     }
     let device = Device::flex().autodiff();
     let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
     let policy = with_param_ids(loaded.policy, &state.param_ids)?;
     let opt_path = last.join("training_state/optimizer.bpk");
-    let optim = adamw(&meta.train).load(&opt_path).map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
-    run_loop(&run, &meta, Arc::new(data), policy, optim, state.step, state.elapsed_s, stop_after, on_event)
+    let optim = adamw(&meta.train)
+        .load(&opt_path)
+        .map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
+    run_loop(
+        &run,
+        &meta,
+        Arc::new(data),
+        policy,
+        optim,
+        state.step,
+        state.elapsed_s,
+        stop_after,
+        on_event,
+    )
 }
 
 fn step_seed(seed: u64, step: usize) -> u64 {
@@ -200,12 +246,21 @@ fn run_loop(
     let total = cfg.steps;
     let end = stop_after.map_or(total, |s| s.min(total));
     if start >= total {
-        return Err(TrainError::Usage(format!("{} already finished all {total} steps", run.root.display())));
+        return Err(TrainError::Usage(format!(
+            "{} already finished all {total} steps",
+            run.root.display()
+        )));
     }
-    on_event(&TrainEvent::Started { start, total, samples: data.len(), parameters: policy.num_params() });
+    on_event(&TrainEvent::Started {
+        start,
+        total,
+        samples: data.len(),
+        parameters: policy.num_params(),
+    });
     let device = Device::flex().autodiff();
     let mut metrics = run.metrics_writer(start)?;
-    let mut loader = Loader::new(data.clone(), cfg.batch_size, cfg.seed, start, cfg.workers, cfg.prefetch);
+    let mut loader =
+        Loader::new(data.clone(), cfg.batch_size, cfg.seed, start, cfg.workers, cfg.prefetch);
     let t0 = Instant::now();
     let mut losses = Vec::new();
     let mut last_ckpt = run.last().map(|d| d.join(MODEL_FILE));
@@ -234,13 +289,18 @@ fn run_loop(
             parts: out.parts.iter().map(|(k, t)| (k.to_string(), scalar(t))).collect(),
             lr,
             grad_norm,
-            flow_mask: if cfg.stage == Stage::Pretrain && cfg.use_flows { cfg.flow_mask_at(n) } else { 0.0 },
+            flow_mask: if cfg.stage == Stage::Pretrain && cfg.use_flows {
+                cfg.flow_mask_at(n)
+            } else {
+                0.0
+            },
             samples_per_s: ((done - start) * cfg.batch_size) as f64 / elapsed.max(1e-9),
             data_wait_fraction: loader.waited.as_secs_f64() / elapsed.max(1e-9),
             elapsed_s: elapsed,
         };
         if done % cfg.log_every == 0 || done == end {
-            writeln!(metrics, "{}", metrics_line(&m)).map_err(|e| TrainError::io(run.metrics_path(), e))?;
+            writeln!(metrics, "{}", metrics_line(&m))
+                .map_err(|e| TrainError::io(run.metrics_path(), e))?;
         }
         on_event(&TrainEvent::Step(m));
         if done % cfg.checkpoint_every == 0 || done == total || done == end {
@@ -250,7 +310,16 @@ fn run_loop(
                 param_ids: param_ids(&policy),
                 elapsed_s: elapsed_before + t0.elapsed().as_secs_f64(),
             };
-            let dir = run.save_checkpoint(done, &policy, &meta.policy, cfg, &data.stats, &data.spec, &optim, &state)?;
+            let dir = run.save_checkpoint(
+                done,
+                &policy,
+                &meta.policy,
+                cfg,
+                &data.stats,
+                &data.spec,
+                &optim,
+                &state,
+            )?;
             last_ckpt = Some(dir.join(MODEL_FILE));
             on_event(&TrainEvent::Checkpoint(dir));
         }
@@ -270,7 +339,8 @@ fn run_loop(
         samples_per_s: ((end - start) * cfg.batch_size) as f64 / seconds.max(1e-9),
         data_wait_fraction: loader.waited.as_secs_f64() / seconds.max(1e-9),
         seconds,
-        checkpoint: last_ckpt.ok_or_else(|| TrainError::Usage("no checkpoint was written".into()))?,
+        checkpoint: last_ckpt
+            .ok_or_else(|| TrainError::Usage("no checkpoint was written".into()))?,
     })
 }
 
@@ -292,13 +362,15 @@ fn metrics_line(m: &StepMetrics) -> String {
 }
 
 /// Reads `metrics.jsonl` of a run: `(step, {name: value})` per line.
-pub fn read_metrics(run: &Path) -> Result<Vec<(usize, serde_json::Map<String, serde_json::Value>)>> {
+pub fn read_metrics(
+    run: &Path,
+) -> Result<Vec<(usize, serde_json::Map<String, serde_json::Value>)>> {
     let path = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value =
-            serde_json::from_str(line).map_err(|e| TrainError::Usage(format!("{} line {}: {e}", path.display(), i + 1)))?;
+        let v: serde_json::Value = serde_json::from_str(line)
+            .map_err(|e| TrainError::Usage(format!("{} line {}: {e}", path.display(), i + 1)))?;
         let obj = v.as_object().cloned().unwrap_or_default();
         let step = obj.get("step").and_then(|s| s.as_u64()).unwrap_or(0) as usize;
         out.push((step, obj));

@@ -24,10 +24,37 @@ fn checkpoint() -> &'static Path {
         let tmp = tempfile::tempdir().unwrap();
         let ds = tmp.path().join("ds");
         let run = tmp.path().join("run");
-        run_ok(vip().args(["collect", "--task", "move_box", "--episodes", "1", "--image-size", "64x48", "--storage", "image", "--out"]).arg(&ds));
         run_ok(
             vip()
-                .args(["finetune", "--from-scratch", "--steps", "5", "--batch-size", "4", "--history", "1", "--chunk", "16", "--dataset"])
+                .args([
+                    "collect",
+                    "--task",
+                    "move_box",
+                    "--episodes",
+                    "1",
+                    "--image-size",
+                    "64x48",
+                    "--storage",
+                    "image",
+                    "--out",
+                ])
+                .arg(&ds),
+        );
+        run_ok(
+            vip()
+                .args([
+                    "finetune",
+                    "--from-scratch",
+                    "--steps",
+                    "5",
+                    "--batch-size",
+                    "4",
+                    "--history",
+                    "1",
+                    "--chunk",
+                    "16",
+                    "--dataset",
+                ])
                 .arg(&ds)
                 .arg("--out")
                 .arg(&run),
@@ -47,7 +74,16 @@ fn episodes(json: &str) -> serde_json::Value {
 }
 
 fn eval_json(extra: &[&str], out: &Path) -> String {
-    run_ok(vip().arg("eval").arg("--checkpoint").arg(checkpoint()).args(["--episodes", "3", "--json"]).args(extra).arg("--out").arg(out))
+    run_ok(
+        vip()
+            .arg("eval")
+            .arg("--checkpoint")
+            .arg(checkpoint())
+            .args(["--episodes", "3", "--json"])
+            .args(extra)
+            .arg("--out")
+            .arg(out),
+    )
 }
 
 #[test]
@@ -59,17 +95,25 @@ fn eval_is_deterministic_for_a_seed_and_checkpoint() {
     assert_eq!(a, b);
     assert_eq!(a, c, "the worker count changed the episodes");
     assert_eq!(a.as_array().unwrap().len(), 3);
-    let other_seed = episodes(&eval_json(&["--workers", "2", "--seed", "7"], &tmp.path().join("d")));
+    let other_seed =
+        episodes(&eval_json(&["--workers", "2", "--seed", "7"], &tmp.path().join("d")));
     assert_ne!(a, other_seed, "different seeds, same episodes?");
     assert!(tmp.path().join("a/eval.md").exists());
 }
 
 #[test]
 fn a_checkpoint_for_another_task_or_camera_set_is_refused() {
-    let out = vip().arg("eval").arg("--checkpoint").arg(checkpoint()).args(["--task", "stack_boxes", "--episodes", "1"]).output().unwrap();
+    let out = vip()
+        .arg("eval")
+        .arg("--checkpoint")
+        .arg(checkpoint())
+        .args(["--task", "stack_boxes", "--episodes", "1"])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("trained on `move_box`"), "{err}");
-    let out = vip().args(["eval", "--checkpoint", "/nonexistent/model.safetensors"]).output().unwrap();
+    let out =
+        vip().args(["eval", "--checkpoint", "/nonexistent/model.safetensors"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a checkpoint"));
 }
 
@@ -93,7 +137,11 @@ fn rollout_through_the_server_reproduces_eval() {
         std::thread::sleep(Duration::from_millis(100));
     }
     let url = format!("ws://127.0.0.1:{port}");
-    let remote = vip().args(["rollout", "--server", &url, "--episodes", "3", "--json", "--out"]).arg(tmp.path().join("r")).output().unwrap();
+    let remote = vip()
+        .args(["rollout", "--server", &url, "--episodes", "3", "--json", "--out"])
+        .arg(tmp.path().join("r"))
+        .output()
+        .unwrap();
     let _ = server.kill();
     let _ = server.wait();
     assert!(remote.status.success(), "{}", String::from_utf8_lossy(&remote.stderr));

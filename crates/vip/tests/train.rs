@@ -29,8 +29,27 @@ fn dataset() -> &'static Path {
     &DIR.get_or_init(|| {
         let tmp = tempfile::tempdir().unwrap();
         let ds = tmp.path().join("ds");
-        run_ok(vip().args(["collect", "--task", "move_box", "--episodes", "3", "--image-size", "64x48", "--storage", "image", "--out"]).arg(&ds));
-        run_ok(vip().args(["flows", "--tracker", "klt", "--cameras", "front,left", "--dataset"]).arg(&ds));
+        run_ok(
+            vip()
+                .args([
+                    "collect",
+                    "--task",
+                    "move_box",
+                    "--episodes",
+                    "3",
+                    "--image-size",
+                    "64x48",
+                    "--storage",
+                    "image",
+                    "--out",
+                ])
+                .arg(&ds),
+        );
+        run_ok(
+            vip()
+                .args(["flows", "--tracker", "klt", "--cameras", "front,left", "--dataset"])
+                .arg(&ds),
+        );
         (tmp, ds)
     })
     .1
@@ -51,7 +70,18 @@ fn mean(v: &[(u64, f64)]) -> f64 {
     v.iter().map(|x| x.1).sum::<f64>() / v.len() as f64
 }
 
-const TINY: [&str; 10] = ["--steps", "40", "--batch-size", "8", "--checkpoint-every", "10", "--log-every", "1", "--lr", "1e-3"];
+const TINY: [&str; 10] = [
+    "--steps",
+    "40",
+    "--batch-size",
+    "8",
+    "--checkpoint-every",
+    "10",
+    "--log-every",
+    "1",
+    "--lr",
+    "1e-3",
+];
 
 #[test]
 fn pretrain_resume_and_finetune_learn_and_resume_exactly() {
@@ -65,16 +95,39 @@ fn pretrain_resume_and_finetune_learn_and_resume_exactly() {
     assert!(mean(&la[30..]) < mean(&la[..10]), "pre-training loss did not go down: {la:?}");
 
     // Same run stopped after 20 steps, then resumed: identical losses.
-    run_ok(vip().arg("pretrain").arg("--dataset").arg(ds).arg("--out").arg(&b).args(TINY).args(["--stop-after", "20"]));
+    run_ok(
+        vip()
+            .arg("pretrain")
+            .arg("--dataset")
+            .arg(ds)
+            .arg("--out")
+            .arg(&b)
+            .args(TINY)
+            .args(["--stop-after", "20"]),
+    );
     assert_eq!(losses(&b).len(), 20);
     run_ok(vip().args(["pretrain", "--resume", "--out"]).arg(&b));
     assert_eq!(losses(&b), la, "resumed run differs from the uninterrupted one");
 
     // Fine-tune from it with the target crop; it learns and its checkpoint carries what eval needs.
-    run_ok(vip().arg("finetune").arg("--dataset").arg(ds).arg("--from").arg(&a).arg("--out").arg(&ft).args(TINY));
+    run_ok(
+        vip()
+            .arg("finetune")
+            .arg("--dataset")
+            .arg(ds)
+            .arg("--from")
+            .arg(&a)
+            .arg("--out")
+            .arg(&ft)
+            .args(TINY),
+    );
     let lf = losses(&ft);
     assert!(mean(&lf[30..]) < mean(&lf[..10]), "fine-tuning loss did not go down: {lf:?}");
-    let ck = checkpoint::load(&ft.join("checkpoints/last/model.safetensors"), &burn::prelude::Device::flex()).unwrap();
+    let ck = checkpoint::load(
+        &ft.join("checkpoints/last/model.safetensors"),
+        &burn::prelude::Device::flex(),
+    )
+    .unwrap();
     let spec = ck.spec.expect("data spec saved");
     assert_eq!(spec.task.as_deref(), Some("move_box"));
     assert_eq!(spec.instruction, checkpoint::InstructionMode::Crop);
@@ -102,10 +155,17 @@ fn a_crash_while_writing_a_checkpoint_leaves_the_previous_one_as_last() {
         .output()
         .unwrap();
     assert!(!out.status.success(), "the process should have died");
-    assert!(run.join("checkpoints/.000020.partial/model.safetensors").exists(), "the crash happened mid-write");
+    assert!(
+        run.join("checkpoints/.000020.partial/model.safetensors").exists(),
+        "the crash happened mid-write"
+    );
     let last = std::fs::read_link(run.join("checkpoints/last")).unwrap();
     assert_eq!(last, PathBuf::from("000010"));
-    checkpoint::load(&run.join("checkpoints/last/model.safetensors"), &burn::prelude::Device::flex()).expect("previous last loads");
+    checkpoint::load(
+        &run.join("checkpoints/last/model.safetensors"),
+        &burn::prelude::Device::flex(),
+    )
+    .expect("previous last loads");
     // Resuming cleans the partial write and finishes the run.
     run_ok(vip().args(["pretrain", "--resume", "--out"]).arg(&run));
     assert!(!run.join("checkpoints/.000020.partial").exists());
@@ -117,7 +177,8 @@ fn a_crash_while_writing_a_checkpoint_leaves_the_previous_one_as_last() {
 fn flow_masking_follows_alpha_n() {
     use vip_train::data::TrainData;
     use vip_train::{Stage, TrainConfig};
-    let config = TrainConfig { stage: Stage::Pretrain, steps: 100, batch_size: 16, ..Default::default() };
+    let config =
+        TrainConfig { stage: Stage::Pretrain, steps: 100, batch_size: 16, ..Default::default() };
     let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
     let data = TrainData::open(&[dataset().to_path_buf()], &config, &io, 3, None).unwrap();
     let samples: Vec<usize> = (0..data.len().min(16)).collect();
@@ -134,7 +195,16 @@ fn flow_masking_follows_alpha_n() {
 fn bad_training_inputs_are_one_line_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let cases: Vec<(Vec<String>, &str)> = vec![
-        (vec!["pretrain".into(), "--dataset".into(), "/nonexistent".into(), "--out".into(), tmp.path().join("x").display().to_string()], "/nonexistent"),
+        (
+            vec![
+                "pretrain".into(),
+                "--dataset".into(),
+                "/nonexistent".into(),
+                "--out".into(),
+                tmp.path().join("x").display().to_string(),
+            ],
+            "/nonexistent",
+        ),
         (
             vec![
                 "finetune".into(),
@@ -148,7 +218,15 @@ fn bad_training_inputs_are_one_line_errors() {
             ],
             "camera `top`",
         ),
-        (vec!["pretrain".into(), "--resume".into(), "--out".into(), tmp.path().display().to_string()], "not a run folder"),
+        (
+            vec![
+                "pretrain".into(),
+                "--resume".into(),
+                "--out".into(),
+                tmp.path().display().to_string(),
+            ],
+            "not a run folder",
+        ),
     ];
     for (args, needle) in cases {
         let out = vip().args(&args).output().unwrap();
@@ -195,7 +273,11 @@ fn a_box_file_gives_the_same_crops_as_the_dataset_boxes() {
     ground_truth_box_file(dataset(), &["front", "left"], &file);
     let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
     let plain = TrainConfig { steps: 10, batch_size: 8, ..Default::default() };
-    let from_file = TrainConfig { boxes: vec![file.clone()], box_key: "no.such.feature".into(), ..plain.clone() };
+    let from_file = TrainConfig {
+        boxes: vec![file.clone()],
+        box_key: "no.such.feature".into(),
+        ..plain.clone()
+    };
     let a = TrainData::open(&[dataset().to_path_buf()], &plain, &io, 3, None).unwrap();
     let b = TrainData::open(&[dataset().to_path_buf()], &from_file, &io, 3, None).unwrap();
     assert_eq!(a.len(), b.len());
@@ -203,12 +285,38 @@ fn a_box_file_gives_the_same_crops_as_the_dataset_boxes() {
     let device = burn::prelude::Device::flex();
     let (_, ia) = a.assemble(3, &samples).unwrap().inputs.into_tensors(&device).unwrap();
     let (_, ib) = b.assemble(3, &samples).unwrap().inputs.into_tensors(&device).unwrap();
-    assert_eq!(ia.image.into_data().try_to_vec::<f32>().unwrap(), ib.image.into_data().try_to_vec::<f32>().unwrap());
-    assert_eq!(ia.boxes.into_data().try_to_vec::<f32>().unwrap(), ib.boxes.into_data().try_to_vec::<f32>().unwrap());
+    assert_eq!(
+        ia.image.into_data().try_to_vec::<f32>().unwrap(),
+        ib.image.into_data().try_to_vec::<f32>().unwrap()
+    );
+    assert_eq!(
+        ia.boxes.into_data().try_to_vec::<f32>().unwrap(),
+        ib.boxes.into_data().try_to_vec::<f32>().unwrap()
+    );
 
     // Fine-tuning reads it from the command line too.
     let run = tmp.path().join("ft");
-    run_ok(vip().args(["finetune", "--from-scratch", "--preset", "virt-tiny", "--steps", "2", "--batch-size", "4", "--log-every", "1", "--dataset"]).arg(dataset()).arg("--boxes").arg(&file).arg("--out").arg(&run));
+    run_ok(
+        vip()
+            .args([
+                "finetune",
+                "--from-scratch",
+                "--preset",
+                "virt-tiny",
+                "--steps",
+                "2",
+                "--batch-size",
+                "4",
+                "--log-every",
+                "1",
+                "--dataset",
+            ])
+            .arg(dataset())
+            .arg("--boxes")
+            .arg(&file)
+            .arg("--out")
+            .arg(&run),
+    );
     assert_eq!(losses(&run).len(), 2);
 }
 
@@ -229,7 +337,15 @@ fn bad_box_files_are_refused_with_the_line() {
         let file = tmp.path().join(format!("bad{i}.csv"));
         std::fs::write(&file, text).unwrap();
         let out = vip()
-            .args(["finetune", "--from-scratch", "--preset", "virt-tiny", "--steps", "1", "--dataset"])
+            .args([
+                "finetune",
+                "--from-scratch",
+                "--preset",
+                "virt-tiny",
+                "--steps",
+                "1",
+                "--dataset",
+            ])
             .arg(dataset())
             .arg("--boxes")
             .arg(&file)
@@ -238,7 +354,10 @@ fn bad_box_files_are_refused_with_the_line() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.contains(needle), "case {i}: want `{needle}`, got: {err}");
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "case {i}: want `{needle}`, got: {err}"
+        );
         assert_eq!(err.trim().lines().count(), 1, "case {i}: {err}");
     }
     // One box file per dataset.
@@ -263,8 +382,16 @@ fn skip_idle_leaves_out_exactly_the_rows_where_the_demonstrator_holds_still() {
     use vip_train::data::TrainData;
     use vip_train::TrainConfig;
     let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
-    let all = TrainData::open(&[dataset().to_path_buf()], &TrainConfig::default(), &io, 3, None).unwrap();
-    let busy = TrainData::open(&[dataset().to_path_buf()], &TrainConfig { skip_idle: true, ..Default::default() }, &io, 3, None).unwrap();
+    let all =
+        TrainData::open(&[dataset().to_path_buf()], &TrainConfig::default(), &io, 3, None).unwrap();
+    let busy = TrainData::open(
+        &[dataset().to_path_buf()],
+        &TrainConfig { skip_idle: true, ..Default::default() },
+        &io,
+        3,
+        None,
+    )
+    .unwrap();
     let kept: std::collections::HashSet<usize> = busy.items.iter().map(|&(_, r)| r).collect();
     let d = vip_data::LeRobotDataset::open(dataset()).unwrap();
     let (a, dim) = d.vector("action").unwrap();
@@ -273,7 +400,9 @@ fn skip_idle_leaves_out_exactly_the_rows_where_the_demonstrator_holds_still() {
         let end = r + IDLE_LOOKAHEAD;
         let idle = end < d.num_frames()
             && d.episode_of(end) == d.episode_of(r)
-            && (r..=end).all(|k| (0..dim).all(|j| (a[k * dim + j] - a[r * dim + j]).abs() < IDLE_TOLERANCE));
+            && (r..=end).all(|k| {
+                (0..dim).all(|j| (a[k * dim + j] - a[r * dim + j]).abs() < IDLE_TOLERANCE)
+            });
         assert_eq!(!kept.contains(&r), idle, "row {r}");
         dropped += idle as usize;
     }

@@ -87,7 +87,8 @@ impl ActConfig {
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> Act {
         let d = self.d_model;
-        let layer = TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
+        let layer =
+            TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
         let small = Initializer::Normal { mean: 0.0, std: 0.02 };
         let cam_tokens = Self::feature_grid(self.io.image_height, self.io.image_width);
         let ins_tokens = Self::feature_grid(self.io.instruction_height, self.io.instruction_width);
@@ -107,7 +108,8 @@ impl ActConfig {
             action_head: LinearConfig::new(d, self.io.action_dim).init(device),
             vae_cls: small.init([1, d], device),
             vae_action_proj: LinearConfig::new(self.io.action_dim, d).init(device),
-            vae_proprio_proj: LinearConfig::new(self.io.history * self.io.proprio_dim, d).init(device),
+            vae_proprio_proj: LinearConfig::new(self.io.history * self.io.proprio_dim, d)
+                .init(device),
             vae_pos: small.init([2 + self.io.chunk, d], device),
             vae_encoder: (0..self.vae_encoder_layers).map(|_| layer.init_encoder(device)).collect(),
             latent_proj: LinearConfig::new(d, 2 * self.latent_dim).init(device),
@@ -181,7 +183,12 @@ impl Act {
     /// # Shapes
     /// - `actions`: `[batch, chunk, action_dim]`, `valid`: `[batch, chunk]`
     /// - returns mean and log-variance, each `[batch, latent]`
-    pub fn posterior(&self, obs: &Observation, actions: Tensor<3>, valid: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+    pub fn posterior(
+        &self,
+        obs: &Observation,
+        actions: Tensor<3>,
+        valid: Tensor<2>,
+    ) -> (Tensor<2>, Tensor<2>) {
         let [b, t, _] = actions.dims();
         let d = self.vae_pos.dims()[1];
         let device = actions.device();
@@ -190,12 +197,18 @@ impl Act {
         let acts = self.vae_action_proj.forward(actions);
         let mut x = Tensor::cat(vec![cls, prop, acts], 1);
         let pos = self.vae_pos.val().unsqueeze_dim::<3>(0).expand([b, 2 + t, d]);
-        let pad = Tensor::cat(vec![Tensor::<2, Bool>::full([b, 2], false, &device), valid.lower_equal_elem(0.5)], 1);
+        let pad = Tensor::cat(
+            vec![Tensor::<2, Bool>::full([b, 2], false, &device), valid.lower_equal_elem(0.5)],
+            1,
+        );
         for layer in &self.vae_encoder {
             x = layer.forward(x, pos.clone(), Some(pad.clone()));
         }
         let stats = self.latent_proj.forward(x.narrow(1, 0, 1).reshape([b, d]));
-        (stats.clone().narrow(1, 0, self.latent_dim), stats.narrow(1, self.latent_dim, self.latent_dim))
+        (
+            stats.clone().narrow(1, 0, self.latent_dim),
+            stats.narrow(1, self.latent_dim, self.latent_dim),
+        )
     }
 
     /// Decodes an action chunk for a latent `z`.
@@ -229,7 +242,8 @@ impl Act {
             pos.push(extra(3).expand([b, nf, d]));
             pad.push(fpad);
         }
-        let (mut memory, memory_pos, pad) = (Tensor::cat(tokens, 1), Tensor::cat(pos, 1), Tensor::cat(pad, 1));
+        let (mut memory, memory_pos, pad) =
+            (Tensor::cat(tokens, 1), Tensor::cat(pos, 1), Tensor::cat(pad, 1));
         for layer in &self.encoder {
             memory = layer.forward(memory, memory_pos.clone(), Some(pad.clone()));
         }
@@ -237,7 +251,13 @@ impl Act {
         let query_pos = self.query_embed.val().unsqueeze_dim::<3>(0).expand([b, t, d]);
         let mut tgt = Tensor::<3>::zeros([b, t, d], &device);
         for layer in &self.decoder {
-            tgt = layer.forward(tgt, query_pos.clone(), memory.clone(), memory_pos.clone(), Some(pad.clone()));
+            tgt = layer.forward(
+                tgt,
+                query_pos.clone(),
+                memory.clone(),
+                memory_pos.clone(),
+                Some(pad.clone()),
+            );
         }
         self.action_head.forward(tgt)
     }
@@ -245,7 +265,8 @@ impl Act {
 
 impl Policy for Act {
     fn loss(&self, batch: &Batch) -> LossOutput {
-        let (mu, logvar) = self.posterior(&batch.observation, batch.actions.clone(), batch.action_valid.clone());
+        let (mu, logvar) =
+            self.posterior(&batch.observation, batch.actions.clone(), batch.action_valid.clone());
         let eps = Tensor::<2>::random(mu.shape(), Distribution::Normal(0.0, 1.0), &mu.device());
         let z = mu.clone() + (logvar.clone() * 0.5).exp() * eps;
         let pred = self.decode(&batch.observation, &batch.instruction, z);

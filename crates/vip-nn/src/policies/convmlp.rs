@@ -9,7 +9,7 @@ use burn::tensor::activation::relu;
 use crate::loss::masked_l1;
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig};
-use crate::tokens::{FlowEncoder, FlowEncoderConfig, pooled_flows};
+use crate::tokens::{pooled_flows, FlowEncoder, FlowEncoderConfig};
 
 /// ConvMLP configuration.
 #[derive(Config, Debug, PartialEq)]
@@ -44,7 +44,8 @@ impl ConvMlpConfig {
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> ConvMlp {
         let c = self.backbone.out_channels();
-        let input = self.io.cameras * c + c + 2 * self.cond_dim + self.io.history * self.io.proprio_dim;
+        let input =
+            self.io.cameras * c + c + 2 * self.cond_dim + self.io.history * self.io.proprio_dim;
         let mut mlp = Vec::new();
         let mut width = input;
         for _ in 0..self.hidden_layers {
@@ -95,7 +96,14 @@ impl ConvMlp {
         let cams = cams.clone().reshape([b, c * cams.dims()[1]]);
         let instr = self.backbone.pooled(ins.image.clone());
         let boxes = relu(self.box_embed.forward(ins.boxes.clone()));
-        let flows = pooled_flows(&self.flow_encoder, &ins.flows, &ins.flow_valid, b, self.cond_dim, &device);
+        let flows = pooled_flows(
+            &self.flow_encoder,
+            &ins.flows,
+            &ins.flow_valid,
+            b,
+            self.cond_dim,
+            &device,
+        );
         let [_, hist, pd] = obs.proprio.dims();
         let proprio = obs.proprio.clone().reshape([b, hist * pd]);
         let mut x = Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1);

@@ -11,13 +11,13 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
+use burn::tensor::Distribution;
 
 use crate::loss::masked_mse;
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig, SpatialSoftmax};
-use crate::tokens::{FlowEncoder, FlowEncoderConfig, pooled_flows};
+use crate::tokens::{pooled_flows, FlowEncoder, FlowEncoderConfig};
 use crate::unet1d::{Unet1d, Unet1dConfig};
 
 /// Diffusion Policy configuration.
@@ -72,18 +72,27 @@ impl DiffusionConfig {
     }
 
     fn unet(&self) -> Unet1dConfig {
-        let global = (self.io.cameras + 1) * 2 * self.keypoints + 2 * self.cond_dim + self.io.history * self.io.proprio_dim;
-        Unet1dConfig::new(self.io.action_dim, global).with_down_dims(self.down_dims.clone()).with_step_embed_dim(self.step_embed_dim)
+        let global = (self.io.cameras + 1) * 2 * self.keypoints
+            + 2 * self.cond_dim
+            + self.io.history * self.io.proprio_dim;
+        Unet1dConfig::new(self.io.action_dim, global)
+            .with_down_dims(self.down_dims.clone())
+            .with_step_embed_dim(self.step_embed_dim)
     }
 
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
         let m = self.unet().length_multiple();
         if self.down_dims.is_empty() || self.io.chunk % m != 0 {
-            return Err(crate::NnError::Config(format!("diffusion chunk {} must be a multiple of {m}", self.io.chunk)));
+            return Err(crate::NnError::Config(format!(
+                "diffusion chunk {} must be a multiple of {m}",
+                self.io.chunk
+            )));
         }
         if self.inference_steps == 0 || self.inference_steps > self.train_steps {
-            return Err(crate::NnError::Config("diffusion inference_steps must be in 1..=train_steps".into()));
+            return Err(crate::NnError::Config(
+                "diffusion inference_steps must be in 1..=train_steps".into(),
+            ));
         }
         Ok(())
     }
@@ -122,7 +131,8 @@ impl DiffusionConfig {
 
 /// ᾱ_t of the `squaredcos_cap_v2` schedule (betas capped at 0.999).
 pub fn squared_cosine_alphas_cumprod(steps: usize) -> Vec<f64> {
-    let f = |t: f64| ((t / steps as f64 + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+    let f =
+        |t: f64| ((t / steps as f64 + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
     let mut acc = 1.0;
     (0..steps)
         .map(|i| {
@@ -158,12 +168,24 @@ impl DiffusionNet {
     pub fn condition(&self, obs: &Observation, ins: &Instruction) -> Tensor<2> {
         let [b, c, ch, h, w] = obs.images.dims();
         let device = obs.images.device();
-        let cams = self.keypoints.forward(self.backbone.forward(obs.images.clone().reshape([b * c, ch, h, w])));
+        let cams = self.keypoints.forward(self.backbone.forward(obs.images.clone().reshape([
+            b * c,
+            ch,
+            h,
+            w,
+        ])));
         let k2 = cams.dims()[1];
         let cams = cams.reshape([b, c * k2]);
         let instr = self.keypoints.forward(self.backbone.forward(ins.image.clone()));
         let boxes = relu(self.box_embed.forward(ins.boxes.clone()));
-        let flows = pooled_flows(&self.flow_encoder, &ins.flows, &ins.flow_valid, b, self.cond_dim, &device);
+        let flows = pooled_flows(
+            &self.flow_encoder,
+            &ins.flows,
+            &ins.flow_valid,
+            b,
+            self.cond_dim,
+            &device,
+        );
         let [_, hist, pd] = obs.proprio.dims();
         let proprio = obs.proprio.clone().reshape([b, hist * pd]);
         Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1)
@@ -238,11 +260,20 @@ impl Diffusion {
 
     /// Initial DDIM noise x_T for a batch, `[batch, chunk, action_dim]`.
     pub fn initial_noise(&self, batch: usize, device: &Device) -> Tensor<3> {
-        Tensor::<3>::random([batch, self.chunk, self.action_dim], Distribution::Normal(0.0, 1.0), device)
+        Tensor::<3>::random(
+            [batch, self.chunk, self.action_dim],
+            Distribution::Normal(0.0, 1.0),
+            device,
+        )
     }
 
     /// What [`Policy::predict_chunk`] does, from a given x_T: DDIM with the EMA weights.
-    pub fn predict_with_noise(&self, obs: &Observation, ins: &Instruction, noise: Tensor<3>) -> Tensor<3> {
+    pub fn predict_with_noise(
+        &self,
+        obs: &Observation,
+        ins: &Instruction,
+        noise: Tensor<3>,
+    ) -> Tensor<3> {
         self.sample(&self.ema, obs, ins, noise)
     }
 
@@ -250,7 +281,13 @@ impl Diffusion {
     ///
     /// # Shapes
     /// - `noise`: `[batch, chunk, action_dim]`; returns the same shape
-    pub fn sample(&self, net: &DiffusionNet, obs: &Observation, ins: &Instruction, noise: Tensor<3>) -> Tensor<3> {
+    pub fn sample(
+        &self,
+        net: &DiffusionNet,
+        obs: &Observation,
+        ins: &Instruction,
+        noise: Tensor<3>,
+    ) -> Tensor<3> {
         let b = obs.images.dims()[0];
         let cond = net.condition(obs, ins);
         let mut x = noise;
@@ -276,20 +313,23 @@ impl Policy for Diffusion {
         let [b, t, a] = batch.actions.dims();
         let device = batch.actions.device();
         let n = self.alphas_cumprod.len();
-        let steps: Vec<usize> = Tensor::<1>::random([b], Distribution::Uniform(0.0, n as f64), &device)
-            .into_data()
-            .convert::<f32>()
-            .try_to_vec::<f32>()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|s| (s as usize).min(n - 1))
-            .collect();
+        let steps: Vec<usize> =
+            Tensor::<1>::random([b], Distribution::Uniform(0.0, n as f64), &device)
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .unwrap_or_default()
+                .into_iter()
+                .map(|s| (s as usize).min(n - 1))
+                .collect();
         let coef = |f: fn(f64) -> f64| {
             let v: Vec<f32> = steps.iter().map(|&s| f(self.alphas_cumprod[s]) as f32).collect();
-            Tensor::<3>::from_data(TensorData::new(v, [b, 1, 1]), &device).cast(batch.actions.dtype())
+            Tensor::<3>::from_data(TensorData::new(v, [b, 1, 1]), &device)
+                .cast(batch.actions.dtype())
         };
         let noise = Tensor::<3>::random([b, t, a], Distribution::Normal(0.0, 1.0), &device);
-        let noisy = batch.actions.clone() * coef(|x| x.sqrt()) + noise.clone() * coef(|x| (1.0 - x).sqrt());
+        let noisy =
+            batch.actions.clone() * coef(|x| x.sqrt()) + noise.clone() * coef(|x| (1.0 - x).sqrt());
         let cond = self.net.condition(&batch.observation, &batch.instruction);
         let steps_f: Vec<f32> = steps.iter().map(|&s| s as f32).collect();
         let pred = self.net.unet.forward(noisy, &steps_f, cond);

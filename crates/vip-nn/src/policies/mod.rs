@@ -31,7 +31,17 @@ pub enum PolicyConfig {
 }
 
 /// Names of the presets shipped under `configs/` (`configs/<name>.toml`).
-pub const PRESETS: &[&str] = &["virt-tiny", "virt-small", "virt-s14", "act", "act-tiny", "diffusion", "diffusion-tiny", "convmlp", "convmlp-tiny"];
+pub const PRESETS: &[&str] = &[
+    "virt-tiny",
+    "virt-small",
+    "virt-s14",
+    "act",
+    "act-tiny",
+    "diffusion",
+    "diffusion-tiny",
+    "convmlp",
+    "convmlp-tiny",
+];
 
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
@@ -166,7 +176,11 @@ impl Policy for AnyPolicy {
         with_policy!(self, p => p.predict(observation, instruction))
     }
 
-    fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
+    fn predict_sigma(
+        &self,
+        observation: &Observation,
+        instruction: &Instruction,
+    ) -> Option<Tensor<2>> {
         with_policy!(self, p => p.predict_sigma(observation, instruction))
     }
 

@@ -12,9 +12,9 @@ use burn::nn::loss::CrossEntropyLossConfig;
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use crate::loss::{LOG_SIGMA_CLAMP, laplace_nll, masked_l1};
+use crate::loss::{laplace_nll, masked_l1, LOG_SIGMA_CLAMP};
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo, Prediction};
-use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind, pixel_keep_mask};
+use crate::tokens::{pixel_keep_mask, BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind};
 use crate::transformer::{DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
 
@@ -93,7 +93,13 @@ impl VirtConfig {
     /// move_box fine-tuning reached the container in 25 of 40 episodes; without, in 37).
     pub fn small() -> Self {
         Self::new(VitConfig::new(64, 2, 4).with_pretrain_image_size(56))
-            .with_io(PolicyIo::tiny().with_image_height(42).with_image_width(56).with_chunk(16).with_history(1))
+            .with_io(
+                PolicyIo::tiny()
+                    .with_image_height(42)
+                    .with_image_width(56)
+                    .with_chunk(16)
+                    .with_history(1),
+            )
             .with_d_model(96)
             .with_n_heads(4)
             .with_d_ffn(256)
@@ -108,11 +114,20 @@ impl VirtConfig {
     pub fn validate(&self) -> crate::Result<()> {
         self.encoder.validate()?;
         let p = self.encoder.patch_size;
-        if self.io.image_height < p || self.io.image_width < p || self.io.instruction_height < p || self.io.instruction_width < p {
-            return Err(crate::NnError::Config(format!("VIRT images must be at least one {p}px patch")));
+        if self.io.image_height < p
+            || self.io.image_width < p
+            || self.io.instruction_height < p
+            || self.io.instruction_width < p
+        {
+            return Err(crate::NnError::Config(format!(
+                "VIRT images must be at least one {p}px patch"
+            )));
         }
         if self.d_model % self.n_heads != 0 {
-            return Err(crate::NnError::Config(format!("d_model {} not divisible by n_heads {}", self.d_model, self.n_heads)));
+            return Err(crate::NnError::Config(format!(
+                "d_model {} not divisible by n_heads {}",
+                self.d_model, self.n_heads
+            )));
         }
         Ok(())
     }
@@ -123,7 +138,8 @@ impl VirtConfig {
         let (gh, gw) = self.encoder.grid_for(self.io.image_height, self.io.image_width);
         let (ih, iw) = self.encoder.grid_for(self.io.instruction_height, self.io.instruction_width);
         let small = Initializer::Normal { mean: 0.0, std: 0.02 };
-        let layer = TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
+        let layer =
+            TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
         Virt {
             encoder: self.encoder.init(device),
             input_proj: LinearConfig::new(self.encoder.embed_dim, d).init(device),
@@ -186,7 +202,8 @@ pub(crate) fn mask_index(k: PixelMaskKind) -> usize {
 }
 
 pub(crate) fn mask_kind(i: usize) -> PixelMaskKind {
-    [PixelMaskKind::None, PixelMaskKind::Grid, PixelMaskKind::Random, PixelMaskKind::Patch][i.min(3)]
+    [PixelMaskKind::None, PixelMaskKind::Grid, PixelMaskKind::Random, PixelMaskKind::Patch]
+        [i.min(3)]
 }
 
 /// VIRT. Build with [`VirtConfig::init`].
@@ -248,7 +265,12 @@ impl Virt {
     ///
     /// # Shapes
     /// - returns `[batch, tokens, d]`, `[batch, tokens, d]`, `[batch, tokens]` (true = padding)
-    pub fn memory(&self, obs: &Observation, ins: &Instruction, keep: Option<Tensor<4>>) -> (Tensor<3>, Tensor<3>, Tensor<2, Bool>) {
+    pub fn memory(
+        &self,
+        obs: &Observation,
+        ins: &Instruction,
+        keep: Option<Tensor<4>>,
+    ) -> (Tensor<3>, Tensor<3>, Tensor<2, Bool>) {
         let [b, c, ch, h, w] = obs.images.dims();
         let device = obs.images.device();
         let mut images = obs.images.clone().reshape([b * c, ch, h, w]);
@@ -260,12 +282,13 @@ impl Virt {
         let cam = cam.reshape([b, c * n, d]);
         let cam_pos = (self.camera_pos.val().unsqueeze_dim::<3>(0) // [1, n, d]
             + self.camera_embed.val().unsqueeze_dim::<3>(1)) // [c, 1, d]
-            .reshape([1, c * n, d])
+        .reshape([1, c * n, d])
             + self.type_token(TYPE_CAMERA);
 
         let ins_tokens = self.input_proj.forward(self.encoder.forward(ins.image.clone()));
         let [_, ni, _] = ins_tokens.dims();
-        let ins_pos = self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);
+        let ins_pos =
+            self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);
         let box_token = self.box_embed.forward(ins.boxes.clone());
         let box_pos = self.type_token(TYPE_BOX);
 
@@ -282,7 +305,8 @@ impl Virt {
         ];
         let fixed = c * n + ni + 1 + hist;
         let mut pad = vec![Tensor::<2, Bool>::full([b, fixed], false, &device)];
-        if let Some((flow_tokens, flow_pad)) = self.flow_encoder.tokens(&ins.flows, &ins.flow_valid) {
+        if let Some((flow_tokens, flow_pad)) = self.flow_encoder.tokens(&ins.flows, &ins.flow_valid)
+        {
             let nf = flow_tokens.dims()[1];
             tokens.push(flow_tokens);
             pos.push(self.type_token(TYPE_FLOW).expand([b, nf, d]));
@@ -296,7 +320,12 @@ impl Virt {
     /// # Shapes
     /// - see [`Observation`] and [`Instruction`]; `keep`: optional `[batch * cameras, 1, H, W]`
     ///   pixel keep-mask for the camera images.
-    pub fn forward(&self, obs: &Observation, ins: &Instruction, keep: Option<Tensor<4>>) -> VirtOutput {
+    pub fn forward(
+        &self,
+        obs: &Observation,
+        ins: &Instruction,
+        keep: Option<Tensor<4>>,
+    ) -> VirtOutput {
         let (memory, memory_pos, pad) = self.memory(obs, ins, keep);
         let [b, _, d] = memory.dims();
         let t = self.query_embed.dims()[0];
@@ -305,7 +334,13 @@ impl Virt {
         let mut out = VirtOutput { actions: vec![], log_sigma: vec![], stage_logits: None };
         let mut last = None;
         for layer in &self.decoder {
-            tgt = layer.forward(tgt, query_pos.clone(), memory.clone(), memory_pos.clone(), Some(pad.clone()));
+            tgt = layer.forward(
+                tgt,
+                query_pos.clone(),
+                memory.clone(),
+                memory_pos.clone(),
+                Some(pad.clone()),
+            );
             let h = self.decoder_norm.forward(tgt.clone());
             out.actions.push(self.action_head.forward(h.clone()));
             let ls = self.log_sigma_head.forward(h.clone()).squeeze_dim::<2>(2);
@@ -322,7 +357,15 @@ impl Virt {
     pub fn training_mask(&self, obs: &Observation) -> Option<Tensor<4>> {
         let [b, c, _, h, w] = obs.images.dims();
         let s = &self.shapes;
-        pixel_keep_mask(mask_kind(s.pixel_mask), s.pixel_mask_ratio, s.grid_mask_cell, b * c, h, w, &obs.images.device())
+        pixel_keep_mask(
+            mask_kind(s.pixel_mask),
+            s.pixel_mask_ratio,
+            s.grid_mask_cell,
+            b * c,
+            h,
+            w,
+            &obs.images.device(),
+        )
     }
 
     /// Stage logits for choosing the next crop online, `[batch, stages]`.
@@ -333,7 +376,11 @@ impl Virt {
 
 impl Policy for Virt {
     fn loss(&self, batch: &Batch) -> LossOutput {
-        let out = self.forward(&batch.observation, &batch.instruction, self.training_mask(&batch.observation));
+        let out = self.forward(
+            &batch.observation,
+            &batch.instruction,
+            self.training_mask(&batch.observation),
+        );
         let valid = batch.action_valid.clone();
         let mut total: Option<Tensor<1>> = None;
         for (a, ls) in out.actions.iter().zip(&out.log_sigma) {
@@ -352,7 +399,8 @@ impl Policy for Virt {
         let mut total = total.expect("at least one decoder layer");
         let mut parts = vec![("l1", l1)];
         if let (Some(logits), Some(stage)) = (out.stage_logits, &batch.stage) {
-            let ce = CrossEntropyLossConfig::new().init(&logits.device()).forward(logits, stage.clone());
+            let ce =
+                CrossEntropyLossConfig::new().init(&logits.device()).forward(logits, stage.clone());
             total = total + ce.clone() * self.shapes.stage_weight;
             parts.push(("stage", ce.detach()));
         }
@@ -361,7 +409,10 @@ impl Policy for Virt {
     }
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
-        self.forward(observation, instruction, None).actions.pop().expect("at least one decoder layer")
+        self.forward(observation, instruction, None)
+            .actions
+            .pop()
+            .expect("at least one decoder layer")
     }
 
     fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
@@ -374,9 +425,13 @@ impl Policy for Virt {
         }
     }
 
-    fn predict_sigma(&self, observation: &Observation, instruction: &Instruction) -> Option<Tensor<2>> {
-        self.shapes
-            .use_uncertainty
-            .then(|| self.forward(observation, instruction, None).log_sigma.pop().expect("layer").exp())
+    fn predict_sigma(
+        &self,
+        observation: &Observation,
+        instruction: &Instruction,
+    ) -> Option<Tensor<2>> {
+        self.shapes.use_uncertainty.then(|| {
+            self.forward(observation, instruction, None).log_sigma.pop().expect("layer").exp()
+        })
     }
 }

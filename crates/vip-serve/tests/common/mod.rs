@@ -87,10 +87,17 @@ impl PolicyBackend for Recording {
 pub fn assert_close(a: &RunnerOutput, b: &RunnerOutput) {
     assert_eq!(a.actions.len(), b.actions.len());
     for (x, y) in a.actions.iter().zip(&b.actions) {
-        assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "actions differ: {:?} vs {:?}", a.actions, b.actions);
+        assert!(
+            (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+            "actions differ: {:?} vs {:?}",
+            a.actions,
+            b.actions
+        );
     }
     match (&a.sigma, &b.sigma) {
-        (Some(s), Some(t)) => s.iter().zip(t).for_each(|(x, y)| assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()))),
+        (Some(s), Some(t)) => {
+            s.iter().zip(t).for_each(|(x, y)| assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs())))
+        }
         (None, None) => {}
         _ => panic!("sigma present on one side only"),
     }

@@ -10,7 +10,7 @@ use burn::prelude::*;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use vip_nn::policies::PolicyConfig;
-use vip_nn::policy::{Batch, Policy, adamw, train_step};
+use vip_nn::policy::{adamw, train_step, Batch, Policy};
 
 /// Arguments of `vip bench`.
 #[derive(Args, Debug)]
@@ -51,7 +51,6 @@ struct ModelArgs {
     json: bool,
 }
 
-
 /// What `vip bench model --json` prints.
 #[derive(Serialize, Debug)]
 struct ModelReport {
@@ -76,9 +75,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 }
 
-
 /// Applies `--cameras` / `--size` to the preset.
-fn override_shapes(config: &mut PolicyConfig, cameras: Option<usize>, size: Option<(usize, usize)>) {
+fn override_shapes(
+    config: &mut PolicyConfig,
+    cameras: Option<usize>,
+    size: Option<(usize, usize)>,
+) {
     let io = config.io_mut();
     if let Some(n) = cameras {
         io.cameras = n;

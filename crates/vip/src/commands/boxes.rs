@@ -58,18 +58,32 @@ pub fn run(a: BoxesArgs) -> Result<()> {
     if !(0.0..=1.0).contains(&a.confidence) || !(0.0..=1.0).contains(&a.iou) {
         bail!("--confidence and --iou must be in [0, 1]");
     }
-    let ds = LeRobotDataset::open(&a.dataset).with_context(|| format!("opening {}", a.dataset.display()))?;
+    let ds = LeRobotDataset::open(&a.dataset)
+        .with_context(|| format!("opening {}", a.dataset.display()))?;
     let all: Vec<String> = ds.info.features.cameras().map(|(n, _)| n.to_string()).collect();
     let cameras: Vec<String> = if a.cameras.is_empty() {
         all.clone()
     } else {
-        a.cameras.iter().map(|c| ds.resolve_camera(c).with_context(|| format!("camera `{c}` is not in the dataset (it has {all:?})"))).collect::<Result<_>>()?
+        a.cameras
+            .iter()
+            .map(|c| {
+                ds.resolve_camera(c)
+                    .with_context(|| format!("camera `{c}` is not in the dataset (it has {all:?})"))
+            })
+            .collect::<Result<_>>()?
     };
     let config = DetectorConfig { layout: a.layout, confidence: a.confidence, iou: a.iou };
     let mut detector = load(PathBuf::from(model), config, a.input_size)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar((ds.num_frames() * cameras.len()) as u64, "boxes");
-    let records = vip_train::detect::detect_dataset(&ds, &cameras, &a.classes, &a.stage_key, detector.as_mut(), &mut |done, _| bar.set_position(done as u64))?;
+    let records = vip_train::detect::detect_dataset(
+        &ds,
+        &cameras,
+        &a.classes,
+        &a.stage_key,
+        detector.as_mut(),
+        &mut |done, _| bar.set_position(done as u64),
+    )?;
     bar.finish_and_clear();
     write_box_file(&a.out, &records)?;
     let frames = ds.num_frames() * cameras.len();
@@ -87,12 +101,20 @@ pub fn run(a: BoxesArgs) -> Result<()> {
 }
 
 #[cfg(feature = "onnx")]
-fn load(model: PathBuf, config: DetectorConfig, input_size: Option<(usize, usize)>) -> Result<Box<dyn vip_train::detect::Detector>> {
+fn load(
+    model: PathBuf,
+    config: DetectorConfig,
+    input_size: Option<(usize, usize)>,
+) -> Result<Box<dyn vip_train::detect::Detector>> {
     let lib = vip_flow::onnx::default_library();
     Ok(Box::new(vip_train::detect::OnnxDetector::load(&lib, &model, config, input_size)?))
 }
 
 #[cfg(not(feature = "onnx"))]
-fn load(_model: PathBuf, _config: DetectorConfig, _input_size: Option<(usize, usize)>) -> Result<Box<dyn vip_train::detect::Detector>> {
+fn load(
+    _model: PathBuf,
+    _config: DetectorConfig,
+    _input_size: Option<(usize, usize)>,
+) -> Result<Box<dyn vip_train::detect::Detector>> {
     bail!("--detector onnx:PATH needs a build with the `onnx` feature: `make setup-onnx && cargo build --release -p vip --features onnx`")
 }

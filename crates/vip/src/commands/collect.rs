@@ -81,7 +81,11 @@ pub fn run(a: CollectArgs) -> Result<()> {
             summary.episodes,
             summary.frames,
             summary.seconds,
-            if summary.failed_seeds.is_empty() { String::new() } else { format!("; expert failed on seeds {:?} (skipped)", summary.failed_seeds) }
+            if summary.failed_seeds.is_empty() {
+                String::new()
+            } else {
+                format!("; expert failed on seeds {:?} (skipped)", summary.failed_seeds)
+            }
         );
     }
     Ok(())

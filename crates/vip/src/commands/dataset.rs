@@ -95,7 +95,8 @@ struct InfoReport {
 
 fn info(a: InfoArgs) -> Result<()> {
     let ds = LeRobotDataset::open(&a.dir)?;
-    let files: std::collections::BTreeSet<_> = ds.episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
+    let files: std::collections::BTreeSet<_> =
+        ds.episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
     let r = InfoReport {
         dataset: a.dir.display().to_string(),
         codebase_version: ds.info.codebase_version.clone(),
@@ -104,8 +105,22 @@ fn info(a: InfoArgs) -> Result<()> {
         episodes: ds.episodes.len(),
         frames: ds.num_frames(),
         tasks: ds.tasks.clone(),
-        cameras: ds.info.features.cameras().map(|(n, f)| format!("{n} ({}, {}x{})", f.dtype, f.shape[1], f.shape[0])).collect(),
-        features: ds.info.features.iter().map(|(n, f)| FeatureLine { name: n.into(), dtype: f.dtype.clone(), shape: f.shape.clone() }).collect(),
+        cameras: ds
+            .info
+            .features
+            .cameras()
+            .map(|(n, f)| format!("{n} ({}, {}x{})", f.dtype, f.shape[1], f.shape[0]))
+            .collect(),
+        features: ds
+            .info
+            .features
+            .iter()
+            .map(|(n, f)| FeatureLine {
+                name: n.into(),
+                dtype: f.dtype.clone(),
+                shape: f.shape.clone(),
+            })
+            .collect(),
         data_files: files.len(),
         droid: vip_data::droid::is_droid(&ds.info),
     };
@@ -113,8 +128,20 @@ fn info(a: InfoArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
         return Ok(());
     }
-    println!("{} (LeRobot {}, robot {})", r.dataset, r.codebase_version, r.robot_type.as_deref().unwrap_or("?"));
-    println!("{} episodes, {} frames at {} fps ({:.1} min), {} data file(s)", r.episodes, r.frames, r.fps, r.frames as f64 / r.fps as f64 / 60.0, r.data_files);
+    println!(
+        "{} (LeRobot {}, robot {})",
+        r.dataset,
+        r.codebase_version,
+        r.robot_type.as_deref().unwrap_or("?")
+    );
+    println!(
+        "{} episodes, {} frames at {} fps ({:.1} min), {} data file(s)",
+        r.episodes,
+        r.frames,
+        r.fps,
+        r.frames as f64 / r.fps as f64 / 60.0,
+        r.data_files
+    );
     println!("tasks ({}):", r.tasks.len());
     for t in r.tasks.iter().take(10) {
         println!("  {t}");
@@ -132,7 +159,10 @@ fn info(a: InfoArgs) -> Result<()> {
 fn check(a: InfoArgs) -> Result<()> {
     let problems = vip_data::check::check(&a.dir);
     if a.json {
-        println!("{}", serde_json::json!({"dataset": a.dir.display().to_string(), "valid": problems.is_empty(), "problems": problems}));
+        println!(
+            "{}",
+            serde_json::json!({"dataset": a.dir.display().to_string(), "valid": problems.is_empty(), "problems": problems})
+        );
     } else if problems.is_empty() {
         println!("{}: valid", a.dir.display());
     } else {
@@ -184,7 +214,8 @@ fn bench(a: BenchArgs) -> Result<()> {
     window.state_keys.retain(|k| ds.vector(k).is_some());
     let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers).max(1);
     let rows: Vec<usize> = (0..ds.num_frames()).collect();
-    let cfg = LoaderConfig { batch_size: a.batch, workers, prefetch: 2, seed: 0, future_frames: true };
+    let cfg =
+        LoaderConfig { batch_size: a.batch, workers, prefetch: 2, seed: 0, future_frames: true };
     let mut loader = BatchLoader::new(ds.clone(), frames.clone(), window, rows, cfg)?;
     let _ = loader.next(); // warm-up
     let t = Instant::now();

@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use vip_eval::eval::{evaluate, markdown, write_report, EvalConfig, GripperMode, DEFAULT_EVAL_SEED};
+use vip_eval::eval::{
+    evaluate, markdown, write_report, EvalConfig, GripperMode, DEFAULT_EVAL_SEED,
+};
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::{PolicyBackend, PolicyRunner};
 use vip_sim::perturb::Perturbation;
@@ -74,15 +76,23 @@ pub struct EvalArgs {
 /// Runs `vip eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let path = resolve_checkpoint(&a.checkpoint)?;
-    let runner = PolicyRunner::load(&path, &burn::prelude::Device::flex()).with_context(|| format!("loading {}", path.display()))?;
+    let runner = PolicyRunner::load(&path, &burn::prelude::Device::flex())
+        .with_context(|| format!("loading {}", path.display()))?;
     let task = match a.task {
         Some(t) => t,
         None => {
-            let name = runner.spec().task.clone().context("the checkpoint does not name its task: pass --task")?;
+            let name = runner
+                .spec()
+                .task
+                .clone()
+                .context("the checkpoint does not name its task: pass --task")?;
             name.parse::<TaskKind>()?
         }
     };
-    let out = a.out.clone().unwrap_or_else(|| path.parent().unwrap_or(&path).join(format!("eval-{}", task.name())));
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| path.parent().unwrap_or(&path).join(format!("eval-{}", task.name())));
     let mut cfg = EvalConfig::new(task, a.episodes);
     cfg.seed = a.seed;
     cfg.instruction = a.instruction;

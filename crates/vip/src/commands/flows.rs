@@ -117,8 +117,12 @@ pub fn run(args: FlowsArgs) -> Result<()> {
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize)> {
-    let (i, n) = s.split_once('/').with_context(|| format!("--shard '{s}': expected I/N, e.g. 0/4"))?;
-    let (i, n): (usize, usize) = (i.trim().parse().with_context(|| format!("--shard '{s}'"))?, n.trim().parse().with_context(|| format!("--shard '{s}'"))?);
+    let (i, n) =
+        s.split_once('/').with_context(|| format!("--shard '{s}': expected I/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (
+        i.trim().parse().with_context(|| format!("--shard '{s}'"))?,
+        n.trim().parse().with_context(|| format!("--shard '{s}'"))?,
+    );
     if n == 0 || i >= n {
         bail!("--shard {s}: expected I/N with 0 <= I < N");
     }
@@ -126,14 +130,22 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 }
 
 /// Makes a tracker by name on the calling thread.
-fn tracker_factory(name: &str, ds: &Arc<LeRobotDataset>, cameras: &[String], w: usize, h: usize) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+fn tracker_factory(
+    name: &str,
+    ds: &Arc<LeRobotDataset>,
+    cameras: &[String],
+    w: usize,
+    h: usize,
+) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
     match name {
         "klt" => Ok(Box::new(|| Ok(Box::new(KltTracker::default()) as Box<dyn Tracker>))),
         "sim" => {
             let (ds, cameras) = (ds.clone(), cameras.to_vec());
             // Fail early, on this thread, with the reason.
             SimTracker::new(ds.clone(), &cameras, w, h)?;
-            Ok(Box::new(move || Ok(Box::new(SimTracker::new(ds.clone(), &cameras, w, h)?) as Box<dyn Tracker>)))
+            Ok(Box::new(move || {
+                Ok(Box::new(SimTracker::new(ds.clone(), &cameras, w, h)?) as Box<dyn Tracker>)
+            }))
         }
         other if other.starts_with("onnx:") => {
             let path = PathBuf::from(&other[5..]);
@@ -147,14 +159,20 @@ fn tracker_factory(name: &str, ds: &Arc<LeRobotDataset>, cameras: &[String], w: 
 }
 
 #[cfg(feature = "onnx")]
-fn onnx_factory(model: PathBuf) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+fn onnx_factory(
+    model: PathBuf,
+) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
     let lib = vip_flow::onnx::default_library();
     vip_flow::onnx::OnnxTracker::load(&lib, &model)?; // check the model once, with a clear error
-    Ok(Box::new(move || Ok(Box::new(vip_flow::onnx::OnnxTracker::load(&lib, &model)?) as Box<dyn Tracker>)))
+    Ok(Box::new(move || {
+        Ok(Box::new(vip_flow::onnx::OnnxTracker::load(&lib, &model)?) as Box<dyn Tracker>)
+    }))
 }
 
 #[cfg(not(feature = "onnx"))]
-fn onnx_factory(_model: PathBuf) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+fn onnx_factory(
+    _model: PathBuf,
+) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
     bail!("--tracker onnx:PATH needs a build with the `onnx` feature: `make setup-onnx && cargo build --release -p vip --features onnx`")
 }
 
@@ -168,7 +186,15 @@ fn dataset_cameras(ds: &LeRobotDataset, wanted: &[String]) -> Result<(Vec<String
     } else {
         wanted
             .iter()
-            .map(|c| ds.resolve_camera(c).with_context(|| format!("camera '{c}' is not in {}: it has {}", ds.root.display(), all.join(", "))))
+            .map(|c| {
+                ds.resolve_camera(c).with_context(|| {
+                    format!(
+                        "camera '{c}' is not in {}: it has {}",
+                        ds.root.display(),
+                        all.join(", ")
+                    )
+                })
+            })
             .collect::<Result<Vec<_>>>()?
     };
     let spec = ds.info.features.get(&cams[0]).expect("camera");
@@ -176,19 +202,28 @@ fn dataset_cameras(ds: &LeRobotDataset, wanted: &[String]) -> Result<(Vec<String
 }
 
 fn extract(a: ExtractArgs) -> Result<()> {
-    let Some(dir) = a.dataset else { bail!("--dataset DIR is required (or use `vip flows viz|bench`)") };
+    let Some(dir) = a.dataset else {
+        bail!("--dataset DIR is required (or use `vip flows viz|bench`)")
+    };
     let shard = parse_shard(&a.shard)?;
     let ds = Arc::new(LeRobotDataset::open(&dir)?);
     let (cameras, w, h) = dataset_cameras(&ds, &a.cameras)?;
-    let cfg = FlowConfig { future_offset: a.future, budget: a.budget, grid: a.grid, clip_stride: a.stride, ..FlowConfig::default() };
+    let cfg = FlowConfig {
+        future_offset: a.future,
+        budget: a.budget,
+        grid: a.grid,
+        clip_stride: a.stride,
+        ..FlowConfig::default()
+    };
     let make = tracker_factory(&a.tracker, &ds, &cameras, w, h)?;
     let frames = Arc::new(FrameStore::build(&ds, &cameras, w, h, None)?);
     let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
     let bar = progress_bar(0, &format!("flows {}", a.tracker));
-    let summary = extract_dataset(ds, frames, &a.tracker, &cfg, shard, workers, &*make, &|done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    })?;
+    let summary =
+        extract_dataset(ds, frames, &a.tracker, &cfg, shard, workers, &*make, &|done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        })?;
     bar.finish_and_clear();
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);
@@ -215,13 +250,26 @@ fn viz(a: VizArgs) -> Result<()> {
     }
     let ds = LeRobotDataset::open(&a.dataset)?;
     let side = FlowSidecar::open(&a.dataset)?;
-    let e = ds.episodes.iter().position(|e| e.episode_index == a.episode).with_context(|| format!("episode {} is not in {}", a.episode, a.dataset.display()))?;
+    let e = ds
+        .episodes
+        .iter()
+        .position(|e| e.episode_index == a.episode)
+        .with_context(|| format!("episode {} is not in {}", a.episode, a.dataset.display()))?;
     let ep = &ds.episodes[e];
     let (w, h) = (side.meta.width, side.meta.height);
     let frames = FrameStore::build(&ds, &side.meta.cameras, w, h, None)?;
-    let starts: Vec<usize> = side.clips.keys().filter(|(r, c)| *c == 0 && *r >= ep.from_index && *r < ep.to_index).map(|(r, _)| *r).collect();
+    let starts: Vec<usize> = side
+        .clips
+        .keys()
+        .filter(|(r, c)| *c == 0 && *r >= ep.from_index && *r < ep.to_index)
+        .map(|(r, _)| *r)
+        .collect();
     if starts.is_empty() {
-        bail!("episode {} has no flows yet: run `vip flows --dataset {}`", a.episode, a.dataset.display());
+        bail!(
+            "episode {} has no flows yet: run `vip flows --dataset {}`",
+            a.episode,
+            a.dataset.display()
+        );
     }
     let s = a.scale.max(1);
     let render = |row: usize| -> RgbImage {
@@ -229,7 +277,8 @@ fn viz(a: VizArgs) -> Result<()> {
         let mut sheet = RgbImage::new(n * w * s + (n - 1) * 2, h * s);
         sheet.data.fill(255);
         for cam in 0..n {
-            let mut img = RgbImage { width: w, height: h, data: frames.frame(cam, row).to_vec() }.upscale(s);
+            let mut img =
+                RgbImage { width: w, height: h, data: frames.frame(cam, row).to_vec() }.upscale(s);
             if let Some(f) = side.clips.get(&(row, cam)) {
                 draw_flows(&mut img, f, side.meta.config.time_samples, s as f32);
             }
@@ -238,9 +287,21 @@ fn viz(a: VizArgs) -> Result<()> {
         sheet
     };
     if ext == "png" {
-        let row = starts.iter().copied().find(|r| (0..side.meta.cameras.len()).any(|c| side.clips.get(&(*r, c)).is_some_and(|f| f.usable))).unwrap_or(starts[0]);
+        let row = starts
+            .iter()
+            .copied()
+            .find(|r| {
+                (0..side.meta.cameras.len())
+                    .any(|c| side.clips.get(&(*r, c)).is_some_and(|f| f.usable))
+            })
+            .unwrap_or(starts[0]);
         render(row).save_png(&a.out)?;
-        println!("{}: episode {} frame {} with its flows", a.out.display(), a.episode, row - ep.from_index);
+        println!(
+            "{}: episode {} frame {} with its flows",
+            a.out.display(),
+            a.episode,
+            row - ep.from_index
+        );
     } else {
         let first = render(starts[0]);
         let mut wr = Mp4Writer::create(&a.out, first.width, first.height, 5.0)?;
@@ -300,7 +361,12 @@ fn bench(a: FlowBenchArgs) -> Result<()> {
             clips += extract_episode(&ds, &frames, tracker.as_mut(), &cfg, e)?.len();
         }
         let secs = t.elapsed().as_secs_f64();
-        results.push(TrackerBench { tracker: name.into(), clips, seconds: secs, clips_per_s_per_core: clips as f64 / secs });
+        results.push(TrackerBench {
+            tracker: name.into(),
+            clips,
+            seconds: secs,
+            clips_per_s_per_core: clips as f64 / secs,
+        });
     }
     let agreement = if ds.vector("sim.object_poses").is_some() {
         let mut klt = KltTracker::default();

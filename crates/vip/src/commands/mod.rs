@@ -23,9 +23,11 @@ pub fn one_line(err: &anyhow::Error) -> String {
 pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed} < {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed} < {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_prefix(what.to_string());
     bar
@@ -34,7 +36,13 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
 /// Parses `WIDTHxHEIGHT` (both positive) for clap.
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT (positive integers)"));
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT (positive integers)"))
+    };
     Ok((parse(w)?, parse(h)?))
 }
 
@@ -46,7 +54,11 @@ pub fn load_preset(name: &str) -> anyhow::Result<vip_nn::policies::PolicyConfig>
     }
     let path = std::path::PathBuf::from(name);
     if path.exists() {
-        return vip_nn::policies::PolicyConfig::from_file(&path).with_context(|| format!("reading preset {}", path.display()));
+        return vip_nn::policies::PolicyConfig::from_file(&path)
+            .with_context(|| format!("reading preset {}", path.display()));
     }
-    anyhow::bail!("unknown preset `{name}` (known: {}; or give a TOML file)", vip_nn::policies::PRESETS.join(", "))
+    anyhow::bail!(
+        "unknown preset `{name}` (known: {}; or give a TOML file)",
+        vip_nn::policies::PRESETS.join(", ")
+    )
 }

@@ -9,8 +9,8 @@ use burn::prelude::*;
 use clap::{Args, Subcommand};
 use vip_nn::checkpoint::{self, DataSpec, InstructionMode, NormStats};
 use vip_nn::import::{self, RawTensor, TensorMap, VitFormat};
-use vip_nn::preprocess::DEFAULT_CROP_EXPAND;
 use vip_nn::policy::{normalize_rgb, resize_bilinear_rgb};
+use vip_nn::preprocess::DEFAULT_CROP_EXPAND;
 
 /// Arguments of `vip nn`.
 #[derive(Args, Debug)]
@@ -84,7 +84,8 @@ pub fn run(args: NnArgs) -> Result<()> {
 /// Reads a PNG as interleaved RGB bytes, `(rgb, width, height)`.
 fn read_png_rgb(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
     let bytes = std::fs::read(path).with_context(|| format!("opening {}", path.display()))?;
-    vip_data::arrow_io::decode_png(&bytes).map_err(|e| anyhow::anyhow!("{}: not a readable PNG ({e})", path.display()))
+    vip_data::arrow_io::decode_png(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a readable PNG ({e})", path.display()))
 }
 
 fn features(a: FeaturesArgs) -> Result<()> {
@@ -112,7 +113,11 @@ fn features(a: FeaturesArgs) -> Result<()> {
     vit.check_input(&input.dims())?;
     let tokens = vit.forward(input);
     let shape = tokens.dims().to_vec();
-    let data = tokens.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let data = tokens
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let mut out = TensorMap::new();
     out.insert("tokens".to_string(), RawTensor { shape: shape.clone(), data });
     import::write_safetensors(&a.out, &out, Default::default())?;
@@ -124,17 +129,26 @@ fn features(a: FeaturesArgs) -> Result<()> {
 const SIM_CAMERAS: [&str; 4] = ["front", "left", "right", "hand"];
 
 fn init(a: InitArgs) -> Result<()> {
-    let config = vip_nn::policies::preset(&a.preset)
-        .with_context(|| format!("unknown preset `{}` (known: {})", a.preset, vip_nn::policies::PRESETS.join(", ")))?;
+    let config = vip_nn::policies::preset(&a.preset).with_context(|| {
+        format!("unknown preset `{}` (known: {})", a.preset, vip_nn::policies::PRESETS.join(", "))
+    })?;
     if a.out.exists() {
         bail!("{} exists; choose another --out or remove it", a.out.display());
     }
     let io = config.io().clone();
     if io.cameras > SIM_CAMERAS.len() {
-        bail!("preset `{}` takes {} cameras; the simulator has {}", a.preset, io.cameras, SIM_CAMERAS.len());
+        bail!(
+            "preset `{}` takes {} cameras; the simulator has {}",
+            a.preset,
+            io.cameras,
+            SIM_CAMERAS.len()
+        );
     }
     let spec = DataSpec {
-        cameras: SIM_CAMERAS[..io.cameras].iter().map(|c| format!("observation.images.{c}")).collect(),
+        cameras: SIM_CAMERAS[..io.cameras]
+            .iter()
+            .map(|c| format!("observation.images.{c}"))
+            .collect(),
         state_keys: vec!["observation.state".into()],
         action_key: "action".into(),
         fps: vip_sim::env::CONTROL_HZ,

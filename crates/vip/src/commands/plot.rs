@@ -22,7 +22,11 @@ pub struct PlotArgs {
 /// Runs `vip plot`.
 pub fn run(a: PlotArgs) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| a.run.join("curves.png"));
-    let keys: Vec<&str> = if a.keys.is_empty() { DEFAULT_METRIC_KEYS.to_vec() } else { a.keys.iter().map(String::as_str).collect() };
+    let keys: Vec<&str> = if a.keys.is_empty() {
+        DEFAULT_METRIC_KEYS.to_vec()
+    } else {
+        a.keys.iter().map(String::as_str).collect()
+    };
     plot_metrics(&a.run, &out, &keys)?;
     println!("{}", out.display());
     Ok(())

@@ -103,11 +103,17 @@ struct RolloutReport {
 /// Runs `vip rollout`.
 pub fn run(a: RolloutArgs) -> Result<()> {
     let token = a.token.clone().or_else(|| std::env::var("VIP_SERVE_TOKEN").ok());
-    let remote = RemoteBackend::connect(&a.server, token.as_deref()).with_context(|| format!("connecting to {}", a.server))?;
+    let remote = RemoteBackend::connect(&a.server, token.as_deref())
+        .with_context(|| format!("connecting to {}", a.server))?;
     let backend = Timed { inner: remote, latencies_ms: Mutex::new(Vec::new()) };
     let task = match a.task {
         Some(t) => t,
-        None => backend.spec().task.clone().context("the served checkpoint does not name its task: pass --task")?.parse::<TaskKind>()?,
+        None => backend
+            .spec()
+            .task
+            .clone()
+            .context("the served checkpoint does not name its task: pass --task")?
+            .parse::<TaskKind>()?,
     };
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("rollout-{}", task.name())));
     let mut cfg = EvalConfig::new(task, a.episodes);
@@ -129,7 +135,14 @@ pub fn run(a: RolloutArgs) -> Result<()> {
         max_ms: lat.iter().copied().fold(0.0, f64::max),
     };
     if a.json {
-        println!("{}", serde_json::to_string(&RolloutReport { server: a.server.clone(), eval: report, latency })?);
+        println!(
+            "{}",
+            serde_json::to_string(&RolloutReport {
+                server: a.server.clone(),
+                eval: report,
+                latency
+            })?
+        );
     } else {
         print!("{}", markdown(&report, &a.server));
         println!(

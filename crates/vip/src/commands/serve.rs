@@ -73,7 +73,14 @@ fn device(name: &str) -> Result<Device> {
     }
 }
 
-fn server_config(max_batch: usize, max_message_bytes: usize, max_clients: usize, queue: usize, batch_wait_ms: f64, token: Option<String>) -> Result<ServerConfig> {
+fn server_config(
+    max_batch: usize,
+    max_message_bytes: usize,
+    max_clients: usize,
+    queue: usize,
+    batch_wait_ms: f64,
+    token: Option<String>,
+) -> Result<ServerConfig> {
     if !(batch_wait_ms.is_finite() && (0.0..=1000.0).contains(&batch_wait_ms)) {
         bail!("--batch-wait-ms must be between 0 and 1000");
     }
@@ -90,20 +97,30 @@ fn server_config(max_batch: usize, max_message_bytes: usize, max_clients: usize,
 
 fn load_runner(checkpoint: &PathBuf, device_name: &str) -> Result<Arc<PolicyRunner>> {
     let device = device(device_name)?;
-    let runner = PolicyRunner::load(checkpoint, &device).with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
+    let runner = PolicyRunner::load(checkpoint, &device)
+        .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
     Ok(Arc::new(runner))
 }
 
 /// Runs `vip serve` (until the process is stopped).
 pub fn run(args: ServeArgs) -> Result<()> {
     let token = args.token.clone().or_else(|| std::env::var(TOKEN_ENV).ok());
-    let config = server_config(args.max_batch, args.max_message_bytes, args.max_clients, args.queue, args.batch_wait_ms, token)?;
-    let loopback = args.host.parse::<IpAddr>().map(|ip| ip.is_loopback()).unwrap_or(args.host == "localhost");
+    let config = server_config(
+        args.max_batch,
+        args.max_message_bytes,
+        args.max_clients,
+        args.queue,
+        args.batch_wait_ms,
+        token,
+    )?;
+    let loopback =
+        args.host.parse::<IpAddr>().map(|ip| ip.is_loopback()).unwrap_or(args.host == "localhost");
     if !loopback && config.token.is_none() {
         eprintln!("warning: serving on {} without a token: anyone who can reach the port can drive the robot (set --token or {TOKEN_ENV})", args.host);
     }
     let runner = load_runner(&args.checkpoint, &args.device)?;
-    let server = Server::bind((args.host.as_str(), args.port), runner, config).with_context(|| format!("starting the server on {}:{}", args.host, args.port))?;
+    let server = Server::bind((args.host.as_str(), args.port), runner, config)
+        .with_context(|| format!("starting the server on {}:{}", args.host, args.port))?;
     let info = server.info();
     eprintln!(
         "serving {} policy {} on ws://{} ({} cameras: {}; state [{}, {}]; actions [{}, {}] at {} Hz; instruction {}); stop with Ctrl-C",
@@ -158,7 +175,6 @@ pub struct ServeBenchArgs {
     json: bool,
 }
 
-
 /// What `vip bench serve --json` prints.
 #[derive(Serialize, Debug)]
 struct ServeBenchReport {
@@ -171,7 +187,10 @@ struct ServeBenchReport {
 
 /// Runs `vip bench serve`.
 pub fn bench(a: ServeBenchArgs) -> Result<()> {
-    if !(a.duration_s.is_finite() && a.duration_s > 0.0 && a.duration_s <= load::MAX_DURATION.as_secs_f64()) {
+    if !(a.duration_s.is_finite()
+        && a.duration_s > 0.0
+        && a.duration_s <= load::MAX_DURATION.as_secs_f64())
+    {
         bail!("--duration-s must be above 0 and at most {}", load::MAX_DURATION.as_secs());
     }
     let token = a.token.clone().or_else(|| std::env::var(TOKEN_ENV).ok());
@@ -179,8 +198,16 @@ pub fn bench(a: ServeBenchArgs) -> Result<()> {
         (Some(url), _) => (url.clone(), None),
         (None, Some(checkpoint)) => {
             let runner: Arc<dyn PolicyBackend> = load_runner(checkpoint, &a.device)?;
-            let config = server_config(a.max_batch, 64 << 20, load::MAX_CLIENTS + 1, 4 * a.max_batch.max(1), 0.0, token.clone())?;
-            let handle = Server::bind("127.0.0.1:0", runner, config).context("starting the server")?.spawn();
+            let config = server_config(
+                a.max_batch,
+                64 << 20,
+                load::MAX_CLIENTS + 1,
+                4 * a.max_batch.max(1),
+                0.0,
+                token.clone(),
+            )?;
+            let handle =
+                Server::bind("127.0.0.1:0", runner, config).context("starting the server")?.spawn();
             (handle.url(), Some(handle))
         }
         (None, None) => bail!("give --checkpoint or --url"),
@@ -196,7 +223,8 @@ pub fn bench(a: ServeBenchArgs) -> Result<()> {
             image_size: a.size,
             seed: 0,
         };
-        let report = load::run(&config).with_context(|| format!("load test with {clients} clients against {url}"))?;
+        let report = load::run(&config)
+            .with_context(|| format!("load test with {clients} clients against {url}"))?;
         if !a.json {
             println!(
                 "{} clients: {} requests ({} errors) in {:.1} s = {:.1} req/s; latency p50 {:.1} ms, p99 {:.1} ms; server infer {:.1} ms, batch {:.2}",

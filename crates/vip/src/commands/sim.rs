@@ -137,7 +137,8 @@ fn expert(a: ExpertArgs) -> Result<()> {
                 |env, k| -> Result<EpisodeOutcome> {
                     let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
                     let o = run_expert_episode(env, a.seed + k, |_, _, _| Ok(()))?;
-                    let s = successes.fetch_add(usize::from(o.success), Ordering::Relaxed) + usize::from(o.success);
+                    let s = successes.fetch_add(usize::from(o.success), Ordering::Relaxed)
+                        + usize::from(o.success);
                     bar.inc(1);
                     bar.set_message(format!("{s} ok"));
                     Ok(o)
@@ -155,7 +156,11 @@ fn expert(a: ExpertArgs) -> Result<()> {
         success_rate: ok.len() as f64 / n,
         successes: ok.len(),
         mean_steps: outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / n,
-        mean_steps_success: if ok.is_empty() { 0.0 } else { ok.iter().map(|o| o.steps as f64).sum::<f64>() / ok.len() as f64 },
+        mean_steps_success: if ok.is_empty() {
+            0.0
+        } else {
+            ok.iter().map(|o| o.steps as f64).sum::<f64>() / ok.len() as f64
+        },
         failed_seeds: outcomes.iter().filter(|o| !o.success).map(|o| o.seed).collect(),
         seconds: t.elapsed().as_secs_f64(),
     };
@@ -236,7 +241,9 @@ fn render(a: RenderArgs) -> Result<()> {
             let sheet = tile_frames(&rig.render(env)?, 2);
             let wr = match writer.as_mut() {
                 Some(wr) => wr,
-                None => writer.insert(Mp4Writer::create(path, sheet.width, sheet.height, CONTROL_HZ)?),
+                None => {
+                    writer.insert(Mp4Writer::create(path, sheet.width, sheet.height, CONTROL_HZ)?)
+                }
             };
             wr.write_frame(&sheet.data)?;
             bar.inc(1);

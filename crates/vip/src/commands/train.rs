@@ -139,7 +139,6 @@ pub struct FinetuneArgs {
     boxes: Vec<PathBuf>,
 }
 
-
 /// Applies --chunk / --image-size / --instruction-size to a policy config.
 fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
     let io = config.io_mut();
@@ -158,7 +157,6 @@ fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig>
     config.validate()?;
     Ok(config)
 }
-
 
 fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig> {
     if let Some(kind) = &a.policy {
@@ -184,7 +182,8 @@ fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig>
 fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
     let mut c = match &a.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str::<TrainConfig>(&text).with_context(|| format!("{}", p.display()))?
         }
         None => TrainConfig::default(),
@@ -199,7 +198,18 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
     macro_rules! set {
         ($($f:ident),*) => { $( if let Some(v) = a.$f.clone() { c.$f = v; } )* };
     }
-    set!(proprio_noise, steps, batch_size, lr, warmup_steps, seed, checkpoint_every, log_every, workers, cameras);
+    set!(
+        proprio_noise,
+        steps,
+        batch_size,
+        lr,
+        warmup_steps,
+        seed,
+        checkpoint_every,
+        log_every,
+        workers,
+        cameras
+    );
     c.validate()?;
     Ok(c)
 }
@@ -242,7 +252,8 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
         if train.instruction != InstructionMode::Crop {
             bail!("--boxes gives crop boxes: it needs --instruction crop");
         }
-        train.boxes = a.boxes.iter().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone())).collect();
+        train.boxes =
+            a.boxes.iter().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone())).collect();
     }
     train.validate()?;
     let plan = TrainPlan {
@@ -307,7 +318,10 @@ impl Progress {
             TrainEvent::Started { start, total, samples, parameters } => {
                 let bar = progress_bar(*total as u64, &self.what);
                 bar.set_position(*start as u64);
-                bar.println(format!("{} samples, {parameters} parameters, steps {start}..{total}", samples));
+                bar.println(format!(
+                    "{} samples, {parameters} parameters, steps {start}..{total}",
+                    samples
+                ));
                 self.bar = Some(bar);
             }
             TrainEvent::Step(m) => {
