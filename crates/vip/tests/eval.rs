@@ -119,13 +119,14 @@ fn a_checkpoint_for_another_task_or_camera_set_is_refused() {
 
 #[test]
 fn rollout_through_the_server_reproduces_eval() {
+    // Rollout takes eval's episode flags (one shared block): the same seeds give the same episodes.
     let tmp = tempfile::tempdir().unwrap();
     let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let ck = checkpoint().join("checkpoints/last/model.safetensors");
+    // The run folder, as `vip eval` is given it: serve resolves it to the same `last` checkpoint.
     let mut server = vip()
         .arg("serve")
         .arg("--checkpoint")
-        .arg(&ck)
+        .arg(checkpoint())
         .args(["--port", &port.to_string()])
         .stdout(Stdio::null())
         .stderr(Stdio::null())

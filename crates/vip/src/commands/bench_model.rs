@@ -1,7 +1,8 @@
 //! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8:
 //! loss, backward, AdamW step) of a policy preset on burn's flex CPU backend.
 
-use super::{load_preset, parse_size};
+use super::args::parse_image_size;
+use super::load_preset;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -38,8 +39,8 @@ struct ModelArgs {
     #[arg(long)]
     cameras: Option<usize>,
     /// Override the camera image size, WIDTHxHEIGHT.
-    #[arg(long, value_parser = parse_size)]
-    size: Option<(usize, usize)>,
+    #[arg(long, value_parser = parse_image_size)]
+    image_size: Option<(usize, usize)>,
     /// Timed repetitions of each measurement (after one warm-up); the median is reported.
     #[arg(long, default_value_t = 3)]
     iters: usize,
@@ -75,7 +76,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 }
 
-/// Applies `--cameras` / `--size` to the preset.
+/// Applies `--cameras` / `--image-size` to the preset.
 fn override_shapes(
     config: &mut PolicyConfig,
     cameras: Option<usize>,
@@ -106,7 +107,7 @@ fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
 
 fn model(a: ModelArgs) -> Result<()> {
     let mut config = load_preset(&a.preset)?;
-    override_shapes(&mut config, a.cameras, a.size);
+    override_shapes(&mut config, a.cameras, a.image_size);
     config.validate()?;
     let shapes = config.io().clone();
     let stages = match &config {

@@ -40,7 +40,7 @@ pub struct BoxesArgs {
     #[arg(long, default_value_t = 0.7)]
     iou: f32,
     /// Model input size WIDTHxHEIGHT when the model's is dynamic (default 640x640).
-    #[arg(long, value_parser = super::parse_size)]
+    #[arg(long, value_parser = super::args::parse_image_size)]
     input_size: Option<(usize, usize)>,
     /// Feature with the sub-task stage of each frame (picks the class when several are given).
     #[arg(long, default_value = "sim.stage")]

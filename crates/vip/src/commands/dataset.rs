@@ -44,7 +44,7 @@ struct BenchArgs {
     dir: PathBuf,
     /// Samples per batch.
     #[arg(long, default_value_t = 64)]
-    batch: usize,
+    batch_size: usize,
     /// Batches to time.
     #[arg(long, default_value_t = 50)]
     batches: usize,
@@ -52,8 +52,8 @@ struct BenchArgs {
     #[arg(long)]
     workers: Option<usize>,
     /// Training image size, WIDTHxHEIGHT (default: the dataset's own).
-    #[arg(long)]
-    size: Option<String>,
+    #[arg(long, value_parser = super::args::parse_image_size)]
+    image_size: Option<(usize, usize)>,
     /// Frame cache folder (default: decode into memory).
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -191,8 +191,8 @@ struct BenchReport {
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
-    if a.batch == 0 || a.batches == 0 {
-        bail!("--batch and --batches must be at least 1");
+    if a.batch_size == 0 || a.batches == 0 {
+        bail!("--batch-size and --batches must be at least 1");
     }
     let ds = Arc::new(LeRobotDataset::open(&a.dir)?);
     let cameras: Vec<String> = ds.info.features.cameras().map(|(n, _)| n.to_string()).collect();
@@ -200,10 +200,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         bail!("{} has no camera features", a.dir.display());
     }
     let first = ds.info.features.get(&cameras[0]).expect("camera");
-    let (w, h) = match &a.size {
-        Some(s) => vip_sim::camera::parse_image_size(s)?,
-        None => (first.shape[1], first.shape[0]),
-    };
+    let (w, h) = a.image_size.unwrap_or((first.shape[1], first.shape[0]));
     let t = Instant::now();
     let frames = Arc::new(FrameStore::build(&ds, &cameras, w, h, a.cache.as_deref())?);
     let decode_seconds = t.elapsed().as_secs_f64();
@@ -214,8 +211,13 @@ fn bench(a: BenchArgs) -> Result<()> {
     window.state_keys.retain(|k| ds.vector(k).is_some());
     let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers).max(1);
     let rows: Vec<usize> = (0..ds.num_frames()).collect();
-    let cfg =
-        LoaderConfig { batch_size: a.batch, workers, prefetch: 2, seed: 0, future_frames: true };
+    let cfg = LoaderConfig {
+        batch_size: a.batch_size,
+        workers,
+        prefetch: 2,
+        seed: 0,
+        future_frames: true,
+    };
     let mut loader = BatchLoader::new(ds.clone(), frames.clone(), window, rows, cfg)?;
     let _ = loader.next(); // warm-up
     let t = Instant::now();
@@ -230,10 +232,10 @@ fn bench(a: BenchArgs) -> Result<()> {
         frames: ds.num_frames(),
         decode_seconds,
         decoded_frames_per_s: frames.frames_decoded as f64 / decode_seconds.max(1e-9),
-        batch_size: a.batch,
+        batch_size: a.batch_size,
         batches: a.batches,
         workers,
-        samples_per_s: (a.batch * a.batches) as f64 / secs,
+        samples_per_s: (a.batch_size * a.batches) as f64 / secs,
     };
     if a.json {
         println!("{}", serde_json::to_string(&r)?);

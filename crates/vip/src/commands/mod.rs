@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod args;
 pub mod bench_model;
 pub mod boxes;
 pub mod collect;
@@ -31,19 +32,6 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     );
     bar.set_prefix(what.to_string());
     bar
-}
-
-/// Parses `WIDTHxHEIGHT` (both positive) for clap.
-pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT"))?;
-    let parse = |v: &str| {
-        v.trim()
-            .parse::<usize>()
-            .ok()
-            .filter(|&n| n > 0)
-            .ok_or_else(|| format!("size `{s}` is not WIDTHxHEIGHT (positive integers)"))
-    };
-    Ok((parse(w)?, parse(h)?))
 }
 
 /// A policy preset by name (`configs/<name>.toml` as built in code) or a preset TOML file.

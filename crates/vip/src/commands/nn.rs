@@ -1,7 +1,7 @@
 //! `vip nn …`: the neural-net pieces on their own, e.g. the bare DINOv2 encoder on one image
 //! so that parity with a reference implementation can be checked from outside the tests.
 
-use super::parse_size;
+use super::args::parse_image_size;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -57,8 +57,8 @@ struct FeaturesArgs {
     image: PathBuf,
     /// Resize the image to WIDTHxHEIGHT first (bilinear, half-pixel centres, no antialiasing);
     /// default: the image's own size (pixels past a multiple of the patch size are unused).
-    #[arg(long, value_parser = parse_size)]
-    size: Option<(usize, usize)>,
+    #[arg(long, value_parser = parse_image_size)]
+    image_size: Option<(usize, usize)>,
     /// Attention heads (cannot be read from the weights; default: width / 64 as in DINOv2).
     #[arg(long)]
     heads: Option<usize>,
@@ -70,8 +70,6 @@ struct FeaturesArgs {
     #[arg(long)]
     out: PathBuf,
 }
-
-/// Parses `WIDTHxHEIGHT`.
 
 /// Runs `vip nn`.
 pub fn run(args: NnArgs) -> Result<()> {
@@ -104,7 +102,7 @@ fn features(a: FeaturesArgs) -> Result<()> {
     }
 
     let (mut rgb, mut w, mut h) = read_png_rgb(&a.image)?;
-    if let Some((tw, th)) = a.size {
+    if let Some((tw, th)) = a.image_size {
         rgb = resize_bilinear_rgb(&rgb, w, h, tw, th);
         (w, h) = (tw, th);
     }

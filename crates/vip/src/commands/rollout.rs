@@ -7,46 +7,26 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use clap::Args;
+use clap::{ArgGroup, Args};
 use serde::Serialize;
-use vip_eval::eval::{evaluate, markdown, write_report, EvalConfig, EvalReport, DEFAULT_EVAL_SEED};
+use vip_eval::eval::{evaluate, markdown, write_report, EvalReport};
 use vip_eval::stats::quantile;
 use vip_nn::checkpoint::DataSpec;
 use vip_nn::policy::PolicyIo;
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
 use vip_serve::client::RemoteBackend;
-use vip_sim::perturb::Perturbation;
-use vip_sim::task::TaskKind;
 
+use super::args::{EpisodeArgs, ServerTarget};
 use super::progress_bar;
 
 /// Arguments of `vip rollout`.
 #[derive(Args, Debug)]
+#[command(group(ArgGroup::new("target").required(true).args(["server"])))]
 pub struct RolloutArgs {
-    /// Server address, e.g. ws://127.0.0.1:8000.
-    #[arg(long)]
-    server: String,
-    /// Shared token of the server (or VIP_SERVE_TOKEN).
-    #[arg(long)]
-    token: Option<String>,
-    /// Task (default: the one the served checkpoint was trained on).
-    #[arg(long)]
-    task: Option<TaskKind>,
-    /// Episodes; episode k uses seed S + k (as in `vip eval`).
-    #[arg(long, default_value_t = 10)]
-    episodes: usize,
-    /// Seed of episode 0.
-    #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
-    seed: u64,
-    /// Camera perturbation: none, brightness[:FACTOR], noise[:SIGMA], blur.
-    #[arg(long, default_value = "none")]
-    perturb: Perturbation,
-    /// Parallel simulators (each request still travels alone).
-    #[arg(long, default_value_t = 1)]
-    workers: usize,
-    /// Steps of each chunk to execute before re-planning (default: the whole chunk).
-    #[arg(long)]
-    execute_steps: Option<usize>,
+    #[command(flatten)]
+    target: ServerTarget,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
     /// Folder for eval.json / eval.md (default: rollout-<task> in the current folder).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -102,30 +82,17 @@ struct RolloutReport {
 
 /// Runs `vip rollout`.
 pub fn run(a: RolloutArgs) -> Result<()> {
-    let token = a.token.clone().or_else(|| std::env::var("VIP_SERVE_TOKEN").ok());
-    let remote = RemoteBackend::connect(&a.server, token.as_deref())
-        .with_context(|| format!("connecting to {}", a.server))?;
+    let server = a.target.server.clone().context("give --server ws://HOST:PORT")?;
+    let remote = RemoteBackend::connect(&server, a.target.token().as_deref())
+        .with_context(|| format!("connecting to {server}"))?;
     let backend = Timed { inner: remote, latencies_ms: Mutex::new(Vec::new()) };
-    let task = match a.task {
-        Some(t) => t,
-        None => backend
-            .spec()
-            .task
-            .clone()
-            .context("the served checkpoint does not name its task: pass --task")?
-            .parse::<TaskKind>()?,
-    };
+    let task = a.episodes.task(&backend)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("rollout-{}", task.name())));
-    let mut cfg = EvalConfig::new(task, a.episodes);
-    cfg.seed = a.seed;
-    cfg.perturb = a.perturb;
-    cfg.workers = a.workers;
-    cfg.execute_steps = a.execute_steps;
-    cfg.out_dir = Some(out.clone());
-    let bar = progress_bar(a.episodes as u64, "rollout");
+    let cfg = a.episodes.config(task, out.clone());
+    let bar = progress_bar(cfg.episodes as u64, "rollout");
     let report = evaluate(&backend, &cfg, &|done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
-    write_report(&out, &report, &a.server)?;
+    write_report(&out, &report, &server)?;
     let lat = backend.latencies_ms.lock().expect("not poisoned").clone();
     let latency = Latency {
         requests: lat.len(),
@@ -138,13 +105,13 @@ pub fn run(a: RolloutArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string(&RolloutReport {
-                server: a.server.clone(),
+                server: server.clone(),
                 eval: report,
                 latency
             })?
         );
     } else {
-        print!("{}", markdown(&report, &a.server));
+        print!("{}", markdown(&report, &server));
         println!(
             "\nround trip over {} requests: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
             latency.requests, latency.p50_ms, latency.p99_ms, latency.max_ms

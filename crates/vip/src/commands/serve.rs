@@ -1,22 +1,19 @@
 //! `vip serve`: serve a policy checkpoint to robots over openpi's WebSocket protocol, and
 //! `vip bench serve`: load-test such a server with concurrent clients on loopback.
 
-use super::parse_size;
 use std::net::IpAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use burn::prelude::*;
-use clap::Args;
+use clap::{ArgGroup, Args};
 use serde::Serialize;
 use vip_nn::runner::{PolicyBackend, PolicyRunner};
 use vip_serve::load::{self, LoadConfig, LoadReport};
 use vip_serve::{Server, ServerConfig, ServerStats};
 
-/// Environment variable read for the token when `--token` is not given.
-const TOKEN_ENV: &str = "VIP_SERVE_TOKEN";
+use super::args::{parse_image_size, resolve_checkpoint, DeviceArg, ServerTarget, TOKEN_ENV};
 
 /// Arguments of `vip serve`.
 #[derive(Args, Debug)]
@@ -29,7 +26,7 @@ float32 [chunk, action_dim] in robot units (plus `sigma`, `stage`, `instruction_
 `server_timing`). A bad request is answered with a one-line text frame (openpi-client raises
 RuntimeError) and the connection stays usable. See README.md, section Deployment.")]
 pub struct ServeArgs {
-    /// Policy checkpoint (.safetensors written by vip, with its data spec).
+    /// Policy: a model.safetensors file, a checkpoint folder or a run folder (its last checkpoint).
     #[arg(long)]
     checkpoint: PathBuf,
     /// Address to listen on; the default serves this machine only. Use 0.0.0.0 to serve a
@@ -39,9 +36,9 @@ pub struct ServeArgs {
     /// TCP port.
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    /// Where the policy runs: `cpu` (burn's flex backend).
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Where the policy runs.
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    device: DeviceArg,
     /// Shared secret clients must send as `Authorization: Bearer T` (openpi-client: `api_key=T`,
     /// sent as `Api-Key T`, is accepted too). Default: the VIP_SERVE_TOKEN environment
     /// variable, which keeps the token out of the process list; none: no authentication.
@@ -66,13 +63,6 @@ pub struct ServeArgs {
     batch_wait_ms: f64,
 }
 
-fn device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" | "flex" => Ok(Device::flex()),
-        other => bail!("device `{other}` is not available in this build; use --device cpu"),
-    }
-}
-
 fn server_config(
     max_batch: usize,
     max_message_bytes: usize,
@@ -95,10 +85,10 @@ fn server_config(
     })
 }
 
-fn load_runner(checkpoint: &PathBuf, device_name: &str) -> Result<Arc<PolicyRunner>> {
-    let device = device(device_name)?;
-    let runner = PolicyRunner::load(checkpoint, &device)
-        .with_context(|| format!("loading checkpoint {}", checkpoint.display()))?;
+fn load_runner(checkpoint: &Path, device: DeviceArg) -> Result<Arc<PolicyRunner>> {
+    let path = resolve_checkpoint(checkpoint)?;
+    let runner = PolicyRunner::load(&path, &device.device())
+        .with_context(|| format!("loading checkpoint {}", path.display()))?;
     Ok(Arc::new(runner))
 }
 
@@ -118,7 +108,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     if !loopback && config.token.is_none() {
         eprintln!("warning: serving on {} without a token: anyone who can reach the port can drive the robot (set --token or {TOKEN_ENV})", args.host);
     }
-    let runner = load_runner(&args.checkpoint, &args.device)?;
+    let runner = load_runner(&args.checkpoint, args.device)?;
     let server = Server::bind((args.host.as_str(), args.port), runner, config)
         .with_context(|| format!("starting the server on {}:{}", args.host, args.port))?;
     let info = server.info();
@@ -142,16 +132,15 @@ pub fn run(args: ServeArgs) -> Result<()> {
 
 /// Arguments of `vip bench serve`.
 #[derive(Args, Debug)]
+#[command(group(ArgGroup::new("policy").required(true).args(["checkpoint", "server"])))]
 pub struct ServeBenchArgs {
-    /// Checkpoint to serve in this process on a free loopback port for the test.
-    #[arg(long, required_unless_present = "url", conflicts_with = "url")]
+    /// Policy to serve in this process on a free loopback port for the test: a
+    /// model.safetensors file, a checkpoint folder or a run folder.
+    #[arg(long, conflicts_with = "server")]
     checkpoint: Option<PathBuf>,
-    /// Or: an already running server to load (`ws://HOST:PORT`).
-    #[arg(long)]
-    url: Option<String>,
-    /// Token for --url (default: VIP_SERVE_TOKEN).
-    #[arg(long)]
-    token: Option<String>,
+    /// Or: an already running server to load.
+    #[command(flatten)]
+    target: ServerTarget,
     /// Concurrent client counts, one run each (e.g. `1,4,16`; at most 256).
     #[arg(long, value_delimiter = ',', default_value = "1")]
     clients: Vec<usize>,
@@ -162,14 +151,14 @@ pub struct ServeBenchArgs {
     #[arg(long, default_value_t = 0)]
     max_requests: usize,
     /// Camera image size sent, WIDTHxHEIGHT (default: the policy's input size).
-    #[arg(long, value_parser = parse_size)]
-    size: Option<(usize, usize)>,
+    #[arg(long, value_parser = parse_image_size)]
+    image_size: Option<(usize, usize)>,
     /// With --checkpoint: most requests per forward pass.
     #[arg(long, default_value_t = 8)]
     max_batch: usize,
     /// With --checkpoint: where the policy runs.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    device: DeviceArg,
     /// Print one JSON object last instead of the human summary.
     #[arg(long)]
     json: bool,
@@ -193,11 +182,11 @@ pub fn bench(a: ServeBenchArgs) -> Result<()> {
     {
         bail!("--duration-s must be above 0 and at most {}", load::MAX_DURATION.as_secs());
     }
-    let token = a.token.clone().or_else(|| std::env::var(TOKEN_ENV).ok());
-    let (url, handle) = match (&a.url, &a.checkpoint) {
+    let token = a.target.token();
+    let (url, handle) = match (&a.target.server, &a.checkpoint) {
         (Some(url), _) => (url.clone(), None),
         (None, Some(checkpoint)) => {
-            let runner: Arc<dyn PolicyBackend> = load_runner(checkpoint, &a.device)?;
+            let runner: Arc<dyn PolicyBackend> = load_runner(checkpoint, a.device)?;
             let config = server_config(
                 a.max_batch,
                 64 << 20,
@@ -210,7 +199,7 @@ pub fn bench(a: ServeBenchArgs) -> Result<()> {
                 Server::bind("127.0.0.1:0", runner, config).context("starting the server")?.spawn();
             (handle.url(), Some(handle))
         }
-        (None, None) => bail!("give --checkpoint or --url"),
+        (None, None) => bail!("give --checkpoint or --server"),
     };
     let mut runs = Vec::new();
     for &clients in &a.clients {
@@ -220,7 +209,7 @@ pub fn bench(a: ServeBenchArgs) -> Result<()> {
             clients,
             duration: Duration::from_secs_f64(a.duration_s),
             max_requests: a.max_requests,
-            image_size: a.size,
+            image_size: a.image_size,
             seed: 0,
         };
         let report = load::run(&config)

@@ -9,7 +9,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use rayon::prelude::*;
 use serde::Serialize;
-use vip_sim::camera::{parse_image_size, CameraRig, RenderOptions};
+use vip_sim::camera::{CameraRig, RenderOptions};
+
+use super::args::parse_image_size;
 use vip_sim::env::{TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::{run_expert_episode, EpisodeOutcome};
 use vip_sim::media::{tile_frames, Mp4Writer};
@@ -70,8 +72,8 @@ struct RenderArgs {
     #[arg(long)]
     video: Option<PathBuf>,
     /// Image size per camera, WIDTHxHEIGHT.
-    #[arg(long, default_value = "154x112", value_parser = parse_size)]
-    size: (usize, usize),
+    #[arg(long, default_value = "154x112", value_parser = parse_image_size)]
+    image_size: (usize, usize),
     /// Print one JSON object last.
     #[arg(long)]
     json: bool,
@@ -87,15 +89,11 @@ struct BenchArgs {
     #[arg(long, default_value_t = 300)]
     steps: usize,
     /// Image size per camera, WIDTHxHEIGHT.
-    #[arg(long, default_value = "154x112", value_parser = parse_size)]
-    size: (usize, usize),
+    #[arg(long, default_value = "154x112", value_parser = parse_image_size)]
+    image_size: (usize, usize),
     /// Print one JSON object last.
     #[arg(long)]
     json: bool,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    parse_image_size(s).map_err(|e| e.to_string())
 }
 
 /// Runs `vip sim …`.
@@ -215,7 +213,7 @@ fn render(a: RenderArgs) -> Result<()> {
     if let Some(p) = &a.video {
         check_extension(p, "mp4", "--video")?;
     }
-    let (w, h) = a.size;
+    let (w, h) = a.image_size;
     let mut env = TabletopEnv::with_offscreen(a.task, (w.max(640), h.max(480)))?;
     let layout = env.reset(a.seed);
     let mut rig = CameraRig::new(&mut env, w, h, RenderOptions::default())?;
@@ -273,7 +271,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     if a.steps == 0 {
         bail!("--steps must be at least 1");
     }
-    let (w, h) = a.size;
+    let (w, h) = a.image_size;
     let report = vip_sim::bench::run(a.task, w, h, a.steps)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);

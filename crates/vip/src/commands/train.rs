@@ -11,7 +11,8 @@ use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
 
-use super::{load_preset, parse_size, progress_bar};
+use super::args::parse_image_size;
+use super::{load_preset, progress_bar};
 
 /// Options both stages share.
 #[derive(Args, Debug)]
@@ -72,10 +73,10 @@ pub struct CommonArgs {
     #[arg(long)]
     history: Option<usize>,
     /// Override the preset's policy image size, WIDTHxHEIGHT (camera frames are resized to it).
-    #[arg(long, value_parser = parse_size)]
+    #[arg(long, value_parser = parse_image_size)]
     image_size: Option<(usize, usize)>,
     /// Override the preset's instruction image size, WIDTHxHEIGHT (crops are resized to it).
-    #[arg(long, value_parser = parse_size)]
+    #[arg(long, value_parser = parse_image_size)]
     instruction_size: Option<(usize, usize)>,
     /// Gaussian noise (std, in normalised units) added to the proprioception of training samples.
     #[arg(long)]

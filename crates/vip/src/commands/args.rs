@@ -1,0 +1,142 @@
+//! Flag blocks and parsers shared by several commands, so that one idea has one spelling, one
+//! parser and one help text everywhere: `--image-size`, `--checkpoint`, `--server`/`--token`,
+//! `--device`, and the episode settings of `vip eval` and `vip rollout`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use vip_eval::eval::{EvalConfig, GripperMode, DEFAULT_EVAL_SEED};
+use vip_nn::checkpoint::InstructionMode;
+use vip_nn::runner::PolicyBackend;
+use vip_sim::perturb::Perturbation;
+use vip_sim::task::TaskKind;
+
+/// Environment variable read for the server token when `--token` is not given.
+pub const TOKEN_ENV: &str = "VIP_SERVE_TOKEN";
+
+/// The one `--image-size WIDTHxHEIGHT` parser (each side 16 to the simulator's maximum).
+pub fn parse_image_size(s: &str) -> Result<(usize, usize), String> {
+    vip_sim::camera::parse_image_size(s).map_err(|e| e.to_string())
+}
+
+/// What every command that takes a policy accepts as `--checkpoint`: a `model.safetensors`
+/// file, a checkpoint folder, or a run folder (its newest complete checkpoint, `last`).
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    Ok(vip_train::run::resolve_checkpoint(path)?)
+}
+
+/// Where a policy runs.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceArg {
+    /// burn's `flex` CPU backend.
+    #[default]
+    #[value(alias = "flex")]
+    Cpu,
+}
+
+impl DeviceArg {
+    /// The burn device.
+    pub fn device(self) -> burn::prelude::Device {
+        match self {
+            Self::Cpu => burn::prelude::Device::flex(),
+        }
+    }
+}
+
+/// A running `vip serve` to talk to.
+#[derive(Args, Debug, Clone)]
+pub struct ServerTarget {
+    /// Address of a running `vip serve`, e.g. ws://127.0.0.1:8000.
+    #[arg(long, value_name = "ws://HOST:PORT")]
+    pub server: Option<String>,
+    /// Shared token of the server (default: the VIP_SERVE_TOKEN environment variable, which
+    /// keeps it out of the process list).
+    #[arg(long)]
+    pub token: Option<String>,
+}
+
+impl ServerTarget {
+    /// `--token`, else `VIP_SERVE_TOKEN`; an empty token means none.
+    pub fn token(&self) -> Option<String> {
+        self.token.clone().or_else(|| std::env::var(TOKEN_ENV).ok()).filter(|t| !t.is_empty())
+    }
+}
+
+/// How evaluation episodes run: the same flags for `vip eval` (the policy in this process) and
+/// `vip rollout` (the policy behind a server).
+#[derive(Args, Debug, Clone)]
+pub struct EpisodeArgs {
+    /// Task (default: the one the checkpoint was trained on).
+    #[arg(long)]
+    pub task: Option<TaskKind>,
+    /// Episodes; episode k uses seed S + k.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Seed of episode 0 (the default is far from the training seeds of `vip collect`).
+    #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
+    pub seed: u64,
+    /// Instruction: crop (the target's crop from the simulator's segmentation), future (the
+    /// expert's future frame: an oracle), none. Default: what the checkpoint was trained with.
+    #[arg(long)]
+    pub instruction: Option<InstructionMode>,
+    /// Camera perturbation: none, brightness[:FACTOR] (0.6), noise[:SIGMA] (10), blur.
+    #[arg(long, default_value = "none")]
+    pub perturb: Perturbation,
+    /// Parallel simulators (default: all cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Record every M-th episode as an MP4 with the instruction box drawn (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub video_every: usize,
+    /// ACT-style temporal ensembling (a policy call every step). Smoother, but an event each new
+    /// chunk puts a few steps ahead (virt-small's release of the cube) is averaged away.
+    #[arg(long)]
+    pub ensemble: bool,
+    /// Steps of each predicted chunk to execute before re-planning (default: the whole chunk).
+    #[arg(long)]
+    pub execute_steps: Option<usize>,
+    /// Evaluate on a task the checkpoint was not trained on.
+    #[arg(long)]
+    pub allow_task_mismatch: bool,
+    /// Switch crops by the simulator's ground-truth stage instead of the predicted one.
+    #[arg(long)]
+    pub oracle_stage: bool,
+    /// How predicted gripper openings become commands: latch (close when the prediction falls
+    /// 8 mm below the measured opening, open when it rises 8 mm above), binary (open/closed at
+    /// 2.5 cm) or continuous (as predicted).
+    #[arg(long, default_value = "latch")]
+    pub gripper: GripperMode,
+}
+
+impl EpisodeArgs {
+    /// `--task`, else the task the policy was trained on.
+    pub fn task(&self, backend: &dyn PolicyBackend) -> Result<TaskKind> {
+        match self.task {
+            Some(t) => Ok(t),
+            None => Ok(backend
+                .spec()
+                .task
+                .clone()
+                .context("the checkpoint does not name its task: pass --task")?
+                .parse::<TaskKind>()?),
+        }
+    }
+
+    /// The evaluation settings for `task`, writing videos into `out`.
+    pub fn config(&self, task: TaskKind, out: PathBuf) -> EvalConfig {
+        let mut cfg = EvalConfig::new(task, self.episodes);
+        cfg.seed = self.seed;
+        cfg.instruction = self.instruction;
+        cfg.perturb = self.perturb;
+        cfg.workers = self.workers.unwrap_or_else(vip_data::collect::default_workers);
+        cfg.video_every = self.video_every;
+        cfg.out_dir = Some(out);
+        cfg.ensemble = self.ensemble;
+        cfg.execute_steps = self.execute_steps;
+        cfg.allow_task_mismatch = self.allow_task_mismatch;
+        cfg.oracle_stage = self.oracle_stage;
+        cfg.gripper = self.gripper;
+        cfg
+    }
+}
