@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # `make demo`: the whole pipeline, sized for 2 CPU cores.
 #   1. the scripted expert's success rates on the three tasks, and one rendered episode per task;
-#   2. `vip experiment --spec experiments/demo.toml`: collect a pre-training set (with exact
+#   2. `vip experiment --spec experiments/demo.toml`: collect a pre-training set (with KLT
 #      point flows) and a move_box fine-tuning set, pre-train virt-small with VIP, fine-tune it
 #      with the target crop, evaluate it on move_box, write report.md with charts.
 # Re-running resumes: finished stages are skipped.

@@ -307,9 +307,11 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
     let end_effector = match spec.action_key.as_str() {
         "action" => true,
         "action.joint" => false,
-        other => return Err(EvalError::Usage(format!(
+        other => {
+            return Err(EvalError::Usage(format!(
             "the checkpoint's action `{other}` is not a simulator action (action, action.joint)"
-        ))),
+        )))
+        }
     };
     if io.action_dim != 8 {
         return Err(EvalError::Usage(format!(

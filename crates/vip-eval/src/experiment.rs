@@ -97,7 +97,7 @@ impl ExperimentSpec {
     }
 }
 
-/// The paper's success rate for (policy, pre-trained, task), DESIGN.md §6 (100 trials each).
+/// The paper's success rate for (policy, pre-trained, task), docs/architecture.md, *Models* (100 trials each).
 pub fn paper_success(policy: &str, pretrained: bool, task: &str) -> Option<f64> {
     let row: [f64; 3] = match (policy, pretrained) {
         ("virt", true) => [0.92, 0.74, 0.68],

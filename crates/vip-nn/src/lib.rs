@@ -8,7 +8,8 @@
 //! - [`preprocess`]: raw images / boxes / proprio → input tensors; [`runner`]: a loaded policy
 //!   answering raw requests in robot units (evaluation, serving).
 //!
-//! Everything runs on burn's `flex` CPU backend (`Device::flex()`); `wgpu`/`cuda` are features.
+//! Everything runs on burn's `flex` CPU backend (`Device::flex()`). The crate's `wgpu` and `cuda`
+//! features only compile burn's GPU backends in; no command selects them yet.
 
 #![warn(missing_docs)]
 

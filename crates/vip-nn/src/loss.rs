@@ -9,7 +9,7 @@
 
 use burn::prelude::*;
 
-/// Bounds of the predicted log σ (DESIGN.md §6).
+/// Bounds of the predicted log σ (docs/architecture.md, *Models*).
 pub const LOG_SIGMA_CLAMP: (f64, f64) = (-10.0, 10.0);
 
 /// Paper Eq. 1 averaged over valid steps, action dimensions and the batch.

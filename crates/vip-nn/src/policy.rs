@@ -255,7 +255,7 @@ impl PolicyIo {
     }
 }
 
-/// AdamW with every setting explicit (burn's defaults differ from PyTorch's, DESIGN.md §3):
+/// AdamW with every setting explicit (burn's defaults differ from PyTorch's, docs/architecture.md, *Dependencies*):
 /// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8. `clip_norm` clips
 /// each parameter's gradient to that L2 norm (burn clips per tensor, not globally).
 pub fn adamw(weight_decay: f32, beta_2: f32, clip_norm: Option<f32>) -> ModuleOptimizer {

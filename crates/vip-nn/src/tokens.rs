@@ -139,7 +139,7 @@ impl BoxEmbed {
     }
 }
 
-/// How training images are masked (DESIGN.md §6: the reference used a grid mask).
+/// How training images are masked (docs/architecture.md, *Models*: the reference used a grid mask).
 #[derive(Config, Debug, PartialEq, Copy)]
 pub enum PixelMaskKind {
     /// No masking.

@@ -1,5 +1,5 @@
 //! The Panda-like arm: the public Franka modified-DH table, joint limits and home pose
-//! (DESIGN.md §4). The MJCF body tree in [`crate::scene`] is built from these numbers.
+//! (docs/architecture.md, *Simulator facts*). The MJCF body tree in [`crate::scene`] is built from these numbers.
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
 

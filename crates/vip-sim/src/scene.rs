@@ -1,4 +1,4 @@
-//! The tabletop scene as MJCF, generated from the numbers in DESIGN.md §4: table, container,
+//! The tabletop scene as MJCF, generated from the numbers in docs/architecture.md, *Simulator facts*: table, container,
 //! cubes, the Panda-like arm (from [`crate::robot`]) and the four cameras.
 //!
 //! The XML is generated rather than stored so that the arm's body tree follows the DH table

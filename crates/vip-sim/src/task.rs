@@ -1,5 +1,5 @@
 //! The three tasks as data: what is spawned, what the instruction says, and the success and
-//! staged-reward predicates of DESIGN.md §4, plus the `pretrain_mix` scenario (sampled in
+//! staged-reward predicates of docs/architecture.md, *Simulator facts*, plus the `pretrain_mix` scenario (sampled in
 //! [`crate::mix`]). Everything here is a plain function of object positions, so it is
 //! tested without MuJoCo.
 

@@ -1,4 +1,5 @@
-//! Training settings: one serde struct with defaults (a `[train]` TOML table or CLI flags).
+//! Training settings: one serde struct with defaults, read from a TOML file of its fields
+//! (`--config`, no table header) or set by CLI flags.
 
 use serde::{Deserialize, Serialize};
 use vip_nn::checkpoint::InstructionMode;

@@ -115,7 +115,7 @@ pub struct TrainSummary {
 }
 
 /// Parameter prefixes fine-tuning takes from a pre-trained checkpoint: the encoder and the
-/// decoder (DESIGN.md §6); heads, query and token embeddings start fresh.
+/// decoder (docs/architecture.md, *Models*); heads, query and token embeddings start fresh.
 pub fn default_init_prefixes(kind: &str) -> Vec<String> {
     let p: &[&str] = match kind {
         "virt" => &["encoder.", "input_proj.", "decoder."],

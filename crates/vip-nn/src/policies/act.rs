@@ -18,7 +18,7 @@ use crate::resnet::{NormKind, ResNet, ResNetConfig};
 use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig};
 use crate::transformer::{DecoderLayer, EncoderLayer, TransformerLayerConfig};
 
-/// ACT configuration (defaults: DESIGN.md §6, 4 encoder / 1 decoder layers, latent 32).
+/// ACT configuration (defaults: docs/architecture.md, *Models*, 4 encoder / 1 decoder layers, latent 32).
 #[derive(Config, Debug, PartialEq)]
 pub struct ActConfig {
     /// Inputs and outputs.

@@ -18,7 +18,7 @@ use crate::tokens::{pixel_keep_mask, BoxEmbed, FlowEncoder, FlowEncoderConfig, P
 use crate::transformer::{DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
 
-/// VIRT configuration (defaults: the paper's model, DESIGN.md §6).
+/// VIRT configuration (defaults: the paper's model, docs/architecture.md, *Models*).
 #[derive(Config, Debug, PartialEq)]
 pub struct VirtConfig {
     /// Inputs and outputs.
