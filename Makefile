@@ -6,7 +6,7 @@ CARGO ?= cargo
 OUT ?= out/demo
 VIP := target/release/vip
 
-.PHONY: setup setup-onnx build demo test test-onnx bench clean-demo
+.PHONY: setup setup-onnx build demo test lint test-onnx bench clean-demo
 
 setup:
 	@./scripts/setup.sh
@@ -25,6 +25,12 @@ demo: build
 # interleave (the suites are small; most of the time is one sequential overfit test).
 test: setup
 	$(CARGO) test --release --locked --workspace -- --test-threads=1
+
+# The format and lint gate CI runs before the tests: rustfmt (rustfmt.toml) and clippy, warnings
+# as errors, over every crate and target.
+lint: setup
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --release --locked --workspace --all-targets -- -D warnings
 
 # The ONNX tracker and detector against hand-made models (tests/fixtures/gen_*_onnx.py).
 test-onnx: setup-onnx

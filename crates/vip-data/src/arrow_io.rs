@@ -362,8 +362,11 @@ pub fn to_column(a: &dyn Array) -> Option<Column> {
     }
 }
 
+/// Named columns of a parquet file, and the names of those skipped (types vip does not use).
+pub type Columns = (Vec<(String, Column)>, Vec<String>);
+
 /// Reads a parquet file into named columns (skipping types vip does not use, listed second).
-pub fn read_columns(path: &Path) -> Result<(Vec<(String, Column)>, Vec<String>)> {
+pub fn read_columns(path: &Path) -> Result<Columns> {
     let (schema, batches) = read_batches(path)?;
     let mut cols: Vec<(String, Option<Column>)> =
         schema.fields().iter().map(|f| (f.name().clone(), None)).collect();

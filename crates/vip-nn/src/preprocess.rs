@@ -46,6 +46,8 @@ pub fn expand_box(bbox: [f32; 4], factor: f32) -> [f32; 4] {
     for axis in 0..2 {
         let (lo, hi) = (bbox[axis].min(bbox[axis + 2]), bbox[axis].max(bbox[axis + 2]));
         let centre = 0.5 * (lo + hi);
+        // Not `clamp`: max/min send a NaN factor to the bounds instead of passing it on.
+        #[allow(clippy::manual_clamp)]
         let half = (0.5 * (hi - lo) * factor).max(0.5 * MIN_CROP_FRACTION).min(0.5);
         let (mut a, mut b) = (centre - half, centre + half);
         if a < 0.0 {

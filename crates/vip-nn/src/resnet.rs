@@ -239,10 +239,10 @@ impl SpatialSoftmax {
         };
         let (xs, ys) = (lin(w), lin(h));
         let mut grid = Vec::with_capacity(h * w * 2);
-        for y in 0..h {
-            for x in 0..w {
-                grid.push(xs[x]);
-                grid.push(ys[y]);
+        for &y in &ys {
+            for &x in &xs {
+                grid.push(x);
+                grid.push(y);
             }
         }
         let grid = Tensor::<2>::from_data(TensorData::new(grid, [h * w, 2]), &device);

@@ -139,9 +139,10 @@ mod tests {
         assert!(flat.iter().all(|&v| v == 77));
         // a single bright pixel in the middle of 3x3 spreads to 255/9 everywhere around it
         let mut img = vec![0u8; 3 * 3 * 3];
-        img[(1 * 3 + 1) * 3] = 255;
+        let centre = (3 + 1) * 3; // pixel (1, 1) of a 3-wide image
+        img[centre] = 255;
         box_blur3(&mut img, 3, 3);
-        assert_eq!(img[(1 * 3 + 1) * 3], 28);
+        assert_eq!(img[centre], 28);
         assert_eq!(img[0], 64, "corner averages 4 pixels");
     }
 

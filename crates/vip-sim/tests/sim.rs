@@ -103,9 +103,9 @@ fn end_effector_and_joint_actions_reach_their_targets() {
         env.step(&Action::Joint { q: q_target, gripper: 0.0 }).unwrap();
     }
     let s = env.robot_state();
-    for i in 0..7 {
+    for (i, target) in q_target.iter().enumerate() {
         assert!(
-            (s.joint_pos[i] - q_target[i]).abs() < 0.01,
+            (s.joint_pos[i] - target).abs() < 0.01,
             "joint {i}: {} vs {}",
             s.joint_pos[i],
             q_target[i]
