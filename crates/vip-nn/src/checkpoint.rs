@@ -29,7 +29,7 @@ pub const STATS_KEY: &str = "vip.norm_stats";
 pub const SPEC_KEY: &str = "vip.data_spec";
 
 /// How the instruction image of a policy is made.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum InstructionMode {
     /// Crop of the target object in the current frame (fine-tuning and inference).
@@ -44,12 +44,8 @@ pub enum InstructionMode {
 impl std::str::FromStr for InstructionMode {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "crop" => Ok(Self::Crop),
-            "future" => Ok(Self::Future),
-            "none" => Ok(Self::None),
-            other => Err(format!("unknown instruction mode `{other}` (crop, future or none)")),
-        }
+        <Self as clap::ValueEnum>::from_str(s, false)
+            .map_err(|_| format!("unknown instruction mode `{s}` (crop, future or none)"))
     }
 }
 

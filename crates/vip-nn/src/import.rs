@@ -132,13 +132,15 @@ fn read_pytorch(path: &Path) -> Result<TensorMap> {
 }
 
 /// Layout of a DINOv2 checkpoint.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum VitFormat {
     /// Official torch-hub names (block chunks allowed).
+    #[value(name = "torchhub", alias = "hub")]
     TorchHub,
     /// timm names (same as torch-hub).
     Timm,
     /// Hugging Face `Dinov2Model` names.
+    #[value(name = "hf", alias = "huggingface")]
     HuggingFace,
 }
 
@@ -155,14 +157,9 @@ impl fmt::Display for VitFormat {
 impl FromStr for VitFormat {
     type Err = NnError;
     fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "torchhub" | "hub" => Ok(VitFormat::TorchHub),
-            "timm" => Ok(VitFormat::Timm),
-            "hf" | "huggingface" => Ok(VitFormat::HuggingFace),
-            _ => Err(NnError::Config(format!(
-                "unknown weight format `{s}` (auto, torchhub, timm, hf)"
-            ))),
-        }
+        <Self as clap::ValueEnum>::from_str(s, false).map_err(|_| {
+            NnError::Config(format!("unknown weight format `{s}` (torchhub, timm, hf)"))
+        })
     }
 }
 

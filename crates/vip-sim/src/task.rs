@@ -16,8 +16,9 @@ use crate::scene::{BoxColor, CUBE_SIZE, TABLE_CENTER_X};
 use crate::SimError;
 
 /// Which task an episode runs: one of the three evaluation tasks, or the pre-training mix.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum TaskKind {
     /// One red cube into the container.
     MoveBox,
@@ -83,10 +84,8 @@ impl fmt::Display for TaskKind {
 impl FromStr for TaskKind {
     type Err = SimError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        TaskKind::WITH_PRETRAIN
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| SimError::UnknownTask(s.to_string()))
+        <Self as clap::ValueEnum>::from_str(s, false)
+            .map_err(|_| SimError::UnknownTask(s.to_string()))
     }
 }
 

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use burn::prelude::*;
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use vip_nn::checkpoint::{self, DataSpec, InstructionMode, NormStats};
 use vip_nn::import::{self, RawTensor, TensorMap, VitFormat};
 use vip_nn::policy::{normalize_rgb, resize_bilinear_rgb};
@@ -43,15 +43,26 @@ struct InitArgs {
     out: PathBuf,
 }
 
+/// How `vip nn features` resizes the position embedding to the image's patch grid.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum Interpolation {
+    /// As the checkpoint's format does.
+    Auto,
+    /// torch-hub/timm: a scale factor with the +0.1 offset.
+    Hub,
+    /// Hugging Face: the target size.
+    Hf,
+}
+
 /// Arguments of `vip nn features`.
 #[derive(Args, Debug)]
 struct FeaturesArgs {
     /// DINOv2 checkpoint: .safetensors or PyTorch .pth (torch-hub, timm or Hugging Face names).
     #[arg(long)]
     weights: PathBuf,
-    /// Key layout of the checkpoint: auto, torchhub, timm or hf.
-    #[arg(long, default_value = "auto")]
-    format: String,
+    /// Key layout of the checkpoint (default: recognised from its keys).
+    #[arg(long)]
+    format: Option<VitFormat>,
     /// Input image (PNG, RGB/RGBA/gray, 8 or 16 bit).
     #[arg(long)]
     image: PathBuf,
@@ -62,10 +73,9 @@ struct FeaturesArgs {
     /// Attention heads (cannot be read from the weights; default: width / 64 as in DINOv2).
     #[arg(long)]
     heads: Option<usize>,
-    /// How the position embedding is resized: `hub` (torch-hub/timm: scale factor with the
-    /// +0.1 offset), `hf` (Hugging Face: target size) or `auto` (as the checkpoint's format).
-    #[arg(long, default_value = "auto")]
-    interpolation: String,
+    /// How the position embedding is resized.
+    #[arg(long, value_enum, default_value_t = Interpolation::Auto)]
+    interpolation: Interpolation,
     /// Output safetensors file; the tokens are the tensor `tokens`, `[1, 1 + patches, dim]`.
     #[arg(long)]
     out: PathBuf,
@@ -87,18 +97,13 @@ fn read_png_rgb(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
 }
 
 fn features(a: FeaturesArgs) -> Result<()> {
-    let format = match a.format.as_str() {
-        "auto" => None,
-        f => Some(f.parse::<VitFormat>()?),
-    };
     let device = Device::flex();
-    let (_, mut vit, _) = import::vit_from_file(&a.weights, format, a.heads, &device)
+    let (_, mut vit, _) = import::vit_from_file(&a.weights, a.format, a.heads, &device)
         .with_context(|| format!("loading {}", a.weights.display()))?;
-    match a.interpolation.as_str() {
-        "auto" => {}
-        "hub" => vit.interpolate_offset = 0.1,
-        "hf" => vit.interpolate_offset = 0.0,
-        other => bail!("--interpolation `{other}`: expected auto, hub or hf"),
+    match a.interpolation {
+        Interpolation::Auto => {}
+        Interpolation::Hub => vit.interpolate_offset = 0.1,
+        Interpolation::Hf => vit.interpolate_offset = 0.0,
     }
 
     let (mut rgb, mut w, mut h) = read_png_rgb(&a.image)?;
