@@ -98,18 +98,29 @@ pub struct ExtractSummary {
     pub seconds: f64,
 }
 
-/// Extracts flows for the episodes of shard `shard.0` of `shard.1`, `workers` in parallel,
-/// each with its own tracker from `make_tracker` (called on the worker's thread).
+/// What [`extract_dataset`] does: with which settings and tracker, which shard, how many workers.
+#[derive(Debug, Clone, Copy)]
+pub struct ExtractPlan<'a> {
+    /// Flow settings (recorded in `meta.json`; a resumed extraction must use the same).
+    pub config: &'a FlowConfig,
+    /// The tracker's name (recorded in `meta.json`).
+    pub tracker: &'a str,
+    /// Shard `(I, N)`: the episodes whose position modulo N is I.
+    pub shard: (usize, usize),
+    /// Episodes processed in parallel, each worker with its own tracker.
+    pub workers: usize,
+}
+
+/// Extracts flows for the episodes of the plan's shard, each worker with its own tracker from
+/// `make_tracker` (called on the worker's thread).
 pub fn extract_dataset(
     ds: Arc<LeRobotDataset>,
     frames: Arc<FrameStore>,
-    tracker_name: &str,
-    cfg: &FlowConfig,
-    shard: (usize, usize),
-    workers: usize,
+    plan: &ExtractPlan,
     make_tracker: &(dyn Fn() -> Result<Box<dyn Tracker>> + Sync),
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<ExtractSummary> {
+    let ExtractPlan { config: cfg, tracker: tracker_name, shard, workers } = *plan;
     let t0 = std::time::Instant::now();
     let (si, sn) = shard;
     if sn == 0 || si >= sn {

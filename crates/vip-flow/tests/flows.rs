@@ -10,7 +10,7 @@ use vip_data::{LeRobotDataset, Storage};
 use vip_flow::extract::{extract_clip, grid_queries, sample_frames, FlowConfig};
 use vip_flow::klt::KltTracker;
 use vip_flow::sim::SimTracker;
-use vip_flow::store::{extract_dataset, FlowSidecar};
+use vip_flow::store::{extract_dataset, ExtractPlan, FlowSidecar};
 use vip_flow::tracker::{Clip, Query, Tracker};
 use vip_sim::task::TaskKind;
 
@@ -235,13 +235,23 @@ fn sim_flows_sidecar_resume_and_settings() {
         Ok(Box::new(SimTracker::new(ds.clone(), &cams, 64, 48)?))
     };
     // Shard 0 of 2 first: episode 0 only.
-    let s =
-        extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 2), 1, &make, &|_, _| {})
-            .unwrap();
+    let s = extract_dataset(
+        ds.clone(),
+        frames.clone(),
+        &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (0, 2), workers: 1 },
+        &make,
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!((s.episodes_done, s.episodes_complete, s.episodes_total), (1, 1, 2));
-    let s =
-        extract_dataset(ds.clone(), frames.clone(), "sim", &flow_cfg, (0, 1), 2, &make, &|_, _| {})
-            .unwrap();
+    let s = extract_dataset(
+        ds.clone(),
+        frames.clone(),
+        &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (0, 1), workers: 2 },
+        &make,
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!(
         (s.episodes_done, s.episodes_skipped, s.episodes_complete),
         (1, 1, 2),
@@ -256,15 +266,26 @@ fn sim_flows_sidecar_resume_and_settings() {
     assert_eq!(first.points.len(), flow_cfg.budget * flow_cfg.time_samples * 3);
     // Other settings for the same sidecar are refused.
     let other = FlowConfig { grid: 5, ..flow_cfg.clone() };
-    let e =
-        extract_dataset(ds.clone(), frames.clone(), "sim", &other, (0, 1), 1, &make, &|_, _| {})
-            .err()
-            .unwrap()
-            .to_string();
+    let e = extract_dataset(
+        ds.clone(),
+        frames.clone(),
+        &ExtractPlan { config: &other, tracker: "sim", shard: (0, 1), workers: 1 },
+        &make,
+        &|_, _| {},
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("other settings"), "{e}");
     assert!(
-        extract_dataset(ds.clone(), frames, "sim", &flow_cfg, (2, 2), 1, &make, &|_, _| {})
-            .is_err(),
+        extract_dataset(
+            ds.clone(),
+            frames,
+            &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (2, 2), workers: 1 },
+            &make,
+            &|_, _| {}
+        )
+        .is_err(),
         "bad shard"
     );
 }

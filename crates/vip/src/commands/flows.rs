@@ -13,7 +13,7 @@ use vip_data::LeRobotDataset;
 use vip_flow::extract::FlowConfig;
 use vip_flow::klt::KltTracker;
 use vip_flow::sim::SimTracker;
-use vip_flow::store::{extract_dataset, extract_episode, FlowSidecar};
+use vip_flow::store::{extract_dataset, extract_episode, ExtractPlan, FlowSidecar};
 use vip_flow::tracker::Tracker;
 use vip_flow::viz::draw_flows;
 use vip_sim::media::{Mp4Writer, RgbImage};
@@ -218,11 +218,11 @@ fn extract(a: ExtractArgs) -> Result<()> {
     let frames = Arc::new(FrameStore::build(&ds, &cameras, w, h, None)?);
     let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
     let bar = progress_bar(0, &format!("flows {}", a.tracker));
-    let summary =
-        extract_dataset(ds, frames, &a.tracker, &cfg, shard, workers, &*make, &|done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        })?;
+    let plan = ExtractPlan { config: &cfg, tracker: &a.tracker, shard, workers };
+    let summary = extract_dataset(ds, frames, &plan, &*make, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
     bar.finish_and_clear();
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);
