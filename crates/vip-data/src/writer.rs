@@ -314,10 +314,12 @@ impl DatasetWriter {
                     }
                     bool_array(v)
                 }
-                _ => return Err(DataError::Usage(format!(
+                _ => {
+                    return Err(DataError::Usage(format!(
                     "feature '{name}': column does not match dtype {} shape {:?} for {n} frames",
                     spec.dtype, spec.shape
-                ))),
+                )))
+                }
             };
             arrays.push(array);
         }

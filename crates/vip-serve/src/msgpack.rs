@@ -42,14 +42,15 @@ impl DType {
     /// Parses a NumPy dtype string (`<f4`, `|u1`, `=i8`, or a name such as `float32`).
     /// Big-endian arrays are refused (NumPy writes native order, little-endian on every robot PC).
     pub fn parse(text: &str) -> Result<Self> {
-        let body =
-            match text.as_bytes().first() {
-                Some(b'<' | b'|' | b'=') => &text[1..],
-                Some(b'>') => return Err(ServeError::Request(format!(
+        let body = match text.as_bytes().first() {
+            Some(b'<' | b'|' | b'=') => &text[1..],
+            Some(b'>') => {
+                return Err(ServeError::Request(format!(
                     "big-endian dtype `{text}` is not supported; send native little-endian arrays"
-                ))),
-                _ => text,
-            };
+                )))
+            }
+            _ => text,
+        };
         Ok(match body {
             "u1" | "uint8" | "B" => Self::U8,
             "i1" | "int8" | "b" => Self::I8,
