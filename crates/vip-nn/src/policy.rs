@@ -1,15 +1,12 @@
 //! The one interface between policies and the code that trains or runs them.
 //!
-//! A data loader fills a [`Batch`]; a trainer calls [`Policy::loss`], steps its optimiser and
-//! calls [`Policy::after_step`]; an evaluator calls [`Policy::predict_chunk`]. Neither looks at
+//! A data loader fills a [`Batch`]; a trainer (`vip_train::optim::step`) calls
+//! [`Policy::loss`], steps its optimiser and calls [`Policy::after_step`]; an evaluator calls [`Policy::predict_chunk`]. Neither looks at
 //! which policy it holds ([`crate::policies::AnyPolicy`] dispatches).
 
 use burn::module::Module;
 use burn::prelude::*;
 use rand::Rng;
-
-use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 
 use crate::error::NnError;
 
@@ -253,33 +250,6 @@ impl PolicyIo {
         }
         Ok(())
     }
-}
-
-/// AdamW with every setting explicit (burn's defaults differ from PyTorch's, DESIGN.md §3):
-/// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8. `clip_norm` clips
-/// each parameter's gradient to that L2 norm (burn clips per tensor, not globally).
-pub fn adamw(weight_decay: f32, beta_2: f32, clip_norm: Option<f32>) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(0.9)
-        .with_beta_2(beta_2)
-        .with_epsilon(1e-8)
-        .with_weight_decay(weight_decay)
-        .with_grad_clipping(clip_norm.map(GradientClippingConfig::Norm))
-        .init()
-}
-
-/// One optimisation step: loss, backward, optimiser, [`Policy::after_step`].
-/// `policy` must live on an autodiff device.
-pub fn train_step<P: Policy>(
-    policy: P,
-    optim: &mut ModuleOptimizer,
-    batch: &Batch,
-    lr: f64,
-) -> (P, LossOutput) {
-    let out = policy.loss(batch);
-    let grads = GradientsParams::from_grads(out.total.backward(), &policy);
-    let policy = optim.step(lr, policy, grads);
-    (policy.after_step(), out)
 }
 
 impl Batch {

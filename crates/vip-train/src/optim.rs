@@ -1,9 +1,11 @@
-//! Optimiser plumbing burn leaves to us: PyTorch-style global-norm gradient clipping, and
-//! parameter identities that survive a save/load so AdamW's state can be resumed.
+//! The optimisation step training runs ([`step`]: loss, backward, PyTorch-style global-norm
+//! gradient clipping, AdamW, [`Policy::after_step`]), and parameter identities that survive a
+//! save/load so AdamW's state can be resumed.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
+use vip_nn::policy::{Batch, LossOutput, Policy};
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
@@ -17,6 +19,32 @@ pub fn adamw(config: &TrainConfig) -> ModuleOptimizer {
         .with_epsilon(config.epsilon)
         .with_weight_decay(config.weight_decay)
         .init()
+}
+
+/// What one [`step`] did.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// The loss of the batch (before the update) and its named parts.
+    pub loss: LossOutput,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+}
+
+/// One optimisation step, as the trainer runs it: loss on `batch`, backward,
+/// [`clip_global_norm`] to `clip_norm` (0: off), AdamW at `lr`, [`Policy::after_step`].
+/// `policy` must live on an autodiff device.
+pub fn step<P: Policy>(
+    policy: P,
+    optimizer: &mut ModuleOptimizer,
+    batch: &Batch,
+    lr: f64,
+    clip_norm: f32,
+) -> (P, StepOutput) {
+    let loss = policy.loss(batch);
+    let mut grads = GradientsParams::from_grads(loss.total.backward(), &policy);
+    let grad_norm = clip_global_norm(&policy, &mut grads, clip_norm);
+    let policy = optimizer.step(lr, policy, grads).after_step();
+    (policy, StepOutput { loss, grad_norm })
 }
 
 struct SquaredNorm<'a> {

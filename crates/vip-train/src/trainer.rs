@@ -2,26 +2,25 @@
 //!
 //! Step `n` (0-based): reseed burn's random stream with (seed, n) (pixel masks, dropout,
 //! CVAE and diffusion noise), take batch `n` from the loader, loss, backward, global-norm
-//! clipping, AdamW at the scheduled learning rate, [`Policy::after_step`]. Everything random
-//! is a function of (seed, n), so `--resume` from a checkpoint repeats the losses of an
-//! uninterrupted run.
+//! clipping, AdamW at the scheduled learning rate, `Policy::after_step` (all of it
+//! [`crate::optim::step`]). Everything random is a function of (seed, n), so `--resume` from a
+//! checkpoint repeats the losses of an uninterrupted run.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::optim::GradientsParams;
 use burn::prelude::*;
 use serde::Serialize;
 use vip_nn::checkpoint;
 use vip_nn::policies::{AnyPolicy, PolicyConfig};
-use vip_nn::policy::{scalar, Policy};
+use vip_nn::policy::scalar;
 
 use crate::config::{Stage, TrainConfig};
 use crate::data::{Loader, TrainData};
 use crate::error::{Result, TrainError};
-use crate::optim::{adamw, clip_global_norm, param_ids, with_param_ids};
+use crate::optim::{adamw, param_ids, step, with_param_ids, StepOutput};
 use crate::run::{resolve_checkpoint, RunDir, RunMeta, TrainingState, MODEL_FILE, RUN_FORMAT};
 
 /// A new training run.
@@ -269,10 +268,9 @@ fn run_loop(
         let host = loader.next_batch()?;
         let batch = host.into_batch(&device)?;
         let lr = cfg.lr_at(n);
-        let out = policy.loss(&batch);
-        let mut grads = GradientsParams::from_grads(out.total.backward(), &policy);
-        let grad_norm = clip_global_norm(&policy, &mut grads, cfg.clip_grad_norm);
-        policy = optim.step(lr, policy, grads).after_step();
+        let (next, StepOutput { loss: out, grad_norm }) =
+            step(policy, &mut optim, &batch, lr, cfg.clip_grad_norm);
+        policy = next;
         let loss = scalar(&out.total);
         if !loss.is_finite() {
             return Err(TrainError::Usage(format!(

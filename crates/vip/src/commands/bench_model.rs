@@ -1,5 +1,6 @@
-//! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8:
-//! loss, backward, AdamW step) of a policy preset on burn's flex CPU backend.
+//! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8: the
+//! step training runs, `vip_train::optim::step` — loss, backward, global-norm clipping, AdamW)
+//! of a policy preset on burn's flex CPU backend.
 
 use super::{load_preset, parse_size};
 use std::time::Instant;
@@ -10,7 +11,9 @@ use burn::prelude::*;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use vip_nn::policies::PolicyConfig;
-use vip_nn::policy::{adamw, train_step, Batch, Policy};
+use vip_nn::policy::{Batch, Policy};
+use vip_train::optim::{adamw, step};
+use vip_train::TrainConfig;
 
 /// Arguments of `vip bench`.
 #[derive(Args, Debug)]
@@ -109,10 +112,7 @@ fn model(a: ModelArgs) -> Result<()> {
     override_shapes(&mut config, a.cameras, a.size);
     config.validate()?;
     let shapes = config.io().clone();
-    let stages = match &config {
-        PolicyConfig::Virt(c) => c.stages,
-        _ => 0,
-    };
+    let stages = config.stages();
 
     let device = Device::flex();
     device.seed(0);
@@ -128,10 +128,13 @@ fn model(a: ModelArgs) -> Result<()> {
     let train_device = Device::flex().autodiff();
     let mut policy = Some(config.init(&train_device)?);
     let batch8 = Batch::random(&shapes, 8, a.flows, stages, &train_device);
-    let mut optim = adamw(1e-4, 0.99, Some(1.0));
+    // The default training settings (AdamW betas, weight decay, clipping) at a small rate.
+    let train = TrainConfig::default();
+    let mut optim = adamw(&train);
     let train_ms = median_ms(a.iters, || {
-        let (p, out) = train_step(policy.take().expect("policy"), &mut optim, &batch8, 1e-5);
-        let _ = out.total.into_data();
+        let policy_now = policy.take().expect("policy");
+        let (p, out) = step(policy_now, &mut optim, &batch8, 1e-5, train.clip_grad_norm);
+        let _ = out.loss.total.into_data();
         policy = Some(p);
     });
 

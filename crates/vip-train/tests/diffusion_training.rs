@@ -4,7 +4,9 @@
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;
 use vip_nn::policies::{Diffusion, DiffusionConfig};
-use vip_nn::policy::{adamw, scalar, train_step, Batch, Policy};
+use vip_nn::policy::{scalar, Batch, Policy};
+use vip_train::optim::{adamw, step};
+use vip_train::TrainConfig;
 
 /// Mean of `n` draws of the (stochastic) training loss.
 fn mean_loss(p: &Diffusion, batch: &Batch, n: usize) -> f32 {
@@ -27,10 +29,10 @@ fn diffusion_training_reduces_the_denoising_loss() {
         scalar(&masked_l1(pred, batch.actions.clone(), batch.action_valid.clone()))
     };
     let (loss_before, l1_before) = (mean_loss(&initial, &batch, 32), sample_l1(&initial));
-    let mut optim = adamw(0.0, 0.999, None);
+    let mut optim = adamw(&TrainConfig { weight_decay: 0.0, beta_2: 0.999, ..Default::default() });
     let mut policy = initial;
     for _ in 0..1400 {
-        policy = train_step(policy, &mut optim, &batch, 2e-3).0;
+        policy = step(policy, &mut optim, &batch, 2e-3, 0.0).0;
     }
     let (loss_after, l1_after) = (mean_loss(&policy, &batch, 32), sample_l1(&policy));
     eprintln!("diffusion: eps-MSE {loss_before} -> {loss_after}, DDIM/EMA sample L1 {l1_before} -> {l1_after}");

@@ -1,4 +1,5 @@
-//! VIRT, ACT and ConvMLP drive their error down ≥ 10x on a tiny fixed batch.
+//! VIRT, ACT and ConvMLP drive their error down ≥ 10x on a tiny fixed batch, trained with
+//! the step training runs ([`vip_train::optim::step`]: global-norm clipping, AdamW).
 //!
 //! The criterion is the L1 error of `predict_chunk` (inference mode: no pixel masking, z = 0
 //! for ACT) on the training batch, before vs after training: VIRT's Laplace NLL can go
@@ -12,7 +13,9 @@
 use burn::prelude::*;
 use vip_nn::loss::masked_l1;
 use vip_nn::policies::PolicyConfig;
-use vip_nn::policy::{adamw, scalar, train_step, Batch, Policy};
+use vip_nn::policy::{scalar, Batch, Policy};
+use vip_train::optim::{adamw, step};
+use vip_train::TrainConfig;
 
 fn predict_l1<P: Policy>(p: &P, batch: &Batch) -> f32 {
     let pred = p.predict_chunk(&batch.observation, &batch.instruction);
@@ -20,29 +23,23 @@ fn predict_l1<P: Policy>(p: &P, batch: &Batch) -> f32 {
 }
 
 /// Trains `steps` steps and returns (L1 before, L1 after).
-fn overfit(
-    config: &PolicyConfig,
-    steps: usize,
-    lr: f64,
-    stages: usize,
-    clip: Option<f32>,
-) -> (f32, f32) {
+fn overfit(config: &PolicyConfig, steps: usize, lr: f64, stages: usize, clip: f32) -> (f32, f32) {
     let device = Device::flex().autodiff();
     device.seed(7);
     let mut policy = config.init(&device).unwrap();
     let batch = Batch::random(config.io(), 2, 3, stages, &device);
     let before = predict_l1(&policy, &batch);
-    let mut optim = adamw(0.0, 0.999, clip);
-    for step in 0..steps {
+    let mut optim = adamw(&TrainConfig { weight_decay: 0.0, beta_2: 0.999, ..Default::default() });
+    for n in 0..steps {
         // cosine decay, so the last steps settle instead of bouncing around the minimum
-        let lr = lr * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / steps as f64).cos());
-        let (p, out) = train_step(policy, &mut optim, &batch, lr);
+        let lr = lr * 0.5 * (1.0 + (std::f64::consts::PI * n as f64 / steps as f64).cos());
+        let (p, out) = step(policy, &mut optim, &batch, lr, clip);
         policy = p;
-        if step % 50 == 0 {
+        if n % 50 == 0 {
             eprintln!(
-                "{} step {step}: {:?}",
+                "{} step {n}: {:?}",
                 config.kind(),
-                out.parts.iter().map(|(n, t)| (*n, scalar(t))).collect::<Vec<_>>()
+                out.loss.parts.iter().map(|(n, t)| (*n, scalar(t))).collect::<Vec<_>>()
             );
         }
     }
@@ -64,7 +61,7 @@ fn policies_overfit_tiny_batches() {
             800,
             3e-3,
             3,
-            Some(1.0),
+            1.0,
         ),
         // pixel masking on (τ = 0.5, grid) with the plain-L1 ablation loss
         (
@@ -73,10 +70,10 @@ fn policies_overfit_tiny_batches() {
             800,
             3e-3,
             3,
-            Some(1.0),
+            1.0,
         ),
-        ("convmlp", PolicyConfig::Convmlp(ConvMlpConfig::tiny()), 300, 1e-3, 0, None),
-        ("act", PolicyConfig::Act(ActConfig::tiny()), 500, 1e-3, 0, None),
+        ("convmlp", PolicyConfig::Convmlp(ConvMlpConfig::tiny()), 300, 1e-3, 0, 0.0),
+        ("act", PolicyConfig::Act(ActConfig::tiny()), 500, 1e-3, 0, 0.0),
     ];
     let mut failures = Vec::new();
     for (name, config, steps, lr, stages, clip) in cases {
