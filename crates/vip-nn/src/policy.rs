@@ -6,7 +6,6 @@
 
 use burn::module::Module;
 use burn::prelude::*;
-use rand::Rng;
 
 use crate::error::NnError;
 
@@ -312,36 +311,6 @@ impl Batch {
     }
 }
 
-/// Fraction of flows dropped at iteration `n` of `total` (paper: α_n = min(1.25 n / N, 1)).
-pub fn flow_drop_ratio(n: usize, total: usize) -> f64 {
-    if total == 0 {
-        return 1.0;
-    }
-    (1.25 * n as f64 / total as f64).min(1.0)
-}
-
-/// Drops a fraction `ratio` of the valid flows of each sample (sets their validity to 0).
-///
-/// # Shapes
-/// - `flow_valid`: `[batch, points]` → same.
-pub fn drop_flows(flow_valid: Tensor<2>, ratio: f64, rng: &mut impl Rng) -> Tensor<2> {
-    let [b, n] = flow_valid.dims();
-    let device = flow_valid.device();
-    let mut valid = flow_valid.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default();
-    for row in valid.chunks_mut(n.max(1)) {
-        let live: Vec<usize> = (0..row.len()).filter(|&i| row[i] > 0.5).collect();
-        let drop = ((live.len() as f64) * ratio).round() as usize;
-        for &i in rand::seq::index::sample(rng, live.len(), drop.min(live.len()))
-            .iter()
-            .map(|k| &live[k])
-            .collect::<Vec<_>>()
-        {
-            row[i] = 0.0;
-        }
-    }
-    Tensor::from_data(TensorData::new(valid, [b, n]), &device)
-}
-
 /// ImageNet mean and std of the RGB channels (what DINOv2 and ResNet18 were trained with).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// See [`IMAGENET_MEAN`].
@@ -394,7 +363,6 @@ pub fn resize_bilinear_rgb(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
 
     #[test]
     fn resize_keeps_constant_images_and_identity() {
@@ -402,26 +370,5 @@ mod tests {
         assert_eq!(resize_bilinear_rgb(&rgb, 4, 3, 4, 3), rgb);
         let flat = vec![200u8; 5 * 4 * 3];
         assert_eq!(resize_bilinear_rgb(&flat, 5, 4, 9, 7), vec![200u8; 9 * 7 * 3]);
-    }
-
-    #[test]
-    fn flow_schedule() {
-        assert_eq!(flow_drop_ratio(0, 100), 0.0);
-        assert!((flow_drop_ratio(40, 100) - 0.5).abs() < 1e-12);
-        assert_eq!(flow_drop_ratio(80, 100), 1.0);
-        assert_eq!(flow_drop_ratio(100, 100), 1.0);
-    }
-
-    #[test]
-    fn drop_flows_keeps_padding_and_drops_the_ratio() {
-        let d = Device::flex();
-        let valid = Tensor::<2>::from_data(
-            TensorData::new(vec![1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0], [1, 6]),
-            &d,
-        );
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let out = drop_flows(valid, 0.5, &mut rng).into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(out.iter().sum::<f32>(), 2.0);
-        assert_eq!(&out[4..], &[0.0, 0.0]);
     }
 }

@@ -241,6 +241,10 @@ mod tests {
         assert!((c.flow_mask_at(500) - 0.625).abs() < 1e-12);
         assert_eq!(c.flow_mask_at(800), 1.0);
         assert_eq!(c.flow_mask_at(1000), 1.0);
+        let c = TrainConfig { steps: 100, ..Default::default() };
+        assert!((c.flow_mask_at(40) - 0.5).abs() < 1e-12);
+        assert_eq!(c.flow_mask_at(80), 1.0);
+        assert_eq!(TrainConfig { steps: 0, ..Default::default() }.flow_mask_at(0), 1.0);
     }
 
     #[test]

@@ -351,16 +351,9 @@ impl TrainData {
                             ),
                             _ => (vec![0.0; budget * io.flow_frames * 3], vec![0.0; budget]),
                         };
-                        let live: Vec<usize> = (0..budget).filter(|&i| valid[i] > 0.5).collect();
-                        let n_drop = ((live.len() as f64) * drop).round() as usize;
-                        for i in
-                            rand::seq::index::sample(&mut rng, live.len(), n_drop.min(live.len()))
-                                .into_iter()
-                        {
-                            valid[live[i]] = 0.0;
-                        }
-                        flows_kept.0 += live.len() - n_drop.min(live.len());
-                        flows_kept.1 += live.len();
+                        let (kept, live) = drop_flows(&mut valid, drop, &mut rng);
+                        flows_kept.0 += kept;
+                        flows_kept.1 += live;
                         inputs.push_flows(&points, &valid)?;
                     }
                 }
@@ -480,6 +473,18 @@ impl HostBatch {
             stage: self.stage.map(|s| Tensor::from_data(TensorData::new(s, [b]), device)),
         })
     }
+}
+
+/// Masks a fraction `ratio` of one sample's live flows (validity > 0.5) by setting their
+/// validity to 0 (the pre-training schedule, [`TrainConfig::flow_mask_at`]); padding stays 0.
+/// Returns (flows kept, flows live before masking).
+fn drop_flows(valid: &mut [f32], ratio: f64, rng: &mut impl Rng) -> (usize, usize) {
+    let live: Vec<usize> = (0..valid.len()).filter(|&i| valid[i] > 0.5).collect();
+    let n_drop = (((live.len() as f64) * ratio).round() as usize).min(live.len());
+    for i in rand::seq::index::sample(rng, live.len(), n_drop) {
+        valid[live[i]] = 0.0;
+    }
+    (live.len() - n_drop, live.len())
 }
 
 fn normalize(v: &mut [f32], mean: &[f32], std: &[f32]) {
@@ -658,5 +663,21 @@ impl Drop for Loader {
         for h in self.handles.drain(..) {
             let _ = h.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drop_flows_keeps_padding_and_drops_the_ratio() {
+        let mut valid = [1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        assert_eq!(drop_flows(&mut valid, 0.5, &mut rng), (2, 4));
+        assert_eq!(valid.iter().sum::<f32>(), 2.0);
+        assert_eq!(&valid[4..], &[0.0, 0.0]);
+        assert_eq!(drop_flows(&mut valid, 1.0, &mut rng), (0, 2));
+        assert_eq!(valid.iter().sum::<f32>(), 0.0);
     }
 }
