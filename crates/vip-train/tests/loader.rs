@@ -1,0 +1,114 @@
+//! The training loader: the batch of step `n` depends only on the seed and `n`, whatever the
+//! number of worker threads; a loader started at step `s` gives the batches an uninterrupted
+//! one gives from `s` (what `--resume` relies on); an epoch visits every training row once.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use vip_data::info::{FeatureSpec, Features};
+use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
+use vip_nn::checkpoint::InstructionMode;
+use vip_nn::policy::PolicyIo;
+use vip_train::data::{HostBatch, Loader, TrainData};
+use vip_train::TrainConfig;
+
+const CAMS: [&str; 2] = ["observation.images.front", "observation.images.hand"];
+const LENGTHS: [usize; 3] = [12, 9, 15];
+const BATCH: usize = 8;
+
+/// Three episodes (36 rows) of two 48x32 PNG cameras; the first action dimension of a row is
+/// its dataset row, so a batch tells which rows it holds.
+fn dataset(dir: &Path) -> PathBuf {
+    let (w, h) = (48, 32);
+    let mut features = Features::default();
+    for c in CAMS {
+        features.insert(c, FeatureSpec::image(h, w));
+    }
+    features.insert("observation.state", FeatureSpec::vector(&["a", "b", "c"]));
+    features.insert("action", FeatureSpec::vector(&["row", "v"]));
+    let root = dir.join("ds");
+    let options = WriterOptions::new(30, "test", features, Storage::Image);
+    let mut writer = DatasetWriter::create(&root, options).unwrap();
+    let mut row = 0;
+    for len in LENGTHS {
+        let rows: Vec<f32> = (row..row + len).map(|r| r as f32).collect();
+        let action = rows.iter().flat_map(|&r| [r, (r * 0.3).sin()]).collect();
+        let state = rows.iter().flat_map(|&r| [r * 0.01, 0.5, -r * 0.02]).collect();
+        let cameras = CAMS
+            .iter()
+            .enumerate()
+            .map(|(c, name)| {
+                let px = (0..len * w * h * 3).map(|i| ((i * (c + 3) + row) % 251) as u8);
+                (name.to_string(), px.collect())
+            })
+            .collect();
+        let columns = BTreeMap::from([
+            ("action".to_string(), ColumnData::F32(action)),
+            ("observation.state".to_string(), ColumnData::F32(state)),
+        ]);
+        writer
+            .add_episode(&EpisodeRecord { task: "t".into(), length: len, columns, cameras })
+            .unwrap();
+        row += len;
+    }
+    writer.finish().unwrap();
+    root
+}
+
+fn open(root: &Path) -> Arc<TrainData> {
+    let config = TrainConfig {
+        instruction: InstructionMode::Future,
+        future_offset: 5,
+        batch_size: BATCH,
+        ..TrainConfig::default()
+    };
+    let io = PolicyIo::tiny();
+    Arc::new(TrainData::open(&[root.to_path_buf()], &config, &io, 0, None).unwrap())
+}
+
+/// `n` batches of a loader over `data` from step `start`.
+fn batches(
+    data: &Arc<TrainData>,
+    seed: u64,
+    start: usize,
+    workers: usize,
+    n: usize,
+) -> Vec<HostBatch> {
+    let mut loader = Loader::new(data.clone(), BATCH, seed, start, workers, 2);
+    (0..n).map(|_| loader.next_batch().unwrap()).collect()
+}
+
+/// What identifies a batch: its (normalised) actions.
+fn actions(batches: &[HostBatch]) -> Vec<Vec<f32>> {
+    batches.iter().map(|b| b.actions.clone()).collect()
+}
+
+/// The dataset row of each sample (the first action of its chunk, denormalised).
+fn rows(data: &TrainData, batches: &[HostBatch]) -> Vec<usize> {
+    let (mean, std) = (data.stats.action_mean[0], data.stats.action_std[0]);
+    let per = data.io.chunk * data.io.action_dim;
+    batches
+        .iter()
+        .flat_map(|b| b.actions.chunks(per).map(|a| (a[0] * std + mean).round() as usize))
+        .collect()
+}
+
+#[test]
+fn loader_batches_depend_only_on_the_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = open(&dataset(dir.path()));
+    let a = batches(&data, 3, 0, 1, 10);
+    assert_eq!(actions(&a), actions(&batches(&data, 3, 0, 3, 10)), "worker count matters");
+    assert_ne!(actions(&a), actions(&batches(&data, 4, 0, 1, 10)), "seed ignored");
+    assert_eq!(actions(&a[4..]), actions(&batches(&data, 3, 4, 2, 6)), "resume differs");
+    // Each epoch visits every row once: 36 rows, batches of 8.
+    let mut first_epoch = rows(&data, &a)[..36].to_vec();
+    first_epoch.sort();
+    assert_eq!(first_epoch, (0..36).collect::<Vec<_>>());
+    let b = &a[0];
+    assert_eq!(b.inputs.len(), BATCH);
+    assert_eq!(b.actions.len(), BATCH * 4 * 2);
+    assert_eq!(b.action_valid.len(), BATCH * 4);
+    assert!(b.stage.is_none());
+}
