@@ -5,8 +5,8 @@
 //!   any cameras, extra features), with DROID's conventions in [`droid`];
 //! - [`frames`]: decode each video once into a memory-mapped frame cache at training size;
 //! - [`window`]: training windows (current frame, future frame t+K, action chunk with
-//!   padding mask, proprioception history) and normalisation from `stats.json`;
-//! - [`loader`]: parallel, prefetching batch loading;
+//!   padding mask, proprioception history) and normalisation from `stats.json` (vip-train's
+//!   loader assembles batches of them);
 //! - [`check`]: validation that reports every problem with its file;
 //! - [`collect`]: scripted-expert collection from the simulator.
 
@@ -17,7 +17,6 @@ pub mod droid;
 mod error;
 pub mod frames;
 pub mod info;
-pub mod loader;
 pub mod reader;
 pub mod stats;
 pub mod video;

@@ -1,8 +1,8 @@
-//! Round trips, collection, validation errors, DROID-shaped data, windows and the loader.
+//! Round trips, collection, validation errors, DROID-shaped data and windows (the training
+//! loader is tested in vip-train's `tests/loader.rs`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use vip_data::arrow_io::{read_columns, write_columns, Column};
@@ -13,7 +13,6 @@ use vip_data::droid::{
 };
 use vip_data::frames::FrameStore;
 use vip_data::info::{FeatureSpec, Features};
-use vip_data::loader::{BatchLoader, LoaderConfig};
 use vip_data::window::{NormMode, WindowConfig, WindowSampler};
 use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, LeRobotDataset, Storage, WriterOptions};
 use vip_sim::media::VideoCodec;
@@ -416,41 +415,6 @@ fn windows_pad_chunks_clip_the_future_and_normalise() {
         WindowConfig { action_key: "nope".into(), ..WindowConfig::default() }
     )
     .is_err());
-}
-
-#[test]
-fn loader_batches_depend_only_on_the_seed() {
-    let dir = tempfile::tempdir().unwrap();
-    let root = dir.path().join("ds");
-    write(&root, Storage::Image, &episodes(), &CAMS);
-    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
-    let frames = Arc::new(FrameStore::build(&ds, &CAMS.map(String::from), W, H, None).unwrap());
-    let rows: Vec<usize> = (0..ds.num_frames()).collect();
-    let run = |workers: usize, seed: u64| -> Vec<Vec<usize>> {
-        let cfg = LoaderConfig { batch_size: 8, workers, prefetch: 2, seed, future_frames: true };
-        BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg)
-            .unwrap()
-            .take(10)
-            .map(|b| b.rows)
-            .collect()
-    };
-    let a = run(1, 3);
-    assert_eq!(a, run(3, 3));
-    assert_ne!(a, run(1, 4));
-    // Each epoch visits every row once: 36 rows, batches of 8.
-    let flat: Vec<usize> = a.concat();
-    let mut first_epoch = flat[..36].to_vec();
-    first_epoch.sort();
-    assert_eq!(first_epoch, rows);
-    let cfg = LoaderConfig { batch_size: 4, workers: 2, prefetch: 1, seed: 0, future_frames: true };
-    let b =
-        BatchLoader::new(ds.clone(), frames.clone(), WindowConfig::default(), rows.clone(), cfg)
-            .unwrap()
-            .next()
-            .unwrap();
-    assert_eq!(b.images.len(), 4 * 2 * W * H * 3);
-    assert_eq!(b.future.len(), b.images.len());
-    assert_eq!(b.actions.len(), 4 * 20 * 2);
 }
 
 /// Collects `episodes` expert episodes of `task` from `seed` at 64x48 PNG into `dir/name`.

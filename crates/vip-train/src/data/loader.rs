@@ -7,7 +7,9 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver};
-use vip_data::loader::batch_rows;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 use super::{HostBatch, TrainData};
 use crate::error::{Result, TrainError};
@@ -74,5 +76,52 @@ impl Drop for Loader {
         for h in self.handles.drain(..) {
             let _ = h.join();
         }
+    }
+}
+
+/// Sample indices of batch `k`: consecutive items of the seeded epoch permutations of `rows`
+/// (`cache` keeps the current epoch's permutation between calls).
+fn batch_rows(
+    rows: &[usize],
+    batch_size: usize,
+    seed: u64,
+    k: usize,
+    cache: &mut Option<(usize, Vec<usize>)>,
+) -> Vec<usize> {
+    let n = rows.len();
+    let mut out = Vec::with_capacity(batch_size);
+    for i in 0..batch_size {
+        let flat = k * batch_size + i;
+        let epoch = flat / n;
+        if cache.as_ref().map(|c| c.0) != Some(epoch) {
+            let mut perm = rows.to_vec();
+            perm.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                seed.wrapping_mul(0x9E37_79B9).wrapping_add(epoch as u64),
+            ));
+            *cache = Some((epoch, perm));
+        }
+        out.push(cache.as_ref().expect("set above").1[flat % n]);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::batch_rows;
+
+    #[test]
+    fn epochs_are_seeded_permutations_whatever_the_call_order() {
+        let rows: Vec<usize> = (0..10).collect();
+        let mut cache = None;
+        let all: Vec<usize> = (0..5).flat_map(|k| batch_rows(&rows, 4, 7, k, &mut cache)).collect();
+        for epoch in all.chunks(10) {
+            let mut e = epoch.to_vec();
+            e.sort();
+            assert_eq!(e, rows);
+        }
+        assert_ne!(all[..10], all[10..]);
+        // A fresh cache (another worker, a resumed run) gives the same batch.
+        assert_eq!(batch_rows(&rows, 4, 7, 3, &mut None), all[12..16]);
+        assert_ne!(batch_rows(&rows, 4, 8, 3, &mut None), all[12..16]);
     }
 }

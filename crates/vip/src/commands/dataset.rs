@@ -7,10 +7,11 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use serde::Serialize;
-use vip_data::frames::FrameStore;
-use vip_data::loader::{BatchLoader, LoaderConfig};
-use vip_data::window::WindowConfig;
 use vip_data::LeRobotDataset;
+use vip_nn::checkpoint::InstructionMode;
+use vip_nn::policy::PolicyIo;
+use vip_train::data::{Loader, TrainData};
+use vip_train::TrainConfig;
 
 /// Arguments of `vip dataset`.
 #[derive(Args, Debug)]
@@ -25,7 +26,8 @@ enum DatasetCommand {
     Info(InfoArgs),
     /// Validate everything and report every problem with its file (exit code 1 if any).
     Check(InfoArgs),
-    /// Measure training-sample throughput: decode once, then windows + batches per second.
+    /// Measure training-sample throughput: decode once, then the training loader's samples per
+    /// second (fine-tuning batches with the future frame as instruction).
     Bench(BenchArgs),
 }
 
@@ -51,7 +53,8 @@ struct BenchArgs {
     /// Loader threads (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
-    /// Training image size, WIDTHxHEIGHT (default: the dataset's own).
+    /// Policy image size, WIDTHxHEIGHT, frames are resized to per sample (default: the
+    /// dataset's own).
     #[arg(long)]
     size: Option<String>,
     /// Frame cache folder (default: decode into memory).
@@ -194,42 +197,50 @@ fn bench(a: BenchArgs) -> Result<()> {
     if a.batch == 0 || a.batches == 0 {
         bail!("--batch and --batches must be at least 1");
     }
-    let ds = Arc::new(LeRobotDataset::open(&a.dir)?);
-    let cameras: Vec<String> = ds.info.features.cameras().map(|(n, _)| n.to_string()).collect();
-    if cameras.is_empty() {
+    let ds = LeRobotDataset::open(&a.dir)?;
+    let cameras = ds.info.features.cameras().count();
+    let Some((_, first)) = ds.info.features.cameras().next() else {
         bail!("{} has no camera features", a.dir.display());
-    }
-    let first = ds.info.features.get(&cameras[0]).expect("camera");
+    };
     let (w, h) = match &a.size {
         Some(s) => vip_sim::camera::parse_image_size(s)?,
         None => (first.shape[1], first.shape[0]),
     };
-    let t = Instant::now();
-    let frames = Arc::new(FrameStore::build(&ds, &cameras, w, h, a.cache.as_deref())?);
-    let decode_seconds = t.elapsed().as_secs_f64();
-    let mut window = WindowConfig::default();
-    if vip_data::droid::is_droid(&ds.info) {
-        window = vip_data::droid::window_config();
-    }
-    window.state_keys.retain(|k| ds.vector(k).is_some());
     let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers).max(1);
-    let rows: Vec<usize> = (0..ds.num_frames()).collect();
-    let cfg =
-        LoaderConfig { batch_size: a.batch, workers, prefetch: 2, seed: 0, future_frames: true };
-    let mut loader = BatchLoader::new(ds.clone(), frames.clone(), window, rows, cfg)?;
-    let _ = loader.next(); // warm-up
+    // What `vip finetune --instruction future` loads: every camera, the future frame K steps
+    // ahead (1 s for DROID) as instruction.
+    let train = TrainConfig {
+        batch_size: a.batch,
+        workers,
+        instruction: InstructionMode::Future,
+        future_offset: if vip_data::droid::is_droid(&ds.info) {
+            vip_data::droid::window_config().future_offset
+        } else {
+            TrainConfig::default().future_offset
+        },
+        ..TrainConfig::default()
+    };
+    let io = PolicyIo::new().with_cameras(cameras).with_image_width(w).with_image_height(h);
+    drop(ds);
+    let t = Instant::now();
+    let data = TrainData::open(&[a.dir.clone()], &train, &io, 0, a.cache.as_deref())?;
+    let decode_seconds = t.elapsed().as_secs_f64();
+    let frames_decoded = data.sets[0].frames.frames_decoded;
+    let frames = data.sets[0].ds.num_frames();
+    let mut loader = Loader::new(Arc::new(data), a.batch, train.seed, 0, workers, train.prefetch);
+    loader.next_batch()?; // warm-up
     let t = Instant::now();
     for _ in 0..a.batches {
-        loader.next().ok_or_else(|| anyhow::anyhow!("loader stopped"))?;
+        loader.next_batch()?;
     }
     let secs = t.elapsed().as_secs_f64();
     let r = BenchReport {
         dataset: a.dir.display().to_string(),
-        cameras: cameras.len(),
+        cameras,
         image_size: format!("{w}x{h}"),
-        frames: ds.num_frames(),
+        frames,
         decode_seconds,
-        decoded_frames_per_s: frames.frames_decoded as f64 / decode_seconds.max(1e-9),
+        decoded_frames_per_s: frames_decoded as f64 / decode_seconds.max(1e-9),
         batch_size: a.batch,
         batches: a.batches,
         workers,
