@@ -358,20 +358,3 @@ fn metrics_line(m: &StepMetrics) -> String {
     }
     v.to_string()
 }
-
-/// Reads `metrics.jsonl` of a run: `(step, {name: value})` per line.
-pub fn read_metrics(
-    run: &Path,
-) -> Result<Vec<(usize, serde_json::Map<String, serde_json::Value>)>> {
-    let path = run.join("metrics.jsonl");
-    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .map_err(|e| TrainError::Usage(format!("{} line {}: {e}", path.display(), i + 1)))?;
-        let obj = v.as_object().cloned().unwrap_or_default();
-        let step = obj.get("step").and_then(|s| s.as_u64()).unwrap_or(0) as usize;
-        out.push((step, obj));
-    }
-    Ok(out)
-}
