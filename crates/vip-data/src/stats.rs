@@ -244,6 +244,19 @@ mod tests {
     }
 
     #[test]
+    fn stats_json_is_stable_and_a_feature_without_finite_values_gets_zeros() {
+        let mut s = VectorStats::new(2);
+        s.extend(&[1.0, f32::NAN, 2.0, f32::INFINITY, 4.0, f32::NAN, 3.5, f32::NAN]);
+        let text = serde_json::to_string(&s.finish().to_json(false)).unwrap();
+        let want = concat!(
+            r#"{"min":[1.0,0.0],"max":[4.0,0.0],"mean":[2.625,-0.0],"std":[1.192424001771182,-0.0],"#,
+            r#""count":[4],"q01":[1.03,0.0],"q10":[1.3,0.0],"q50":[2.75,0.0],"q90":[3.85,0.0],"#,
+            r#""q99":[3.985,0.0]}"#
+        );
+        assert_eq!(text, want);
+    }
+
+    #[test]
     fn image_stats_are_scaled_and_nested() {
         let mut s = ImageStats::default();
         s.add_frame(&[0, 255, 51, 255, 255, 51], 1);
