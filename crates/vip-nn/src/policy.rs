@@ -1,15 +1,11 @@
 //! The one interface between policies and the code that trains or runs them.
 //!
-//! A data loader fills a [`Batch`]; a trainer calls [`Policy::loss`], steps its optimiser and
-//! calls [`Policy::after_step`]; an evaluator calls [`Policy::predict_chunk`]. Neither looks at
+//! A data loader fills a [`Batch`]; a trainer (`vip_train::optim::step`) calls
+//! [`Policy::loss`], steps its optimiser and calls [`Policy::after_step`]; an evaluator calls [`Policy::predict_chunk`]. Neither looks at
 //! which policy it holds ([`crate::policies::AnyPolicy`] dispatches).
 
 use burn::module::Module;
 use burn::prelude::*;
-use rand::Rng;
-
-use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 
 use crate::error::NnError;
 
@@ -255,33 +251,6 @@ impl PolicyIo {
     }
 }
 
-/// AdamW with every setting explicit (burn's defaults differ from PyTorch's, docs/architecture.md, *Dependencies*):
-/// the reference uses betas (0.9, 0.99), weight decay 1e-4, eps 1e-8. `clip_norm` clips
-/// each parameter's gradient to that L2 norm (burn clips per tensor, not globally).
-pub fn adamw(weight_decay: f32, beta_2: f32, clip_norm: Option<f32>) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(0.9)
-        .with_beta_2(beta_2)
-        .with_epsilon(1e-8)
-        .with_weight_decay(weight_decay)
-        .with_grad_clipping(clip_norm.map(GradientClippingConfig::Norm))
-        .init()
-}
-
-/// One optimisation step: loss, backward, optimiser, [`Policy::after_step`].
-/// `policy` must live on an autodiff device.
-pub fn train_step<P: Policy>(
-    policy: P,
-    optim: &mut ModuleOptimizer,
-    batch: &Batch,
-    lr: f64,
-) -> (P, LossOutput) {
-    let out = policy.loss(batch);
-    let grads = GradientsParams::from_grads(out.total.backward(), &policy);
-    let policy = optim.step(lr, policy, grads);
-    (policy.after_step(), out)
-}
-
 impl Batch {
     /// A random batch of the given shapes (for tests and benchmarks): normal images,
     /// proprio and actions, `flows` random flows of which the last one is padding, all steps
@@ -342,36 +311,6 @@ impl Batch {
     }
 }
 
-/// Fraction of flows dropped at iteration `n` of `total` (paper: α_n = min(1.25 n / N, 1)).
-pub fn flow_drop_ratio(n: usize, total: usize) -> f64 {
-    if total == 0 {
-        return 1.0;
-    }
-    (1.25 * n as f64 / total as f64).min(1.0)
-}
-
-/// Drops a fraction `ratio` of the valid flows of each sample (sets their validity to 0).
-///
-/// # Shapes
-/// - `flow_valid`: `[batch, points]` → same.
-pub fn drop_flows(flow_valid: Tensor<2>, ratio: f64, rng: &mut impl Rng) -> Tensor<2> {
-    let [b, n] = flow_valid.dims();
-    let device = flow_valid.device();
-    let mut valid = flow_valid.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_default();
-    for row in valid.chunks_mut(n.max(1)) {
-        let live: Vec<usize> = (0..row.len()).filter(|&i| row[i] > 0.5).collect();
-        let drop = ((live.len() as f64) * ratio).round() as usize;
-        for &i in rand::seq::index::sample(rng, live.len(), drop.min(live.len()))
-            .iter()
-            .map(|k| &live[k])
-            .collect::<Vec<_>>()
-        {
-            row[i] = 0.0;
-        }
-    }
-    Tensor::from_data(TensorData::new(valid, [b, n]), &device)
-}
-
 /// ImageNet mean and std of the RGB channels (what DINOv2 and ResNet18 were trained with).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// See [`IMAGENET_MEAN`].
@@ -424,7 +363,6 @@ pub fn resize_bilinear_rgb(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
 
     #[test]
     fn resize_keeps_constant_images_and_identity() {
@@ -432,26 +370,5 @@ mod tests {
         assert_eq!(resize_bilinear_rgb(&rgb, 4, 3, 4, 3), rgb);
         let flat = vec![200u8; 5 * 4 * 3];
         assert_eq!(resize_bilinear_rgb(&flat, 5, 4, 9, 7), vec![200u8; 9 * 7 * 3]);
-    }
-
-    #[test]
-    fn flow_schedule() {
-        assert_eq!(flow_drop_ratio(0, 100), 0.0);
-        assert!((flow_drop_ratio(40, 100) - 0.5).abs() < 1e-12);
-        assert_eq!(flow_drop_ratio(80, 100), 1.0);
-        assert_eq!(flow_drop_ratio(100, 100), 1.0);
-    }
-
-    #[test]
-    fn drop_flows_keeps_padding_and_drops_the_ratio() {
-        let d = Device::flex();
-        let valid = Tensor::<2>::from_data(
-            TensorData::new(vec![1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0], [1, 6]),
-            &d,
-        );
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let out = drop_flows(valid, 0.5, &mut rng).into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(out.iter().sum::<f32>(), 2.0);
-        assert_eq!(&out[4..], &[0.0, 0.0]);
     }
 }
