@@ -14,17 +14,16 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::ik::{quat_from_xmat, IkSolver};
+use crate::mjcf::{scene_xml, SceneSpec};
 use crate::object::ObjectGeometry;
 use crate::robot::{ARM_DOF, GRIPPER_MAX_WIDTH, HOME_QPOS};
-use crate::scene::{scene_xml, BoxColor, SceneSpec};
+use crate::scene::BoxColor;
 use crate::task::{sample_layout, EpisodeLayout, Instruction, TaskKind};
 use crate::SimError;
 
-/// Physics time step (s).
-pub const PHYSICS_TIMESTEP: f64 = 1.0 / 600.0;
 /// Control (policy) rate (Hz).
 pub const CONTROL_HZ: f64 = 30.0;
-/// Physics steps per control step.
+/// Physics steps ([`crate::mjcf::PHYSICS_TIMESTEP`]) per control step.
 pub const SUBSTEPS: usize = 20;
 /// Largest cube speed (m/s) at which a placed cube counts as at rest.
 pub const REST_SPEED: f64 = 0.05;

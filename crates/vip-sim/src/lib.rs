@@ -1,13 +1,15 @@
 //! `vip-sim`: the MuJoCo tabletop simulator of vip.
 //!
 //! A Panda-like 7-DoF arm ([`robot`]) on a table with a container and up to five coloured
-//! cubes ([`scene`]), three tasks with their success predicates ([`task`]), a varied
-//! pre-training scenario of many shapes, colours, lights and camera poses ([`mix`],
-//! [`object`]), a 30 Hz
-//! environment with end-effector (damped-least-squares IK) or joint-position actions
-//! ([`env`]), four offscreen cameras with depth and segmentation ([`camera`]), a
-//! human-like scripted expert ([`expert`]) and the evaluation image perturbations
+//! cubes ([`scene`], written as MJCF by [`mjcf`]), three tasks with their success predicates
+//! ([`task`]), a varied pre-training scenario of many shapes, colours, lights and camera poses
+//! ([`mix`], [`object`]), a 30 Hz environment with end-effector (damped-least-squares IK) or
+//! joint-position actions ([`env`]), four offscreen cameras with depth and segmentation
+//! ([`camera`]), a human-like scripted expert ([`expert`]) and the evaluation image perturbations
 //! ([`perturb`]). It knows nothing of neural networks.
+//!
+//! The modules use each other without a cycle, lowest first: `robot`, `scene`, `ik`, `object`,
+//! `mix`, `task`, `mjcf`, `env`, `camera`, `expert`, `bench` (`tests/module_graph.rs` checks it).
 //!
 //! ```no_run
 //! use vip_sim::{env::TabletopEnv, expert::Expert, task::TaskKind};
@@ -29,6 +31,7 @@ pub mod expert;
 pub mod ik;
 pub mod media;
 pub mod mix;
+pub mod mjcf;
 pub mod object;
 pub mod perturb;
 pub mod robot;

@@ -19,7 +19,6 @@ use crate::object::{ObjectGeometry, ObjectShape};
 use crate::scene::{
     BoxColor, CameraPlacement, CONTAINER_CENTER, CONTAINER_SIZE, PERIPHERAL_CAMERAS,
 };
-use crate::task::{EpisodeLayout, Instruction, TaskKind};
 
 /// Most objects in one scene (the slots of the cube tasks).
 pub const MAX_OBJECTS: usize = BoxColor::ALL.len();
@@ -310,9 +309,20 @@ fn sample_goal(
     })
 }
 
+/// A sampled `pretrain_mix` episode; [`crate::task::sample_layout`] makes it an episode layout.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MixSample {
+    /// Objects as (slot colour, [x, y, yaw]), slot k first.
+    pub cubes: Vec<(BoxColor, [f64; 3])>,
+    /// The slot of the object to put on the mark.
+    pub target: BoxColor,
+    /// The objects' looks, lights, cameras and the goal mark.
+    pub scene: MixScene,
+}
+
 /// Samples a `pretrain_mix` episode: objects, their poses (x, y, yaw), the target, the goal
 /// mark and the looks of the scene, all from `rng`.
-pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
+pub fn sample_mix(rng: &mut impl Rng) -> MixSample {
     let brightness: f32 = rng.gen_range(0.75..1.2);
     let table_rgb =
         [0.62f32, 0.48, 0.34].map(|c| (c * brightness * rng.gen_range(0.9..1.1)).min(1.0));
@@ -351,7 +361,7 @@ pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
     let mark = sample_color(rng, table_rgb).0;
     let t = &objects[target];
     let text = instruction_text(rng, &t.color_name, t.geometry.shape);
-    let mix = MixScene {
+    let scene = MixScene {
         objects,
         lighting,
         cameras,
@@ -361,12 +371,7 @@ pub fn sample_mix_layout(rng: &mut impl Rng) -> EpisodeLayout {
         mark_rgba: [mark[0], mark[1], mark[2], 1.0],
         text,
     };
-    EpisodeLayout {
-        task: TaskKind::PretrainMix,
-        cubes,
-        instruction: Instruction { target: BoxColor::ALL[target], on_top: None },
-        mix: Some(mix),
-    }
+    MixSample { cubes, target: BoxColor::ALL[target], scene }
 }
 
 #[cfg(test)]
@@ -391,11 +396,11 @@ mod tests {
     fn layouts_keep_objects_apart_and_the_goal_free() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..300 {
-            let l = sample_mix_layout(&mut rng);
-            let mix = l.mix.as_ref().unwrap();
+            let l = sample_mix(&mut rng);
+            let mix = &l.scene;
             assert!((2..=MAX_OBJECTS).contains(&l.cubes.len()));
             assert_eq!(mix.objects.len(), l.cubes.len());
-            let target = BoxColor::ALL.iter().position(|c| *c == l.instruction.target).unwrap();
+            let target = BoxColor::ALL.iter().position(|c| *c == l.target).unwrap();
             assert!(target < l.cubes.len());
             for (i, (_, p)) in l.cubes.iter().enumerate() {
                 let ri = mix.objects[i].geometry.footprint_radius();

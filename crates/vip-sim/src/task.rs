@@ -10,9 +10,9 @@ use rand::seq::SliceRandom;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::mix::{sample_mix_layout, MixScene};
+use crate::mix::{sample_mix, MixSample, MixScene, MAX_OBJECTS};
 use crate::object::ObjectGeometry;
-use crate::scene::{BoxColor, CUBE_SIZE, TABLE_CENTER_X};
+use crate::scene::{BoxColor, CUBE_SIZE, TABLE_CENTER_X, TABLE_TOP_Z};
 use crate::SimError;
 
 /// Which task an episode runs: one of the three evaluation tasks, or the pre-training mix.
@@ -53,7 +53,7 @@ impl TaskKind {
         match self {
             TaskKind::MoveBox => 1,
             TaskKind::TransportBox | TaskKind::StackBoxes => 5,
-            TaskKind::PretrainMix => crate::mix::MAX_OBJECTS,
+            TaskKind::PretrainMix => MAX_OBJECTS,
         }
     }
 
@@ -224,10 +224,12 @@ impl EpisodeLayout {
 }
 
 /// Samples cube positions by rejection (centres at least [`SPAWN_MIN_DIST`] apart), random
-/// yaw, and the instruction; `pretrain_mix` is sampled by [`crate::mix::sample_mix_layout`].
+/// yaw, and the instruction; `pretrain_mix` is sampled by [`crate::mix::sample_mix`].
 pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
     if task == TaskKind::PretrainMix {
-        return sample_mix_layout(rng);
+        let MixSample { cubes, target, scene } = sample_mix(rng);
+        let instruction = Instruction { target, on_top: None };
+        return EpisodeLayout { task, cubes, instruction, mix: Some(scene) };
     }
     let colors: Vec<BoxColor> = BoxColor::ALL[..task.num_cubes()].to_vec();
     let mut cubes: Vec<(BoxColor, [f64; 3])> = Vec::with_capacity(colors.len());
@@ -265,14 +267,14 @@ pub fn sample_layout(task: TaskKind, rng: &mut impl Rng) -> EpisodeLayout {
             pick.shuffle(rng);
             Instruction { target: pick[0], on_top: Some(pick[1]) }
         }
-        TaskKind::PretrainMix => unreachable!("sampled by sample_mix_layout above"),
+        TaskKind::PretrainMix => unreachable!("sampled by sample_mix above"),
     };
     EpisodeLayout { task, cubes, instruction, mix: None }
 }
 
 /// Resting height of a cube centre on the table.
 pub fn resting_z() -> f64 {
-    crate::scene::TABLE_TOP_Z + CUBE_SIZE / 2.0
+    TABLE_TOP_Z + CUBE_SIZE / 2.0
 }
 
 #[cfg(test)]

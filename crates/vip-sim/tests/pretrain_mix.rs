@@ -8,7 +8,8 @@ use rand_chacha::ChaCha8Rng;
 use vip_sim::camera::{body_bbox, CameraRig, RenderOptions};
 use vip_sim::env::TabletopEnv;
 use vip_sim::expert::run_expert_episode;
-use vip_sim::scene::{scene_xml, BoxColor, SceneSpec};
+use vip_sim::mjcf::{scene_xml, SceneSpec};
+use vip_sim::scene::BoxColor;
 use vip_sim::task::{sample_layout, EpisodeLayout, TaskKind};
 
 fn layout(seed: u64) -> EpisodeLayout {
