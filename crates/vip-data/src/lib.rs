@@ -8,6 +8,7 @@
 //!   padding mask, proprioception history) and normalisation from `stats.json`;
 //! - [`loader`]: parallel, prefetching batch loading;
 //! - [`check`]: validation that reports every problem with its file;
+//! - [`media`]: PNG images, contact sheets and MP4 videos written (read back by [`video`]);
 //! - [`collect`]: scripted-expert collection from the simulator.
 
 pub mod arrow_io;
@@ -18,6 +19,7 @@ mod error;
 pub mod frames;
 pub mod info;
 pub mod loader;
+pub mod media;
 pub mod reader;
 pub mod stats;
 pub mod video;

@@ -21,7 +21,7 @@ pub struct VideoProbe {
     pub frames: usize,
 }
 
-fn tool_missing(path: &Path, tool: &str) -> DataError {
+pub(crate) fn tool_missing(path: &Path, tool: &str) -> DataError {
     DataError::Video {
         path: path.to_path_buf(),
         msg: format!(

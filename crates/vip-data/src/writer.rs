@@ -15,7 +15,6 @@ use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{Field, Schema};
 use parquet::arrow::ArrowWriter;
 use serde_json::{json, Map, Value};
-use vip_sim::media::{Mp4Writer, VideoCodec};
 
 use crate::arrow_io::{
     self, bool_array, f32_scalar_array, f32_vector_array, i64_array, image_struct_array,
@@ -26,6 +25,7 @@ use crate::info::{
     fill_template, DatasetInfo, FeatureSpec, Features, CODEBASE_VERSION, DATA_PATH,
     DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_MB, DEFAULT_VIDEO_FILE_MB, EPISODES_PATH, VIDEO_PATH,
 };
+use crate::media::{Mp4Writer, VideoCodec};
 use crate::stats::{FeatureStats, ImageStats, VectorStats};
 
 /// How cameras are stored.

@@ -14,9 +14,9 @@ use vip_data::droid::{
 use vip_data::frames::FrameStore;
 use vip_data::info::{FeatureSpec, Features};
 use vip_data::loader::{BatchLoader, LoaderConfig};
+use vip_data::media::VideoCodec;
 use vip_data::window::{NormMode, WindowConfig, WindowSampler};
 use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, LeRobotDataset, Storage, WriterOptions};
-use vip_sim::media::VideoCodec;
 use vip_sim::task::TaskKind;
 
 const W: usize = 48;

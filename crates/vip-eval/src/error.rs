@@ -16,6 +16,9 @@ pub enum EvalError {
     /// A user mistake (checkpoint for another task, bad option).
     #[error("{0}")]
     Usage(String),
+    /// From the dataset layer (writing videos).
+    #[error(transparent)]
+    Data(#[from] vip_data::DataError),
     /// From the simulator.
     #[error(transparent)]
     Sim(#[from] vip_sim::SimError),

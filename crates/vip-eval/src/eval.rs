@@ -19,13 +19,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use vip_data::collect::{state_feature, target_boxes, STATE_FEATURES};
+use vip_data::media::{Mp4Writer, RgbImage};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::preprocess::{expand_box, ImageRef, InstructionInput};
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
 use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::Expert;
-use vip_sim::media::{Mp4Writer, RgbImage};
 use vip_sim::perturb::Perturbation;
 use vip_sim::scene::CAMERA_NAMES;
 use vip_sim::task::{in_container, TaskKind};
@@ -307,9 +307,11 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
     let end_effector = match spec.action_key.as_str() {
         "action" => true,
         "action.joint" => false,
-        other => return Err(EvalError::Usage(format!(
+        other => {
+            return Err(EvalError::Usage(format!(
             "the checkpoint's action `{other}` is not a simulator action (action, action.joint)"
-        ))),
+        )))
+        }
     };
     if io.action_dim != 8 {
         return Err(EvalError::Usage(format!(

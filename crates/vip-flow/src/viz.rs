@@ -1,7 +1,7 @@
 //! Draws stored flows over their frames: each valid flow as a polyline from its start
 //! (dot) through its samples, one colour per flow; unusable clips get a red frame.
 
-use vip_sim::media::RgbImage;
+use vip_data::media::RgbImage;
 
 use crate::extract::ClipFlows;
 

@@ -32,12 +32,4 @@ pub enum SimError {
     /// An action with a wrong length or non-finite values.
     #[error("invalid action: {0}")]
     BadAction(String),
-    /// Writing an image or video failed.
-    #[error("writing {path}: {reason}")]
-    Output {
-        /// The file being written.
-        path: String,
-        /// What failed.
-        reason: String,
-    },
 }

@@ -29,7 +29,6 @@ pub mod env;
 mod error;
 pub mod expert;
 pub mod ik;
-pub mod media;
 pub mod mix;
 pub mod mjcf;
 pub mod object;

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, ValueEnum};
 use vip_data::collect::{collect, default_workers, CollectConfig, DEFAULT_TAIL_SECONDS};
+use vip_data::media::VideoCodec;
 use vip_data::Storage;
 use vip_sim::camera::parse_image_size;
-use vip_sim::media::VideoCodec;
 use vip_sim::task::TaskKind;
 
 use super::progress_bar;

@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use vip_data::frames::FrameStore;
+use vip_data::media::{Mp4Writer, RgbImage};
 use vip_data::LeRobotDataset;
 use vip_flow::extract::FlowConfig;
 use vip_flow::klt::KltTracker;
@@ -16,7 +17,6 @@ use vip_flow::sim::SimTracker;
 use vip_flow::store::{extract_dataset, extract_episode, FlowSidecar};
 use vip_flow::tracker::Tracker;
 use vip_flow::viz::draw_flows;
-use vip_sim::media::{Mp4Writer, RgbImage};
 
 use super::progress_bar;
 

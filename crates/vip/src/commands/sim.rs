@@ -9,10 +9,10 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use rayon::prelude::*;
 use serde::Serialize;
-use vip_sim::camera::{parse_image_size, CameraRig, RenderOptions};
+use vip_data::media::{Mp4Writer, RgbImage};
+use vip_sim::camera::{parse_image_size, CameraRig, Frames, RenderOptions};
 use vip_sim::env::{TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::{run_expert_episode, EpisodeOutcome};
-use vip_sim::media::{tile_frames, Mp4Writer};
 use vip_sim::task::TaskKind;
 
 use super::progress_bar;
@@ -231,25 +231,24 @@ fn render(a: RenderArgs) -> Result<()> {
     };
     if let Some(path) = &a.out {
         let frames = rig.render(&mut env)?;
-        tile_frames(&frames, 4).save_png(path).with_context(|| "writing the contact sheet")?;
+        contact_sheet(&frames, 4).save_png(path).with_context(|| "writing the contact sheet")?;
         report.contact_sheet = Some(path.display().to_string());
     }
     if let Some(path) = &a.video {
         let bar = progress_bar(a.task.max_steps() as u64, "rendering episode");
         let mut writer: Option<Mp4Writer> = None;
+        // The expert's callback fails only with simulator errors: a video error waits here.
+        let mut written: vip_data::Result<()> = Ok(());
         let outcome = run_expert_episode(&mut env, a.seed, |env, _, _| {
-            let sheet = tile_frames(&rig.render(env)?, 2);
-            let wr = match writer.as_mut() {
-                Some(wr) => wr,
-                None => {
-                    writer.insert(Mp4Writer::create(path, sheet.width, sheet.height, CONTROL_HZ)?)
-                }
-            };
-            wr.write_frame(&sheet.data)?;
+            let sheet = contact_sheet(&rig.render(env)?, 2);
+            if written.is_ok() {
+                written = append_frame(&mut writer, path, &sheet);
+            }
             bar.inc(1);
             Ok(())
         })?;
         bar.finish_and_clear();
+        written?;
         let frames = writer.context("the episode produced no frames")?.finish()?;
         report.video = Some(path.display().to_string());
         report.video_frames = Some(frames);
@@ -285,4 +284,23 @@ fn bench(a: BenchArgs) -> Result<()> {
 
 fn num_cpus() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+/// The cameras of one observation on a grid `columns` wide.
+fn contact_sheet(frames: &Frames, columns: usize) -> RgbImage {
+    let images: Vec<&[u8]> = frames.cameras.iter().map(|c| c.rgb.as_slice()).collect();
+    RgbImage::tile(&images, frames.width, frames.height, columns)
+}
+
+/// Appends `sheet` to the video, starting it at the first frame.
+fn append_frame(
+    writer: &mut Option<Mp4Writer>,
+    path: &std::path::Path,
+    sheet: &RgbImage,
+) -> vip_data::Result<()> {
+    let wr = match writer {
+        Some(wr) => wr,
+        None => writer.insert(Mp4Writer::create(path, sheet.width, sheet.height, CONTROL_HZ)?),
+    };
+    wr.write_frame(&sheet.data)
 }

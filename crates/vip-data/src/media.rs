@@ -1,27 +1,24 @@
-//! Writing what the cameras see: PNG files, contact sheets (cameras side by side) and H.264
-//! MP4 through the `ffmpeg` program (Debian's `ffmpeg`, installed by `make setup`).
-//! Files are written under a temporary name and renamed when complete.
+//! Writing images and videos: PNG files, contact sheets (images side by side) and H.264 or AV1
+//! MP4 through the `ffmpeg` program (Debian's `ffmpeg`, installed by `make setup`); reading
+//! them back is [`crate::video`]. Files are written under [`temp_sibling`] names and
+//! [`publish`]ed when complete.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use crate::camera::Frames;
-use crate::SimError;
+use vip_core::fs::{publish, temp_sibling, write_atomic};
 
-fn output_err(path: &Path, reason: impl ToString) -> SimError {
-    SimError::Output { path: path.display().to_string(), reason: reason.to_string() }
+use crate::error::{DataError, Result};
+use crate::video::tool_missing;
+
+fn video_err(path: &Path, msg: impl ToString) -> DataError {
+    DataError::Video { path: path.to_path_buf(), msg: msg.to_string() }
 }
 
-/// The temporary sibling a file is written to before it is renamed into place.
-fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.partial"))
-}
-
-fn ensure_parent(path: &Path) -> Result<(), SimError> {
+fn ensure_parent(path: &Path) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| output_err(path, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     }
     Ok(())
 }
@@ -66,36 +63,41 @@ impl RgbImage {
         out
     }
 
-    /// Writes the image as PNG (atomically).
-    pub fn save_png(&self, path: &Path) -> Result<(), SimError> {
-        ensure_parent(path)?;
-        let tmp = temp_path(path);
-        let file = std::fs::File::create(&tmp).map_err(|e| output_err(path, e))?;
-        let mut enc =
-            png::Encoder::new(std::io::BufWriter::new(file), self.width as u32, self.height as u32);
+    /// The image as PNG bytes.
+    pub fn png_bytes(&self) -> std::result::Result<Vec<u8>, png::EncodingError> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let mut w = enc.write_header().map_err(|e| output_err(path, e))?;
-        w.write_image_data(&self.data).map_err(|e| output_err(path, e))?;
-        w.finish().map_err(|e| output_err(path, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| output_err(path, e))
+        let mut w = enc.write_header()?;
+        w.write_image_data(&self.data)?;
+        w.finish()?;
+        Ok(out)
     }
-}
 
-/// Lays the cameras of one observation out on a grid `columns` wide, with a 2-pixel gap.
-pub fn tile_frames(frames: &Frames, columns: usize) -> RgbImage {
-    let n = frames.cameras.len();
-    let cols = columns.clamp(1, n.max(1));
-    let rows = n.div_ceil(cols);
-    let gap = 2;
-    let (w, h) = (frames.width, frames.height);
-    let mut out = RgbImage::new(cols * w + (cols - 1) * gap, rows * h + (rows - 1) * gap);
-    out.data.fill(255);
-    for (i, cam) in frames.cameras.iter().enumerate() {
-        let (c, r) = (i % cols, i / cols);
-        out.blit(&cam.rgb, w, h, c * (w + gap), r * (h + gap));
+    /// Writes the image as PNG ([`write_atomic`]), creating its folder.
+    pub fn save_png(&self, path: &Path) -> Result<()> {
+        ensure_parent(path)?;
+        let bytes = self.png_bytes().map_err(|e| DataError::io(path, e.into()))?;
+        write_atomic(path, &bytes).map_err(|e| DataError::io(path, e))
     }
-    out
+
+    /// Lays out `images` (each `width` x `height` RGB) on a grid `columns` wide, with a
+    /// 2-pixel white gap: a contact sheet of cameras.
+    pub fn tile(images: &[&[u8]], width: usize, height: usize, columns: usize) -> RgbImage {
+        let n = images.len();
+        let cols = columns.clamp(1, n.max(1));
+        let rows = n.div_ceil(cols);
+        let gap = 2;
+        let (w, h) = (width, height);
+        let mut out = RgbImage::new(cols * w + (cols - 1) * gap, rows * h + (rows - 1) * gap);
+        out.data.fill(255);
+        for (i, rgb) in images.iter().enumerate() {
+            let (c, r) = (i % cols, i / cols);
+            out.blit(rgb, w, h, c * (w + gap), r * (h + gap));
+        }
+        out
+    }
 }
 
 /// Video codec of an MP4 written by [`Mp4Writer`].
@@ -141,7 +143,7 @@ pub struct Mp4Writer {
 impl Mp4Writer {
     /// Starts an H.264 encoder for `width` x `height` frames at `fps`. Odd sizes are padded
     /// by one pixel, as 4:2:0 chroma needs even sides.
-    pub fn create(path: &Path, width: usize, height: usize, fps: f64) -> Result<Self, SimError> {
+    pub fn create(path: &Path, width: usize, height: usize, fps: f64) -> Result<Self> {
         Self::create_with(path, width, height, fps, VideoCodec::H264)
     }
 
@@ -152,9 +154,10 @@ impl Mp4Writer {
         height: usize,
         fps: f64,
         codec: VideoCodec,
-    ) -> Result<Self, SimError> {
+    ) -> Result<Self> {
         ensure_parent(path)?;
-        let tmp = temp_path(path).with_extension("partial.mp4");
+        // The temporary name does not end in .mp4: the container is named (`-f mp4`).
+        let tmp = temp_sibling(path);
         let child = Command::new("ffmpeg")
             .args(["-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s"])
             .arg(format!("{width}x{height}"))
@@ -164,7 +167,7 @@ impl Mp4Writer {
             .args(codec.encoder_args())
             .arg("-g")
             .arg(format!("{}", fps.round().max(1.0)))
-            .args(["-movflags", "+faststart"])
+            .args(["-movflags", "+faststart", "-f", "mp4"])
             .arg(&tmp)
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
@@ -172,25 +175,25 @@ impl Mp4Writer {
             .spawn()
             .map_err(|e| {
                 if e.kind() == std::io::ErrorKind::NotFound {
-                    output_err(path, "the `ffmpeg` program was not found; run `make setup` (installs Debian's ffmpeg)")
+                    tool_missing(path, "ffmpeg")
                 } else {
-                    output_err(path, e)
+                    video_err(path, e)
                 }
             })?;
         Ok(Self { child, path: path.to_path_buf(), tmp, width, height, frames: 0 })
     }
 
     /// Appends one frame (`height * width * 3` RGB bytes).
-    pub fn write_frame(&mut self, rgb: &[u8]) -> Result<(), SimError> {
+    pub fn write_frame(&mut self, rgb: &[u8]) -> Result<()> {
         if rgb.len() != self.width * self.height * 3 {
-            return Err(output_err(
+            return Err(video_err(
                 &self.path,
                 format!("frame has {} bytes, expected {}", rgb.len(), self.width * self.height * 3),
             ));
         }
         let stdin =
-            self.child.stdin.as_mut().ok_or_else(|| output_err(&self.path, "encoder closed"))?;
-        stdin.write_all(rgb).map_err(|e| output_err(&self.path, format!("ffmpeg stopped: {e}")))?;
+            self.child.stdin.as_mut().ok_or_else(|| video_err(&self.path, "encoder closed"))?;
+        stdin.write_all(rgb).map_err(|e| video_err(&self.path, format!("ffmpeg stopped: {e}")))?;
         self.frames += 1;
         Ok(())
     }
@@ -205,19 +208,23 @@ impl Mp4Writer {
         std::fs::metadata(&self.tmp).map(|m| m.len()).unwrap_or(0)
     }
 
-    /// Finishes the file and moves it into place; returns the number of frames.
-    pub fn finish(mut self) -> Result<usize, SimError> {
+    /// Finishes the file, syncs it and [`publish`]es it; returns the number of frames.
+    pub fn finish(mut self) -> Result<usize> {
         drop(self.child.stdin.take());
-        let out = self.child.wait_with_output().map_err(|e| output_err(&self.path, e))?;
+        let out = self.child.wait_with_output().map_err(|e| video_err(&self.path, e))?;
         if !out.status.success() {
             let _ = std::fs::remove_file(&self.tmp);
             let msg = String::from_utf8_lossy(&out.stderr);
-            return Err(output_err(
+            return Err(video_err(
                 &self.path,
                 format!("ffmpeg failed: {}", msg.lines().next().unwrap_or("no message")),
             ));
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| output_err(&self.path, e))?;
+        let synced = std::fs::File::open(&self.tmp).and_then(|f| f.sync_all());
+        synced.and_then(|()| publish(&self.tmp, &self.path)).map_err(|e| {
+            let _ = std::fs::remove_file(&self.tmp);
+            DataError::io(&self.path, e)
+        })?;
         Ok(self.frames)
     }
 }
@@ -225,14 +232,12 @@ impl Mp4Writer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::CameraImage;
 
     #[test]
     fn tiling_places_cameras_on_a_grid() {
-        let cam = |v: u8| CameraImage { rgb: vec![v; 4 * 3 * 3], depth: None, segmentation: None };
-        let frames =
-            Frames { width: 4, height: 3, cameras: vec![cam(10), cam(20), cam(30), cam(40)] };
-        let img = tile_frames(&frames, 2);
+        let cams: Vec<Vec<u8>> = [10, 20, 30, 40].map(|v| vec![v; 4 * 3 * 3]).into();
+        let images: Vec<&[u8]> = cams.iter().map(Vec::as_slice).collect();
+        let img = RgbImage::tile(&images, 4, 3, 2);
         assert_eq!((img.width, img.height), (10, 8));
         let px = |x: usize, y: usize| img.data[(y * img.width + x) * 3];
         assert_eq!(px(0, 0), 10);
@@ -240,5 +245,31 @@ mod tests {
         assert_eq!(px(4, 0), 255, "gap");
         assert_eq!(px(0, 5), 30);
         assert_eq!(px(9, 7), 40);
+    }
+
+    #[test]
+    fn files_appear_whole_under_their_name_and_nothing_else_is_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("sub/a.png");
+        let mut img = RgbImage::new(5, 3);
+        img.data[0] = 200;
+        img.save_png(&png).unwrap();
+        let (rgb, w, h) = crate::arrow_io::decode_png(&std::fs::read(&png).unwrap()).unwrap();
+        assert_eq!((rgb, w, h), (img.data.clone(), 5, 3));
+        let mp4 = dir.path().join("v.mp4");
+        let mut video = Mp4Writer::create(&mp4, 6, 4, 30.0).unwrap();
+        for v in [0u8, 128, 255] {
+            video.write_frame(&[v; 6 * 4 * 3]).unwrap();
+        }
+        assert!(!mp4.exists(), "the name appears only when the video is complete");
+        assert_eq!(video.finish().unwrap(), 3);
+        let probe = crate::video::probe(&mp4).unwrap();
+        assert_eq!((probe.codec.as_str(), probe.frames), ("h264", 3));
+        let mut names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["sub", "v.mp4"]);
     }
 }

@@ -2,19 +2,18 @@
 //! the front camera while the expert carries the object (the frame where it is highest).
 //!
 //! ```text
-//! cargo run --release -p vip-sim --example pretrain_mix_sheet -- docs/contact_sheet_pretrain_mix.png [EPISODES] [FIRST_SEED]
+//! cargo run --release -p vip --example pretrain_mix_sheet -- docs/contact_sheet_pretrain_mix.png [EPISODES] [FIRST_SEED]
 //! ```
 
 use std::path::PathBuf;
 
+use vip_data::media::RgbImage;
 use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::TabletopEnv;
 use vip_sim::expert::run_expert_episode;
-use vip_sim::media::RgbImage;
 use vip_sim::task::TaskKind;
-use vip_sim::SimError;
 
-fn main() -> Result<(), SimError> {
+fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let out =
         PathBuf::from(args.next().unwrap_or_else(|| "docs/contact_sheet_pretrain_mix.png".into()));
