@@ -49,9 +49,6 @@ pub enum DataError {
     /// A bad argument (unknown feature, out-of-range index, existing output folder...).
     #[error("{0}")]
     Usage(String),
-    /// The simulator failed while collecting.
-    #[error(transparent)]
-    Sim(#[from] vip_sim::SimError),
 }
 
 impl DataError {

@@ -8,12 +8,12 @@
 //!   padding mask, proprioception history) and normalisation from `stats.json`;
 //! - [`loader`]: parallel, prefetching batch loading;
 //! - [`check`]: validation that reports every problem with its file;
-//! - [`media`]: PNG images, contact sheets and MP4 videos written (read back by [`video`]);
-//! - [`collect`]: scripted-expert collection from the simulator.
+//! - [`media`]: PNG images, contact sheets and MP4 videos written (read back by [`video`]).
+//!
+//! It does not link the simulator: collection from it is the `vip-collect` crate.
 
 pub mod arrow_io;
 pub mod check;
-pub mod collect;
 pub mod droid;
 mod error;
 pub mod frames;

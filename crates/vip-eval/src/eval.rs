@@ -18,7 +18,9 @@ use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use vip_data::collect::{state_feature, target_boxes, STATE_FEATURES};
+use vip_collect::observe::{
+    action_vector, camera_index, state_feature, target_boxes, STATE_FEATURES,
+};
 use vip_data::media::{Mp4Writer, RgbImage};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::preprocess::{expand_box, ImageRef, InstructionInput};
@@ -281,8 +283,7 @@ fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<Plumbing> {
         .cameras
         .iter()
         .map(|c| {
-            let short = c.rsplit('.').next().unwrap_or(c);
-            CAMERA_NAMES.iter().position(|n| *n == short).ok_or_else(|| {
+            camera_index(c).ok_or_else(|| {
                 EvalError::Usage(format!(
                     "the checkpoint's camera `{c}` is not a simulator camera ({}); it was trained on another camera set",
                     CAMERA_NAMES.join(", ")
@@ -743,12 +744,7 @@ pub fn open_loop_error(
         };
         let out = backend.infer(&[req.input()])?.remove(0);
         let action = expert.act(&env);
-        let target: Vec<f64> = match action {
-            Action::EndEffector { pos, quat, gripper } => {
-                pos.iter().chain(quat.iter()).copied().chain([gripper]).collect()
-            }
-            Action::Joint { q, gripper } => q.iter().copied().chain([gripper]).collect(),
-        };
+        let target = action_vector(&action);
         for d in 0..p.action_dim {
             err[d] += (out.actions[d] as f64 - target[d]).abs();
         }

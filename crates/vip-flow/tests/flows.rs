@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
-use vip_data::collect::{collect, CollectConfig};
+use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::frames::FrameStore;
 use vip_data::{LeRobotDataset, Storage};
 use vip_flow::extract::{extract_clip, grid_queries, sample_frames, FlowConfig};
@@ -217,7 +217,7 @@ fn collect_small(
         storage: Storage::Image,
         workers,
         out: root.to_path_buf(),
-        tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
+        tail_seconds: DEFAULT_TAIL_SECONDS,
     };
     collect(&cfg, |_, _| {}).unwrap();
     Arc::new(LeRobotDataset::open(root).unwrap())

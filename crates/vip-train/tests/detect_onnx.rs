@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use vip_data::collect::{collect, CollectConfig};
+use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::LeRobotDataset;
 use vip_train::boxes::{read_box_file, write_box_file, BoxTable};
 use vip_train::detect::{detect_dataset, iou, DetectorConfig, OnnxDetector};
@@ -35,7 +35,7 @@ fn detector_boxes_match_the_simulator_boxes() {
         storage: vip_data::writer::Storage::Image,
         workers: 1,
         out: out.clone(),
-        tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
+        tail_seconds: DEFAULT_TAIL_SECONDS,
     };
     collect(&cfg, |_, _| {}).unwrap();
     let ds = LeRobotDataset::open(&out).unwrap();

@@ -4,13 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
-use vip_data::collect::{collect, default_workers, CollectConfig, DEFAULT_TAIL_SECONDS};
+use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::media::VideoCodec;
 use vip_data::Storage;
 use vip_sim::camera::parse_image_size;
 use vip_sim::task::TaskKind;
 
-use super::progress_bar;
+use super::{default_workers, progress_bar};
 
 /// How cameras are stored.
 #[derive(Debug, Clone, Copy, ValueEnum)]

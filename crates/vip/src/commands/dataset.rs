@@ -212,7 +212,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         window = vip_data::droid::window_config();
     }
     window.state_keys.retain(|k| ds.vector(k).is_some());
-    let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers).max(1);
+    let workers = a.workers.unwrap_or_else(super::default_workers).max(1);
     let rows: Vec<usize> = (0..ds.num_frames()).collect();
     let cfg =
         LoaderConfig { batch_size: a.batch, workers, prefetch: 2, seed: 0, future_frames: true };

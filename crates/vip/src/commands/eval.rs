@@ -97,7 +97,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     cfg.seed = a.seed;
     cfg.instruction = a.instruction;
     cfg.perturb = a.perturb;
-    cfg.workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
+    cfg.workers = a.workers.unwrap_or_else(super::default_workers);
     cfg.video_every = a.video_every;
     cfg.out_dir = Some(out.clone());
     cfg.ensemble = a.ensemble;

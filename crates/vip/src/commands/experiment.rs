@@ -27,7 +27,7 @@ pub struct ExperimentArgs {
 pub fn run(a: ExperimentArgs) -> Result<()> {
     let spec = ExperimentSpec::from_file(&a.spec)?;
     let exe = std::env::current_exe().context("locating the vip binary")?;
-    let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
+    let workers = a.workers.unwrap_or_else(super::default_workers);
     let results = run_experiment(&exe, &spec, &a.size, &a.out, workers)?;
     for c in &results {
         println!(

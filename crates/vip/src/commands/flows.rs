@@ -18,7 +18,7 @@ use vip_flow::store::{extract_dataset, extract_episode, FlowSidecar};
 use vip_flow::tracker::Tracker;
 use vip_flow::viz::draw_flows;
 
-use super::progress_bar;
+use super::{default_workers, progress_bar};
 
 /// Arguments of `vip flows`.
 #[derive(Args, Debug)]
@@ -217,7 +217,7 @@ fn extract(a: ExtractArgs) -> Result<()> {
     };
     let make = tracker_factory(&a.tracker, &ds, &cameras, w, h)?;
     let frames = Arc::new(FrameStore::build(&ds, &cameras, w, h, None)?);
-    let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers);
+    let workers = a.workers.unwrap_or_else(default_workers);
     let bar = progress_bar(0, &format!("flows {}", a.tracker));
     let summary =
         extract_dataset(ds, frames, &a.tracker, &cfg, shard, workers, &*make, &|done, total| {
@@ -329,17 +329,17 @@ fn bench(a: FlowBenchArgs) -> Result<()> {
         None => {
             tmp = std::env::temp_dir().join(format!("vip-flows-bench-{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&tmp);
-            let cfg = vip_data::collect::CollectConfig {
+            let cfg = vip_collect::collect::CollectConfig {
                 task: vip_sim::task::TaskKind::MoveBox,
                 episodes: a.episodes.max(1),
                 seed: 0,
                 image_size: (154, 112),
                 storage: vip_data::Storage::Image,
-                workers: vip_data::collect::default_workers(),
+                workers: default_workers(),
                 out: tmp.join("ds"),
-                tail_seconds: vip_data::collect::DEFAULT_TAIL_SECONDS,
+                tail_seconds: vip_collect::collect::DEFAULT_TAIL_SECONDS,
             };
-            vip_data::collect::collect(&cfg, |_, _| {})?;
+            vip_collect::collect::collect(&cfg, |_, _| {})?;
             tmp.join("ds")
         }
     };

@@ -19,6 +19,11 @@ pub fn one_line(err: &anyhow::Error) -> String {
     err.chain().map(|c| c.to_string()).collect::<Vec<_>>().join(": ")
 }
 
+/// Default `--workers`: all cores.
+pub fn default_workers() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
 /// A progress bar on stderr for `len` items of long work (hidden when stderr is not a terminal).
 pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);

@@ -124,7 +124,7 @@ fn expert(a: ExpertArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let workers = a.workers.unwrap_or_else(num_cpus).max(1);
+    let workers = a.workers.unwrap_or_else(super::default_workers).max(1);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build()?;
     let bar = progress_bar(a.episodes, &format!("expert {}", a.task));
     let successes = AtomicUsize::new(0);
@@ -280,10 +280,6 @@ fn bench(a: BenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     }
     Ok(())
-}
-
-fn num_cpus() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
 /// The cameras of one observation on a grid `columns` wide.

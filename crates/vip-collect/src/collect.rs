@@ -12,33 +12,24 @@
 //! and the stage is always 0.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use crossbeam_channel::bounded;
-use vip_sim::camera::{body_bbox, CameraRig, RenderOptions};
+use vip_data::info::SIM_TASK_KEY;
+use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
+use vip_sim::camera::{camera_model, validate_image_size, CameraRig, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::Expert;
 use vip_sim::ik::quat_from_xmat;
 use vip_sim::scene::{BoxColor, CAMERA_NAMES};
 use vip_sim::task::TaskKind;
 
-use crate::error::{DataError, Result};
-use crate::info::{FeatureSpec, Features};
-use crate::writer::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
-
-/// Names of the joint-state dimensions.
-pub const STATE_NAMES: [&str; 8] =
-    ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7", "gripper"];
-/// Names of an end-effector pose.
-pub const EE_POSE_NAMES: [&str; 7] = ["x", "y", "z", "qw", "qx", "qy", "qz"];
-/// Names of an end-effector action.
-pub const EE_ACTION_NAMES: [&str; 8] = ["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"];
-/// Feature name of camera `name`.
-pub fn camera_key(name: &str) -> String {
-    format!("observation.images.{name}")
-}
+use crate::observe::{
+    action_vector, camera_key, f32s, sim_features, state_feature, target_boxes, STATE_FEATURES,
+};
+use crate::{CollectError, Result};
 
 /// What to collect.
 #[derive(Debug, Clone)]
@@ -84,46 +75,6 @@ pub struct CollectSummary {
     pub seconds: f64,
 }
 
-/// The features of a simulator dataset at `width` x `height`.
-pub fn sim_features(width: usize, height: usize) -> Features {
-    let mut f = Features::default();
-    for cam in CAMERA_NAMES {
-        f.insert(&camera_key(cam), FeatureSpec::image(height, width));
-    }
-    f.insert("observation.state", FeatureSpec::vector(&STATE_NAMES));
-    f.insert("observation.ee_pose", FeatureSpec::vector(&EE_POSE_NAMES));
-    f.insert("action", FeatureSpec::vector(&EE_ACTION_NAMES));
-    f.insert("action.joint", FeatureSpec::vector(&STATE_NAMES));
-    let bbox_names: Vec<String> = CAMERA_NAMES
-        .iter()
-        .flat_map(|c| ["x1", "y1", "x2", "y2"].map(|k| format!("{c}.{k}")))
-        .collect();
-    f.insert(
-        "sim.target_bbox",
-        FeatureSpec::vector(&bbox_names.iter().map(String::as_str).collect::<Vec<_>>()),
-    );
-    f.insert("sim.stage", FeatureSpec::scalar("int64"));
-    f.insert("sim.target_object", FeatureSpec::scalar("int64"));
-    let pose_names: Vec<String> = BoxColor::ALL
-        .iter()
-        .flat_map(|c| EE_POSE_NAMES.map(|k| format!("{}.{k}", c.name())))
-        .collect();
-    f.insert(
-        "sim.object_poses",
-        FeatureSpec::vector(&pose_names.iter().map(String::as_str).collect::<Vec<_>>()),
-    );
-    let cam_names: Vec<String> =
-        CAMERA_NAMES.iter().flat_map(|c| EE_POSE_NAMES.map(|k| format!("{c}.{k}"))).collect();
-    f.insert(
-        "sim.camera_poses",
-        FeatureSpec::vector(&cam_names.iter().map(String::as_str).collect::<Vec<_>>()),
-    );
-    f.insert("next.reward", FeatureSpec::scalar("float32"));
-    f.insert("next.success", FeatureSpec::scalar("bool"));
-    f.insert("next.done", FeatureSpec::scalar("bool"));
-    f
-}
-
 /// Per-frame recorder of one episode.
 #[derive(Default)]
 struct Recorder {
@@ -138,59 +89,6 @@ impl Recorder {
     fn push(&mut self, key: &'static str, v: &[f32]) {
         self.cols.entry(key).or_default().extend_from_slice(v);
     }
-}
-
-fn f32s(v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| x as f32).collect()
-}
-
-/// Robot-state features the simulator records (and evaluation can rebuild).
-pub const STATE_FEATURES: [&str; 2] = ["observation.state", "observation.ee_pose"];
-
-/// The value of a robot-state feature as `vip collect` records it: `observation.state` (7
-/// joints + gripper opening) or `observation.ee_pose` (position + wxyz quaternion); `None` for
-/// other names. Evaluation builds the policy's proprioception with the same function.
-pub fn state_feature(s: &vip_sim::env::RobotState, key: &str) -> Option<Vec<f32>> {
-    match key {
-        "observation.state" => {
-            let mut v = f32s(&s.joint_pos);
-            v.push(s.gripper as f32);
-            Some(v)
-        }
-        "observation.ee_pose" => {
-            let mut v = f32s(&s.ee_pos);
-            v.extend(f32s(&s.ee_quat));
-            Some(v)
-        }
-        _ => None,
-    }
-}
-
-/// Normalised box `x1, y1, x2, y2` of cube `target` in each camera image (from its
-/// segmentation; `-1`s where it is not visible or the image has no segmentation), as
-/// `sim.target_bbox` stores them.
-pub fn target_boxes(
-    env: &TabletopEnv,
-    cameras: &[vip_sim::camera::CameraImage],
-    w: usize,
-    h: usize,
-    target: BoxColor,
-) -> Vec<[f32; 4]> {
-    let body = env.cube_body_id(target).map(|b| b as i32);
-    cameras
-        .iter()
-        .map(|cam| {
-            match cam.segmentation.as_ref().zip(body).and_then(|(seg, b)| body_bbox(seg, w, b)) {
-                Some([x1, y1, x2, y2]) => [
-                    x1 as f32 / w as f32,
-                    y1 as f32 / h as f32,
-                    x2 as f32 / w as f32,
-                    y2 as f32 / h as f32,
-                ],
-                None => [-1.0; 4],
-            }
-        })
-        .collect()
 }
 
 /// Runs one expert episode with cameras, returning its record and whether it succeeded.
@@ -244,7 +142,7 @@ fn record_episode(
         rec.push("sim.object_poses", &poses);
         let mut cams = Vec::with_capacity(28);
         for ci in 0..CAMERA_NAMES.len() {
-            let m = vip_sim::camera::camera_model(env, ci, w, h);
+            let m = camera_model(env, ci, w, h);
             let q = quat_from_xmat(&m.rotation);
             cams.extend(
                 [m.position[0], m.position[1], m.position[2], q.w, q.i, q.j, q.k].map(|v| v as f32),
@@ -252,13 +150,10 @@ fn record_episode(
         }
         rec.push("sim.camera_poses", &cams);
         // Action executed from t, and its result.
-        let Action::EndEffector { pos, quat, gripper } = action else {
+        let Action::EndEffector { gripper, .. } = action else {
             unreachable!("the expert commands the end effector")
         };
-        let mut a = f32s(&pos);
-        a.extend(f32s(&quat));
-        a.push(gripper as f32);
-        rec.push("action", &a);
+        rec.push("action", &f32s(&action_vector(&action)));
         let info = env.step(&action)?;
         let mut aj = f32s(&env.joint_target());
         aj.push(gripper as f32);
@@ -289,19 +184,19 @@ fn record_episode(
 pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<CollectSummary> {
     let t0 = std::time::Instant::now();
     let (w, h) = cfg.image_size;
-    vip_sim::camera::validate_image_size(w, h)?;
+    validate_image_size(w, h)?;
     if cfg.episodes == 0 {
-        return Err(DataError::Usage("--episodes must be at least 1".into()));
+        return Err(CollectError::Usage("--episodes must be at least 1".into()));
     }
     if !(cfg.tail_seconds.is_finite() && cfg.tail_seconds >= 0.0) {
-        return Err(DataError::Usage(format!(
+        return Err(CollectError::Usage(format!(
             "--tail-seconds must be a number of seconds, 0 or more (got {})",
             cfg.tail_seconds
         )));
     }
     let mut options =
         WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
-    options.extra_info.insert(crate::info::SIM_TASK_KEY.into(), cfg.task.name().into());
+    options.extra_info.insert(SIM_TASK_KEY.into(), cfg.task.name().into());
     let mut writer = DatasetWriter::create(&cfg.out, options)?;
     let workers = cfg.workers.clamp(1, cfg.episodes);
     let next = Arc::new(AtomicUsize::new(0));
@@ -360,7 +255,7 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
                     if ok {
                         frames += rec.length;
                         if let Err(e) = writer.add_episode(&rec) {
-                            result = Err(e);
+                            result = Err(e.into());
                         }
                     } else {
                         failed.push(cfg.seed + next_to_write as u64);
@@ -383,7 +278,7 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
     result?;
     let episodes = writer.num_episodes();
     if episodes == 0 {
-        return Err(DataError::Usage(format!(
+        return Err(CollectError::Usage(format!(
             "every expert episode failed (seeds {failed:?}); nothing written"
         )));
     }
@@ -396,14 +291,4 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         failed_seeds: failed,
         seconds: t0.elapsed().as_secs_f64(),
     })
-}
-
-/// Default worker count: all cores.
-pub fn default_workers() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
-}
-
-/// Is `path` a finished dataset (has `meta/info.json`)?
-pub fn is_dataset(path: &Path) -> bool {
-    path.join("meta/info.json").is_file()
 }
