@@ -8,15 +8,17 @@
 //!   padding mask, proprioception history) and normalisation from `stats.json` (vip-train's
 //!   loader assembles batches of them);
 //! - [`check`]: validation that reports every problem with its file;
-//! - [`collect`]: scripted-expert collection from the simulator.
+//! - [`media`]: PNG images, contact sheets and MP4 videos written (read back by [`video`]).
+//!
+//! It does not link the simulator: collection from it is the `vip-collect` crate.
 
 pub mod arrow_io;
 pub mod check;
-pub mod collect;
 pub mod droid;
 mod error;
 pub mod frames;
 pub mod info;
+pub mod media;
 pub mod reader;
 pub mod stats;
 pub mod video;

@@ -129,7 +129,7 @@ impl EpisodeArgs {
         cfg.seed = self.seed;
         cfg.instruction = self.instruction;
         cfg.perturb = self.perturb;
-        cfg.workers = self.workers.unwrap_or_else(vip_data::collect::default_workers);
+        cfg.workers = self.workers.unwrap_or_else(super::default_workers);
         cfg.video_every = self.video_every;
         cfg.out_dir = Some(out);
         cfg.ensemble = self.ensemble;

@@ -203,7 +203,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         bail!("{} has no camera features", a.dir.display());
     };
     let (w, h) = a.image_size.unwrap_or((first.shape[1], first.shape[0]));
-    let workers = a.workers.unwrap_or_else(vip_data::collect::default_workers).max(1);
+    let workers = a.workers.unwrap_or_else(super::default_workers).max(1);
     // What `vip finetune --instruction future` loads: every camera, the future frame K steps
     // ahead (1 s for DROID) as instruction.
     let train = TrainConfig {
