@@ -58,6 +58,23 @@ pub struct CollectConfig {
 /// and the start of its retreat, so action chunks at the release are complete.
 pub const DEFAULT_TAIL_SECONDS: f64 = 0.5;
 
+impl CollectConfig {
+    /// `episodes` episodes of `task` into `out` with `vip collect`'s defaults: seeds from 0,
+    /// 154x112 H.264 video, the default tail, one simulator.
+    pub fn new(task: TaskKind, episodes: usize, out: impl Into<PathBuf>) -> Self {
+        Self {
+            task,
+            episodes,
+            seed: 0,
+            image_size: (154, 112),
+            storage: Storage::Video(vip_data::media::VideoCodec::H264),
+            workers: 1,
+            out: out.into(),
+            tail_seconds: DEFAULT_TAIL_SECONDS,
+        }
+    }
+}
+
 /// What a collection produced.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct CollectSummary {

@@ -19,14 +19,11 @@ fn collect_small(
     workers: usize,
 ) -> LeRobotDataset {
     let cfg = CollectConfig {
-        task,
-        episodes,
         seed,
         image_size: (64, 48),
         storage: Storage::Image,
         workers,
-        out: dir.join(name),
-        tail_seconds: DEFAULT_TAIL_SECONDS,
+        ..CollectConfig::new(task, episodes, dir.join(name))
     };
     collect(&cfg, |_, _| {}).unwrap();
     LeRobotDataset::open(&dir.join(name)).unwrap()
@@ -131,14 +128,10 @@ fn a_negative_or_nan_tail_is_refused_before_anything_is_written() {
     let out = dir.path().join("ds");
     for tail in [-1.0, f64::NAN] {
         let cfg = CollectConfig {
-            task: TaskKind::MoveBox,
-            episodes: 1,
-            seed: 0,
             image_size: (64, 48),
             storage: Storage::Image,
-            workers: 1,
-            out: out.clone(),
             tail_seconds: tail,
+            ..CollectConfig::new(TaskKind::MoveBox, 1, &out)
         };
         let err = collect(&cfg, |_, _| {}).unwrap_err().to_string();
         assert!(err.contains("--tail-seconds"), "{err}");

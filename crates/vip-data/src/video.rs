@@ -30,6 +30,15 @@ pub(crate) fn tool_missing(path: &Path, tool: &str) -> DataError {
     }
 }
 
+/// Why `tool` could not be started on `path`: not installed (with the fix), or the OS's reason.
+pub(crate) fn spawn_error(path: &Path, tool: &str, e: std::io::Error) -> DataError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        tool_missing(path, tool)
+    } else {
+        DataError::io(path, e)
+    }
+}
+
 /// Probes a video file.
 pub fn probe(path: &Path) -> Result<VideoProbe> {
     if !path.exists() {
@@ -52,13 +61,7 @@ pub fn probe(path: &Path) -> Result<VideoProbe> {
         ])
         .arg(path)
         .output()
-        .map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                tool_missing(path, "ffprobe")
-            } else {
-                DataError::io(path, e)
-            }
-        })?;
+        .map_err(|e| spawn_error(path, "ffprobe", e))?;
     let text = String::from_utf8_lossy(&out.stdout);
     let bad = || DataError::Video {
         path: path.to_path_buf(),
@@ -106,13 +109,7 @@ pub fn decode_frames(
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                tool_missing(path, "ffmpeg")
-            } else {
-                DataError::io(path, e)
-            }
-        })?;
+        .map_err(|e| spawn_error(path, "ffmpeg", e))?;
     let mut stdout = child.stdout.take().expect("piped");
     let frame_bytes = width * height * 3;
     let mut buf = vec![0u8; frame_bytes];

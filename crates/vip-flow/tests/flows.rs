@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
-use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
+use vip_collect::collect::{collect, CollectConfig};
 use vip_data::frames::FrameStore;
 use vip_data::{LeRobotDataset, Storage};
 use vip_flow::extract::{extract_clip, grid_queries, sample_frames, FlowConfig};
@@ -210,14 +210,11 @@ fn collect_small(
     workers: usize,
 ) -> Arc<LeRobotDataset> {
     let cfg = CollectConfig {
-        task,
-        episodes,
         seed,
         image_size: (64, 48),
         storage: Storage::Image,
         workers,
-        out: root.to_path_buf(),
-        tail_seconds: DEFAULT_TAIL_SECONDS,
+        ..CollectConfig::new(task, episodes, root)
     };
     collect(&cfg, |_, _| {}).unwrap();
     Arc::new(LeRobotDataset::open(root).unwrap())

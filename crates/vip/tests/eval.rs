@@ -1,21 +1,15 @@
 //! Evaluation through the binary: determinism, refusing a checkpoint for another task, and the
 //! deployment path (`vip serve` + `vip rollout`) reproducing `vip eval` episode for episode.
 
+mod common;
+
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-fn vip() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_vip"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("vip runs");
-    assert!(out.status.success(), "{cmd:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
+use common::{collect_move_box, finetune_tiny, run_ok, vip};
 
 /// A briefly trained move_box checkpoint (one 64x48 episode, a few steps), made once.
 fn checkpoint() -> &'static Path {
@@ -24,41 +18,9 @@ fn checkpoint() -> &'static Path {
         let tmp = tempfile::tempdir().unwrap();
         let ds = tmp.path().join("ds");
         let run = tmp.path().join("run");
-        run_ok(
-            vip()
-                .args([
-                    "collect",
-                    "--task",
-                    "move_box",
-                    "--episodes",
-                    "1",
-                    "--image-size",
-                    "64x48",
-                    "--storage",
-                    "image",
-                    "--out",
-                ])
-                .arg(&ds),
-        );
-        run_ok(
-            vip()
-                .args([
-                    "finetune",
-                    "--from-scratch",
-                    "--steps",
-                    "5",
-                    "--batch-size",
-                    "4",
-                    "--history",
-                    "1",
-                    "--chunk",
-                    "16",
-                    "--dataset",
-                ])
-                .arg(&ds)
-                .arg("--out")
-                .arg(&run),
-        );
+        collect_move_box(1, &ds);
+        let tiny = ["--batch-size", "4", "--history", "1", "--chunk", "16"];
+        run_ok(&mut finetune_tiny(&ds, 5, &run, &tiny));
         (tmp, run)
     })
     .1

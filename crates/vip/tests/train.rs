@@ -1,27 +1,13 @@
 //! End to end through the binary: collect a few episodes, extract flows, pre-train and
 //! fine-tune a tiny VIRT, resume, survive a crash during a checkpoint write.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
+use common::{collect_move_box, finetune_tiny, run_ok, vip};
 use vip_nn::checkpoint;
-
-fn vip() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_vip"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("vip runs");
-    assert!(
-        out.status.success(),
-        "{:?} failed: {}\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
 
 /// A 3-episode move_box dataset at 64x48 with KLT flows of two cameras, made once per test binary.
 fn dataset() -> &'static Path {
@@ -29,22 +15,7 @@ fn dataset() -> &'static Path {
     &DIR.get_or_init(|| {
         let tmp = tempfile::tempdir().unwrap();
         let ds = tmp.path().join("ds");
-        run_ok(
-            vip()
-                .args([
-                    "collect",
-                    "--task",
-                    "move_box",
-                    "--episodes",
-                    "3",
-                    "--image-size",
-                    "64x48",
-                    "--storage",
-                    "image",
-                    "--out",
-                ])
-                .arg(&ds),
-        );
+        collect_move_box(3, &ds);
         run_ok(
             vip()
                 .args(["flows", "--tracker", "klt", "--cameras", "front,left", "--dataset"])
@@ -297,25 +268,9 @@ fn a_box_file_gives_the_same_crops_as_the_dataset_boxes() {
     // Fine-tuning reads it from the command line too.
     let run = tmp.path().join("ft");
     run_ok(
-        vip()
-            .args([
-                "finetune",
-                "--from-scratch",
-                "--preset",
-                "virt-tiny",
-                "--steps",
-                "2",
-                "--batch-size",
-                "4",
-                "--log-every",
-                "1",
-                "--dataset",
-            ])
-            .arg(dataset())
+        finetune_tiny(dataset(), 2, &run, &["--batch-size", "4", "--log-every", "1"])
             .arg("--boxes")
-            .arg(&file)
-            .arg("--out")
-            .arg(&run),
+            .arg(&file),
     );
     assert_eq!(losses(&run).len(), 2);
 }
@@ -336,21 +291,9 @@ fn bad_box_files_are_refused_with_the_line() {
     for (i, (text, needle)) in cases.iter().enumerate() {
         let file = tmp.path().join(format!("bad{i}.csv"));
         std::fs::write(&file, text).unwrap();
-        let out = vip()
-            .args([
-                "finetune",
-                "--from-scratch",
-                "--preset",
-                "virt-tiny",
-                "--steps",
-                "1",
-                "--dataset",
-            ])
-            .arg(dataset())
+        let out = finetune_tiny(dataset(), 1, &tmp.path().join(format!("run{i}")), &[])
             .arg("--boxes")
             .arg(&file)
-            .arg("--out")
-            .arg(tmp.path().join(format!("run{i}")))
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);

@@ -328,15 +328,11 @@ fn bench(a: FlowBenchArgs) -> Result<()> {
         None => {
             tmp = std::env::temp_dir().join(format!("vip-flows-bench-{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&tmp);
+            let task = vip_sim::task::TaskKind::MoveBox;
             let cfg = vip_collect::collect::CollectConfig {
-                task: vip_sim::task::TaskKind::MoveBox,
-                episodes: a.episodes.max(1),
-                seed: 0,
-                image_size: (154, 112),
                 storage: vip_data::Storage::Image,
                 workers: default_workers(),
-                out: tmp.join("ds"),
-                tail_seconds: vip_collect::collect::DEFAULT_TAIL_SECONDS,
+                ..vip_collect::collect::CollectConfig::new(task, a.episodes.max(1), tmp.join("ds"))
             };
             vip_collect::collect::collect(&cfg, |_, _| {})?;
             tmp.join("ds")

@@ -1,0 +1,48 @@
+//! What the binary's end-to-end tests share: running `vip`, and the tiny datasets they train on.
+
+#![allow(dead_code)] // each test binary uses its own part
+
+use std::path::Path;
+use std::process::Command;
+
+/// The `vip` binary under test.
+pub fn vip() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_vip"))
+}
+
+/// Runs `cmd`, asserts it succeeded (printing its output if not), returns its stdout.
+pub fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("vip runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+/// `vip collect`: `episodes` move_box episodes at 64x48 stored as PNG, into `out`.
+pub fn collect_move_box(episodes: usize, out: &Path) {
+    run_ok(
+        vip()
+            .args(["collect", "--task", "move_box", "--image-size", "64x48", "--storage", "image"])
+            .args(["--episodes", &episodes.to_string(), "--out"])
+            .arg(out),
+    );
+}
+
+/// `vip finetune --from-scratch` of virt-tiny on `dataset` for `steps` steps into `out`, with
+/// `extra` flags; not run yet, so a test can add flags or read the failure.
+pub fn finetune_tiny(dataset: &Path, steps: usize, out: &Path, extra: &[&str]) -> Command {
+    let mut cmd = vip();
+    cmd.args(["finetune", "--from-scratch", "--preset", "virt-tiny"])
+        .args(["--steps", &steps.to_string()])
+        .args(extra)
+        .arg("--dataset")
+        .arg(dataset)
+        .arg("--out")
+        .arg(out);
+    cmd
+}
