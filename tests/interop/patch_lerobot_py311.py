@@ -90,30 +90,37 @@ def patch_aggregate(text: str) -> tuple[str, list[str], bool]:
     return text, changes, ok
 
 
-def patch_streaming(text: str) -> tuple[str, list[str], bool]:
-    old = "class Backtrackable[T]:"
+def _generic_class_or_def(
+    text: str, old: str, typevar: str, new: str, done: str
+) -> tuple[str, list[str], bool]:
+    """Replaces one PEP 695 generic header `old` by the `typevar` definition and `new`."""
     if old in text:
-        new = (
-            f"{IMPORT_LINE}"
-            f'T = TypeVar("T")  {MARK}\n\n\n'
-            f"class Backtrackable(Generic[T]):  {MARK}: was PEP 695 [T]"
-        )
+        new = f"{IMPORT_LINE}{typevar}  {MARK}\n\n\n{new}"
         text = text.replace(old, new, 1)
         return text, [f"{old!r} -> {new!r}"], True
-    return text, [], _already(text, "class Backtrackable(Generic[T]):")
+    return text, [], _already(text, done)
+
+
+def patch_streaming(text: str) -> tuple[str, list[str], bool]:
+    done = "class Backtrackable(Generic[T]):"
+    return _generic_class_or_def(
+        text,
+        "class Backtrackable[T]:",
+        'T = TypeVar("T")',
+        f"{done}  {MARK}: was PEP 695 [T]",
+        done,
+    )
 
 
 def patch_io_utils(text: str) -> tuple[str, list[str], bool]:
-    old = "def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:"
-    if old in text:
-        new = (
-            f"{IMPORT_LINE}"
-            f'T = TypeVar("T", bound=JsonLike)  {MARK}\n\n\n'
-            f"def deserialize_json_into_object(fpath: Path, obj: T) -> T:  {MARK}: was PEP 695 [T: JsonLike]"
-        )
-        text = text.replace(old, new, 1)
-        return text, [f"{old!r} -> {new!r}"], True
-    return text, [], _already(text, "def deserialize_json_into_object(fpath: Path, obj: T) -> T:")
+    done = "def deserialize_json_into_object(fpath: Path, obj: T) -> T:"
+    return _generic_class_or_def(
+        text,
+        "def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:",
+        'T = TypeVar("T", bound=JsonLike)',
+        f"{done}  {MARK}: was PEP 695 [T: JsonLike]",
+        done,
+    )
 
 
 PATCHES = {
