@@ -1,6 +1,7 @@
-//! `vip-flow`: sparse point flows for vision-instructed pre-training (paper §3.2).
+//! `vip-flow`: data preparation: point flows and target boxes, what a dataset needs beyond
+//! its recordings before training.
 //!
-//! For a clip from frame t to the future frame t+K of one camera: sample a uniform grid on
+//! Point flows, the pre-training instruction (paper §3.2): for a clip from frame t to the future frame t+K of one camera: sample a uniform grid on
 //! frame t, track it, drop the flows that stay static or are mostly invisible; fewer than
 //! three moving flows make the clip unusable for pre-training; otherwise sample extra points
 //! around the moving ones and track those too, keeping a fixed budget of points.
@@ -10,9 +11,15 @@
 //! - [`sim`]: exact flows from the simulator, replaying a dataset's recorded state;
 //! - [`extract`]: the two-stage moving-point extraction;
 //! - [`store`]: the `flows/` sidecar of a dataset (per-episode parquet parts, resumable);
-//! - [`viz`]: tracks drawn over frames.
+//! - [`viz`]: tracks drawn over frames;
+//! - [`detect`]: target boxes from YOLOv8/YOLOv10 detectors (letterbox, decoding, NMS; ONNX
+//!   with feature `onnx`), the fine-tuning instruction for datasets without ground truth;
+//! - [`boxes`]: box files (a detector's output or the user's labels) and their table per
+//!   dataset row ([`boxes::BoxTable`]), as training reads them.
 
+pub mod boxes;
 pub mod compare;
+pub mod detect;
 pub mod extract;
 pub mod klt;
 #[cfg(feature = "onnx")]
@@ -34,6 +41,21 @@ pub enum FlowError {
     /// Bad arguments or unusable input.
     #[error("{0}")]
     Usage(String),
+    /// A file could not be read or written.
+    #[error("{path}: {error}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the OS said.
+        error: std::io::Error,
+    },
+}
+
+impl FlowError {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<std::path::PathBuf>, error: std::io::Error) -> Self {
+        FlowError::Io { path: path.into(), error }
+    }
 }
 
 /// Result alias of this crate.

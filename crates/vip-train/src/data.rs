@@ -25,9 +25,9 @@ use vip_nn::checkpoint::{DataSpec, InstructionMode, NormStats};
 use vip_nn::policy::{Batch, PolicyIo};
 use vip_nn::preprocess::{choose_crop, ImageRef, InputBatch, InstructionInput};
 
-use crate::boxes::{camera_size, read_box_file, BoxTable};
 use crate::config::{Stage, TrainConfig, IDLE_LOOKAHEAD, IDLE_TOLERANCE};
 use crate::error::{Result, TrainError};
+use vip_flow::boxes::{camera_size, read_box_file, BoxTable};
 
 /// One dataset of the training mix with its decoded frames and (pre-training) flows.
 pub struct SourceDataset {

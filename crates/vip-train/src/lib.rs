@@ -1,8 +1,6 @@
 //! VIP training: pre-training with the future frame and progressively masked point flows as
 //! the vision instruction, fine-tuning with the target crop, for any policy of `vip-nn`.
 //!
-//! - [`boxes`]: target boxes from a box file (user labels or a detector's output).
-//! - [`detect`]: YOLOv8/YOLOv10 detectors (letterbox, decoding, NMS; ONNX with feature `onnx`).
 //! - [`config`]: the settings ([`config::TrainConfig`]); learning-rate and flow-mask schedules.
 //! - [`data`]: dataset rows → host batches, assembled by background threads, deterministic per step.
 //! - [`optim`]: AdamW, global-norm clipping, parameter identities for exact resume.
@@ -11,10 +9,8 @@
 
 #![warn(missing_docs)]
 
-pub mod boxes;
 pub mod config;
 pub mod data;
-pub mod detect;
 pub mod error;
 pub mod optim;
 pub mod run;

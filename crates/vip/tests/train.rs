@@ -248,7 +248,7 @@ fn ground_truth_box_file(ds: &Path, cameras: &[&str], out: &Path) {
             let c = vip_sim::scene::CAMERA_NAMES.iter().position(|n| n == cam).unwrap();
             let b = &boxes[row * dim + 4 * c..row * dim + 4 * c + 4];
             if b[0] >= 0.0 {
-                records.push(vip_train::boxes::BoxRecord {
+                records.push(vip_flow::boxes::BoxRecord {
                     episode_index: d.episodes[d.episode_of(row)].episode_index,
                     frame_index: frames[row],
                     camera: cam.to_string(),
@@ -261,7 +261,7 @@ fn ground_truth_box_file(ds: &Path, cameras: &[&str], out: &Path) {
             }
         }
     }
-    vip_train::boxes::write_box_file(out, &records).unwrap();
+    vip_flow::boxes::write_box_file(out, &records).unwrap();
 }
 
 #[test]

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use vip_data::LeRobotDataset;
-use vip_train::boxes::write_box_file;
-use vip_train::detect::{DetectorConfig, YoloLayout};
+use vip_flow::boxes::write_box_file;
+use vip_flow::detect::{DetectorConfig, YoloLayout};
 
 use super::progress_bar;
 
@@ -76,7 +76,7 @@ pub fn run(a: BoxesArgs) -> Result<()> {
     let mut detector = load(PathBuf::from(model), config, a.input_size)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar((ds.num_frames() * cameras.len()) as u64, "boxes");
-    let records = vip_train::detect::detect_dataset(
+    let records = vip_flow::detect::detect_dataset(
         &ds,
         &cameras,
         &a.classes,
@@ -105,9 +105,9 @@ fn load(
     model: PathBuf,
     config: DetectorConfig,
     input_size: Option<(usize, usize)>,
-) -> Result<Box<dyn vip_train::detect::Detector>> {
+) -> Result<Box<dyn vip_flow::detect::Detector>> {
     let lib = vip_flow::onnx::default_library();
-    Ok(Box::new(vip_train::detect::OnnxDetector::load(&lib, &model, config, input_size)?))
+    Ok(Box::new(vip_flow::detect::OnnxDetector::load(&lib, &model, config, input_size)?))
 }
 
 #[cfg(not(feature = "onnx"))]
@@ -115,6 +115,6 @@ fn load(
     _model: PathBuf,
     _config: DetectorConfig,
     _input_size: Option<(usize, usize)>,
-) -> Result<Box<dyn vip_train::detect::Detector>> {
+) -> Result<Box<dyn vip_flow::detect::Detector>> {
     bail!("--detector onnx:PATH needs a build with the `onnx` feature: `make setup-onnx && cargo build --release -p vip --features onnx`")
 }

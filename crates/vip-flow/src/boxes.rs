@@ -19,7 +19,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use vip_data::LeRobotDataset;
 
-use crate::error::{Result, TrainError};
+use vip_core::fs::write_atomic;
+
+use crate::{FlowError, Result};
 
 /// One line of a box file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -53,11 +55,11 @@ pub fn read_box_file(path: &Path) -> Result<Vec<BoxRecord>> {
     for (i, rec) in reader.deserialize::<BoxRecord>().enumerate() {
         // Line numbers as an editor shows them: the header is line 1.
         let rec = rec.map_err(|e| {
-            TrainError::Usage(format!("{}: line {}: {}", path.display(), i + 2, csv_message(&e)))
+            FlowError::Usage(format!("{}: line {}: {}", path.display(), i + 2, csv_message(&e)))
         })?;
         let finite = [rec.x1, rec.y1, rec.x2, rec.y2].iter().all(|v| v.is_finite());
         if !finite || rec.x2 <= rec.x1 || rec.y2 <= rec.y1 {
-            return Err(TrainError::Usage(format!(
+            return Err(FlowError::Usage(format!(
                 "{}: line {}: box [{}, {}, {}, {}] is empty or not finite (want x1 < x2, y1 < y2, in pixels)",
                 path.display(),
                 i + 2,
@@ -72,30 +74,18 @@ pub fn read_box_file(path: &Path) -> Result<Vec<BoxRecord>> {
     Ok(out)
 }
 
-/// Writes a box file (atomically: a partial file never takes the name).
+/// Writes a box file ([`write_atomic`]: a partial file never takes the name).
 pub fn write_box_file(path: &Path, records: &[BoxRecord]) -> Result<()> {
-    let tmp = path.with_extension("csv.partial");
-    {
-        let mut w = csv::Writer::from_path(&tmp).map_err(|e| csv_error(&tmp, e))?;
-        if records.is_empty() {
-            w.write_record([
-                "episode_index",
-                "frame_index",
-                "camera",
-                "x1",
-                "y1",
-                "x2",
-                "y2",
-                "score",
-            ])
-            .map_err(|e| csv_error(&tmp, e))?;
-        }
-        for r in records {
-            w.serialize(r).map_err(|e| csv_error(&tmp, e))?;
-        }
-        w.flush().map_err(|e| TrainError::io(&tmp, e))?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    if records.is_empty() {
+        w.write_record(["episode_index", "frame_index", "camera", "x1", "y1", "x2", "y2", "score"])
+            .map_err(|e| csv_error(path, e))?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))
+    for r in records {
+        w.serialize(r).map_err(|e| csv_error(path, e))?;
+    }
+    let bytes = w.into_inner().map_err(|e| FlowError::io(path, e.into_error()))?;
+    write_atomic(path, &bytes).map_err(|e| FlowError::io(path, e))
 }
 
 fn csv_message(e: &csv::Error) -> String {
@@ -108,10 +98,10 @@ fn csv_message(e: &csv::Error) -> String {
     }
 }
 
-fn csv_error(path: &Path, e: csv::Error) -> TrainError {
+fn csv_error(path: &Path, e: csv::Error) -> FlowError {
     match e.into_kind() {
-        csv::ErrorKind::Io(io) => TrainError::io(path, io),
-        other => TrainError::Usage(format!("{}: {:?}", path.display(), other)),
+        csv::ErrorKind::Io(io) => FlowError::io(path, io),
+        other => FlowError::Usage(format!("{}: {:?}", path.display(), other)),
     }
 }
 
@@ -136,7 +126,7 @@ impl BoxTable {
         file: &Path,
     ) -> Result<Self> {
         let frame_index = ds.ints("frame_index").ok_or_else(|| {
-            TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
+            FlowError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
         })?;
         let mut row_of: HashMap<(i64, i64), usize> = HashMap::with_capacity(ds.num_frames());
         for (row, &f) in frame_index.iter().enumerate() {
@@ -153,7 +143,7 @@ impl BoxTable {
                 Some(c) => *c,
                 None => {
                     let full = ds.resolve_camera(&r.camera).ok_or_else(|| {
-                        TrainError::Usage(format!(
+                        FlowError::Usage(format!(
                             "{}: line {}: the dataset has no camera `{}`",
                             file.display(),
                             i + 2,
@@ -167,7 +157,7 @@ impl BoxTable {
             };
             let Some(cam) = cam else { continue };
             let row = *row_of.get(&(r.episode_index, r.frame_index)).ok_or_else(|| {
-                TrainError::Usage(format!(
+                FlowError::Usage(format!(
                     "{}: line {}: {} has no frame {} in episode {}",
                     file.display(),
                     i + 2,
@@ -184,7 +174,7 @@ impl BoxTable {
                 (r.y2 / h).clamp(0.0, 1.0),
             ];
             if b[2] <= b[0] || b[3] <= b[1] {
-                return Err(TrainError::Usage(format!(
+                return Err(FlowError::Usage(format!(
                     "{}: line {}: box [{}, {}, {}, {}] lies outside the {w}x{h} image of `{}`",
                     file.display(),
                     i + 2,
@@ -202,7 +192,7 @@ impl BoxTable {
             .filter(|row| row.iter().any(|b| b[0] >= 0.0))
             .count();
         if covered_rows == 0 {
-            return Err(TrainError::Usage(format!(
+            return Err(FlowError::Usage(format!(
                 "{}: no box for the policy cameras {cameras:?} of {} (the crop instruction needs boxes; check the camera names)",
                 file.display(),
                 ds.root.display()
@@ -221,11 +211,11 @@ impl BoxTable {
 pub fn camera_size(ds: &LeRobotDataset, camera: &str) -> Result<(usize, usize)> {
     let spec =
         ds.info.features.get(camera).ok_or_else(|| {
-            TrainError::Usage(format!("{}: no camera `{camera}`", ds.root.display()))
+            FlowError::Usage(format!("{}: no camera `{camera}`", ds.root.display()))
         })?;
     match spec.shape.as_slice() {
         [h, w, 3] => Ok((*w, *h)),
-        other => Err(TrainError::Usage(format!(
+        other => Err(FlowError::Usage(format!(
             "{}: camera `{camera}` has shape {other:?}, expected [H, W, 3]",
             ds.root.display()
         ))),

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 
 use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::LeRobotDataset;
-use vip_train::boxes::{read_box_file, write_box_file, BoxTable};
-use vip_train::detect::{detect_dataset, iou, DetectorConfig, OnnxDetector};
+use vip_flow::boxes::{read_box_file, write_box_file, BoxTable};
+use vip_flow::detect::{detect_dataset, iou, DetectorConfig, OnnxDetector};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
@@ -97,8 +97,7 @@ fn detector_boxes_match_the_simulator_boxes() {
 fn a_model_with_the_wrong_input_is_refused() {
     let lib = vip_flow::onnx::default_library();
     // The point tracker fixture has two inputs: not a detector.
-    let tracker =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../vip-flow/tests/fixtures/tiny_tracker.onnx");
+    let tracker = fixture("tiny_tracker.onnx");
     let err = OnnxDetector::load(&lib, &tracker, DetectorConfig::default(), None)
         .err()
         .expect("refused")

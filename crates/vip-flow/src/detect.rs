@@ -17,7 +17,7 @@ use vip_nn::policy::resize_bilinear_rgb;
 use vip_nn::preprocess::ImageRef;
 
 use crate::boxes::{camera_size, BoxRecord};
-use crate::error::{Result, TrainError};
+use crate::{FlowError, Result};
 
 /// A detected object, in pixels of the image it was found in.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -175,7 +175,7 @@ pub fn decode(
     layout: YoloLayout,
     confidence: f32,
 ) -> Result<Vec<Detection>> {
-    let bad = |why: &str| TrainError::Usage(format!("detector output {shape:?}: {why}"));
+    let bad = |why: &str| FlowError::Usage(format!("detector output {shape:?}: {why}"));
     let dims: Vec<usize> = match shape {
         [1, a, b] => vec![*a, *b],
         [a, b] => vec![*a, *b],
@@ -284,10 +284,10 @@ pub fn detect_dataset(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Vec<BoxRecord>> {
     if classes.is_empty() {
-        return Err(TrainError::Usage("no target class given (--classes)".into()));
+        return Err(FlowError::Usage("no target class given (--classes)".into()));
     }
     let frame_index = ds.ints("frame_index").ok_or_else(|| {
-        TrainError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
+        FlowError::Usage(format!("{}: no `frame_index` column", ds.root.display()))
     })?;
     let stages = ds.ints(stage_key);
     let mut out = Vec::new();
@@ -334,7 +334,7 @@ mod onnx {
     use vip_nn::preprocess::ImageRef;
 
     use super::{postprocess, Detection, Detector, DetectorConfig, Letterbox};
-    use crate::error::{Result, TrainError};
+    use crate::{FlowError, Result};
 
     /// A YOLOv8/YOLOv10 ONNX export run with ONNX Runtime (loaded at run time).
     pub struct OnnxDetector {
@@ -344,8 +344,8 @@ mod onnx {
         config: DetectorConfig,
     }
 
-    fn err(e: impl std::fmt::Display) -> TrainError {
-        TrainError::Usage(format!("onnx detector: {e}"))
+    fn err(e: impl std::fmt::Display) -> FlowError {
+        FlowError::Usage(format!("onnx detector: {e}"))
     }
 
     impl OnnxDetector {
@@ -359,18 +359,18 @@ mod onnx {
             input_size: Option<(usize, usize)>,
         ) -> Result<Self> {
             if !model.is_file() {
-                return Err(TrainError::Usage(format!("ONNX model {} not found", model.display())));
+                return Err(FlowError::Usage(format!("ONNX model {} not found", model.display())));
             }
-            let env = vip_flow::onnx::runtime(library)?;
+            let env = crate::onnx::runtime(library)?;
             let session =
                 Session::builder(&env).map_err(err)?.commit_from_file(model).map_err(|e| {
-                    TrainError::Usage(format!(
+                    FlowError::Usage(format!(
                         "{}: not a loadable ONNX model ({e})",
                         model.display()
                     ))
                 })?;
             let [input] = session.inputs() else {
-                return Err(TrainError::Usage(format!(
+                return Err(FlowError::Usage(format!(
                     "{}: a detector takes one image input, this model has {}",
                     model.display(),
                     session.inputs().len()
@@ -381,7 +381,7 @@ mod onnx {
                     shape.iter().copied().collect()
                 }
                 other => {
-                    return Err(TrainError::Usage(format!(
+                    return Err(FlowError::Usage(format!(
                         "{}: input `{}` should be [1, 3, H, W], is {other:?}",
                         model.display(),
                         input.name()
@@ -389,7 +389,7 @@ mod onnx {
                 }
             };
             if shape[1] != 3 && shape[1] > 0 {
-                return Err(TrainError::Usage(format!(
+                return Err(FlowError::Usage(format!(
                     "{}: input `{}` has {} channels, expected 3 (RGB)",
                     model.display(),
                     input.name(),
@@ -402,7 +402,7 @@ mod onnx {
                 _ => (640, 640),
             };
             if session.outputs().is_empty() {
-                return Err(TrainError::Usage(format!(
+                return Err(FlowError::Usage(format!(
                     "{}: the model has no output",
                     model.display()
                 )));
