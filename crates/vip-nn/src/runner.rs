@@ -22,6 +22,81 @@ pub struct RunnerInput<'a> {
     pub instruction: InstructionInput<'a>,
 }
 
+/// An owned interleaved-RGB image: what an [`ImageRef`] borrows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedImage {
+    /// `height * width * 3` bytes, row-major.
+    pub rgb: Vec<u8>,
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+}
+
+impl OwnedImage {
+    /// The image, borrowed.
+    pub fn image_ref(&self) -> ImageRef<'_> {
+        ImageRef { rgb: &self.rgb, width: self.width, height: self.height }
+    }
+}
+
+/// The owned form of an [`InstructionInput`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum OwnedInstruction {
+    /// Crop this box (before expansion) out of camera `camera`'s image.
+    Crop {
+        /// Index into the cameras of the request.
+        camera: usize,
+        /// Normalised target box.
+        bbox: [f32; 4],
+        /// Enlargement about the centre.
+        expand: f32,
+    },
+    /// This image, with its box in the source frame.
+    Image {
+        /// The instruction image.
+        image: OwnedImage,
+        /// Its box.
+        bbox: [f32; 4],
+    },
+    /// No instruction.
+    Blank,
+}
+
+/// A [`RunnerInput`] that owns its data, so it can cross threads or wait in a batch queue
+/// (the evaluator's workers and the policy server both send these).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedRunnerInput {
+    /// Camera images in the policy's camera order.
+    pub cameras: Vec<OwnedImage>,
+    /// Proprioception history in robot units, oldest first, `history * proprio_dim`.
+    pub proprio: Vec<f32>,
+    /// The instruction.
+    pub instruction: OwnedInstruction,
+}
+
+impl OwnedRunnerInput {
+    /// The request as the runner takes it, borrowing the images.
+    pub fn input(&self) -> RunnerInput<'_> {
+        let instruction = match &self.instruction {
+            OwnedInstruction::Crop { camera, bbox, expand } => InstructionInput::Crop {
+                image: self.cameras[*camera].image_ref(),
+                bbox: *bbox,
+                expand: *expand,
+            },
+            OwnedInstruction::Image { image, bbox } => {
+                InstructionInput::Image { image: image.image_ref(), bbox: *bbox }
+            }
+            OwnedInstruction::Blank => InstructionInput::Blank,
+        };
+        RunnerInput {
+            cameras: self.cameras.iter().map(OwnedImage::image_ref).collect(),
+            proprio: self.proprio.clone(),
+            instruction,
+        }
+    }
+}
+
 /// One answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunnerOutput {

@@ -30,7 +30,7 @@ use vip_nn::policy::PolicyIo;
 use vip_nn::preprocess::{
     box_is_visible, choose_crop, crop_resize, expand_box, ImageRef, InstructionInput,
 };
-use vip_nn::runner::{RunnerInput, RunnerOutput};
+use vip_nn::runner::{OwnedImage, OwnedInstruction, OwnedRunnerInput, RunnerInput, RunnerOutput};
 
 use crate::error::{Result, ServeError};
 use crate::msgpack::{self, f32_array, get, map, numbers, text_of, u8_array, DType, NdArrayRef};
@@ -233,79 +233,6 @@ pub fn parse_metadata(bytes: &[u8]) -> Result<PolicyInfo> {
     })
 }
 
-/// An owned RGB image.
-#[derive(Debug, Clone, PartialEq)]
-pub struct OwnedImage {
-    /// `height * width * 3` bytes.
-    pub rgb: Vec<u8>,
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-}
-
-impl OwnedImage {
-    fn as_ref(&self) -> ImageRef<'_> {
-        ImageRef { rgb: &self.rgb, width: self.width, height: self.height }
-    }
-}
-
-/// The instruction of a parsed request.
-#[derive(Debug, Clone, PartialEq)]
-pub enum OwnedInstruction {
-    /// Crop this box (before expansion) out of camera `camera`'s image.
-    Crop {
-        /// Index into the cameras of the request.
-        camera: usize,
-        /// Normalised target box.
-        bbox: [f32; 4],
-        /// Enlargement about the centre.
-        expand: f32,
-    },
-    /// This image, with its box in the source frame.
-    Image {
-        /// The instruction image.
-        image: OwnedImage,
-        /// Its box.
-        bbox: [f32; 4],
-    },
-    /// No instruction.
-    Blank,
-}
-
-/// A checked request, owning its data (so it can wait in the batch queue).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Request {
-    /// Camera images in the policy's camera order.
-    pub cameras: Vec<OwnedImage>,
-    /// Proprioception history, `history * proprio_dim`, robot units.
-    pub proprio: Vec<f32>,
-    /// The instruction.
-    pub instruction: OwnedInstruction,
-}
-
-impl Request {
-    /// The request as the runner takes it.
-    pub fn runner_input(&self) -> RunnerInput<'_> {
-        let instruction = match &self.instruction {
-            OwnedInstruction::Crop { camera, bbox, expand } => InstructionInput::Crop {
-                image: self.cameras[*camera].as_ref(),
-                bbox: *bbox,
-                expand: *expand,
-            },
-            OwnedInstruction::Image { image, bbox } => {
-                InstructionInput::Image { image: image.as_ref(), bbox: *bbox }
-            }
-            OwnedInstruction::Blank => InstructionInput::Blank,
-        };
-        RunnerInput {
-            cameras: self.cameras.iter().map(OwnedImage::as_ref).collect(),
-            proprio: self.proprio.clone(),
-            instruction,
-        }
-    }
-}
-
 fn bad(msg: String) -> ServeError {
     ServeError::Request(msg)
 }
@@ -352,7 +279,7 @@ fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
 
 /// Parses and checks an observation message against the policy's shapes. Every mistake is
 /// one line naming the key and what was expected.
-pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Request> {
+pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<OwnedRunnerInput> {
     let value = msgpack::decode(bytes)?;
     let ValueRef::Map(entries) = &value else {
         return Err(bad("the observation must be a map (a Python dict) of arrays".into()));
@@ -472,7 +399,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Req
             spec.cameras.get(spec.crop_camera).map_or("?", String::as_str)
         )));
     };
-    Ok(Request { cameras, proprio, instruction })
+    Ok(OwnedRunnerInput { cameras, proprio, instruction })
 }
 
 /// Server-side timing of one reply, in milliseconds (openpi's `server_timing`).

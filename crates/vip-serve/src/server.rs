@@ -23,11 +23,11 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Error as WsError, Message, WebSocket};
 use vip_nn::checkpoint::InstructionMode;
-use vip_nn::runner::{PolicyBackend, RunnerOutput};
+use vip_nn::runner::{OwnedImage, OwnedInstruction, OwnedRunnerInput, PolicyBackend, RunnerOutput};
 
 use crate::error::{Result, ServeError};
 use crate::msgpack;
-use crate::protocol::{self, OwnedImage, OwnedInstruction, PolicyInfo, Request, ServerTiming};
+use crate::protocol::{self, PolicyInfo, ServerTiming};
 
 /// How often an idle connection is pinged (a dead peer then fails a write and is dropped).
 const PING_INTERVAL: Duration = Duration::from_secs(20);
@@ -102,7 +102,7 @@ pub struct ServerStats {
 }
 
 struct Job {
-    request: Request,
+    request: OwnedRunnerInput,
     enqueued: Instant,
     reply: Sender<std::result::Result<(RunnerOutput, ServerTiming), String>>,
 }
@@ -129,14 +129,14 @@ pub struct ServerHandle {
     thread: Option<JoinHandle<Result<()>>>,
 }
 
-fn warm_up_request(info: &PolicyInfo) -> Request {
+fn warm_up_request(info: &PolicyInfo) -> OwnedRunnerInput {
     let io = &info.io;
     let frame = OwnedImage {
         rgb: vec![128; io.image_width * io.image_height * 3],
         width: io.image_width,
         height: io.image_height,
     };
-    Request {
+    OwnedRunnerInput {
         cameras: vec![frame; io.cameras],
         proprio: vec![0.0; io.history * io.proprio_dim],
         instruction: match info.spec.instruction {
@@ -192,7 +192,7 @@ impl Server {
             max_message_bytes: config.max_message_bytes,
         };
         let warm = warm_up_request(&info);
-        let out = backend.infer(&[warm.runner_input()])?;
+        let out = backend.infer(&[warm.input()])?;
         let first = out.first().ok_or_else(|| {
             ServeError::Protocol("the policy answered the warm-up with nothing".into())
         })?;
@@ -517,7 +517,7 @@ fn infer_guarded(
     backend: &dyn PolicyBackend,
     jobs: &[Job],
 ) -> std::result::Result<Vec<RunnerOutput>, String> {
-    let inputs: Vec<_> = jobs.iter().map(|j| j.request.runner_input()).collect();
+    let inputs: Vec<_> = jobs.iter().map(|j| j.request.input()).collect();
     match catch_unwind(AssertUnwindSafe(|| backend.infer(&inputs))) {
         Ok(Ok(out)) if out.len() == jobs.len() => Ok(out),
         Ok(Ok(out)) => Err(format!(
