@@ -62,7 +62,7 @@ pub struct EvalArgs {
     /// How predicted gripper openings become commands: latch (close when the prediction falls
     /// 8 mm below the measured opening, open when it rises 8 mm above), binary (open/closed at
     /// 2.5 cm) or continuous (as predicted).
-    #[arg(long, default_value = "latch")]
+    #[arg(long, value_enum, default_value_t = GripperMode::Latch)]
     gripper: GripperMode,
     /// Instead of closed-loop episodes: drive the first episode with the scripted expert and
     /// print the policy's mean absolute error against the expert's actions (robot units).

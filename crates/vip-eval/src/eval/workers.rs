@@ -1,0 +1,191 @@
+//! Threads and batching: one simulator per worker thread, the policy on the calling thread
+//! answering whatever requests are waiting in one batch.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
+use vip_nn::runner::{OwnedRunnerInput, PolicyBackend, RunnerInput, RunnerOutput};
+use vip_sim::camera::{CameraRig, RenderOptions};
+use vip_sim::env::TabletopEnv;
+
+use super::config::EvalConfig;
+use super::episode::EpisodeRunner;
+use super::plumbing::{plumbing, Plumbing};
+use super::report::{EpisodeResult, EvalReport};
+use crate::error::{EvalError, Result};
+
+/// What a worker sends to the policy thread.
+enum ToPolicy {
+    /// A request of worker `.0`.
+    Infer(usize, OwnedRunnerInput),
+    /// An episode's end.
+    Done(Result<EpisodeResult>),
+}
+
+/// The policy thread's answer to one request.
+type Reply = std::result::Result<RunnerOutput, String>;
+
+/// A worker's line to the policy thread.
+pub(super) struct PolicyLink {
+    worker: usize,
+    to_policy: Sender<ToPolicy>,
+    replies: Receiver<Reply>,
+}
+
+impl PolicyLink {
+    /// Sends `request` and waits for its answer.
+    pub fn infer(&self, request: OwnedRunnerInput) -> Result<RunnerOutput> {
+        let stopped = || EvalError::Usage("evaluation stopped".into());
+        self.to_policy.send(ToPolicy::Infer(self.worker, request)).map_err(|_| stopped())?;
+        self.replies.recv().map_err(|_| stopped())?.map_err(EvalError::Usage)
+    }
+}
+
+/// A simulator with the policy cameras' rig at `size`, segmentation on (for crop boxes).
+pub(super) fn simulator(
+    cfg: &EvalConfig,
+    size: (usize, usize),
+) -> Result<(TabletopEnv, CameraRig)> {
+    let (width, height) = size;
+    let mut env = TabletopEnv::with_offscreen(cfg.task, (width.max(640), height.max(480)))?;
+    let rig = CameraRig::new(
+        &mut env,
+        width,
+        height,
+        RenderOptions { depth: false, segmentation: true },
+    )?;
+    Ok((env, rig))
+}
+
+/// Runs the episodes; `progress(done, total)` after each.
+pub fn evaluate(
+    backend: &dyn PolicyBackend,
+    cfg: &EvalConfig,
+    progress: &dyn Fn(usize, usize),
+) -> Result<EvalReport> {
+    if cfg.episodes == 0 {
+        return Err(EvalError::Usage("--episodes must be at least 1".into()));
+    }
+    if cfg.video_every > 0 && cfg.out_dir.is_none() {
+        return Err(EvalError::Usage("videos need an output folder (--out)".into()));
+    }
+    let plumbing = Arc::new(plumbing(backend, cfg)?);
+    if let Some(dir) = &cfg.out_dir {
+        std::fs::create_dir_all(dir.join("videos")).map_err(|e| EvalError::io(dir, e))?;
+    }
+    let t0 = Instant::now();
+    let workers = cfg.workers.clamp(1, cfg.episodes);
+    let next = Arc::new(AtomicUsize::new(0));
+    let abort = Arc::new(AtomicBool::new(false));
+    let (to_policy, from_workers) = unbounded::<ToPolicy>();
+    let mut replies: Vec<Sender<Reply>> = Vec::new();
+    let mut handles = Vec::new();
+    for w in 0..workers {
+        let (tx, rx) = bounded(1);
+        replies.push(tx);
+        let link = PolicyLink { worker: w, to_policy: to_policy.clone(), replies: rx };
+        let (next, abort, cfg, plumbing) =
+            (next.clone(), abort.clone(), cfg.clone(), plumbing.clone());
+        handles.push(std::thread::spawn(move || worker(&cfg, &plumbing, &next, &abort, link)));
+    }
+    drop(to_policy);
+    let mut results = Vec::new();
+    let mut first_error = None;
+    let mut sample: Option<OwnedRunnerInput> = None;
+    while let Ok(msg) = from_workers.recv() {
+        let mut batch = Vec::new();
+        let mut handle = |msg: ToPolicy, batch: &mut Vec<(usize, OwnedRunnerInput)>| match msg {
+            ToPolicy::Infer(w, r) => batch.push((w, r)),
+            ToPolicy::Done(Ok(r)) => {
+                results.push(r);
+                progress(results.len(), cfg.episodes);
+            }
+            ToPolicy::Done(Err(e)) => {
+                abort.store(true, Ordering::Relaxed);
+                first_error.get_or_insert(e);
+            }
+        };
+        handle(msg, &mut batch);
+        while let Ok(more) = from_workers.try_recv() {
+            handle(more, &mut batch);
+        }
+        if batch.is_empty() {
+            continue;
+        }
+        let inputs: Vec<RunnerInput> = batch.iter().map(|(_, r)| r.input()).collect();
+        match backend.infer(&inputs) {
+            Ok(outputs) => {
+                for ((w, _), out) in batch.iter().zip(outputs) {
+                    let _ = replies[*w].send(Ok(out));
+                }
+            }
+            Err(e) => {
+                abort.store(true, Ordering::Relaxed);
+                for (w, _) in &batch {
+                    let _ = replies[*w].send(Err(e.to_string()));
+                }
+            }
+        }
+        drop(inputs);
+        if sample.is_none() {
+            sample = batch.pop().map(|(_, r)| r);
+        }
+    }
+    for h in handles {
+        let _ = h.join();
+    }
+    if let Some(e) = first_error {
+        return Err(e);
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let inference_hz = match &sample {
+        Some(r) => inference_hz(backend, r)?,
+        None => f64::NAN,
+    };
+    Ok(EvalReport::new(backend, cfg, &plumbing, results, inference_hz, workers, seconds))
+}
+
+/// Policy calls per second at batch 1 (median of 10 after a warm-up).
+fn inference_hz(backend: &dyn PolicyBackend, r: &OwnedRunnerInput) -> Result<f64> {
+    let input = [r.input()];
+    backend.infer(&input)?;
+    let mut times: Vec<f64> = (0..10)
+        .map(|_| {
+            let t = Instant::now();
+            backend.infer(&input).map(|_| t.elapsed().as_secs_f64())
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    times.sort_by(|a, b| a.total_cmp(b));
+    Ok(1.0 / times[times.len() / 2])
+}
+
+/// One worker thread: a simulator of its own, episodes taken from `next` until none is left.
+fn worker(
+    cfg: &EvalConfig,
+    p: &Plumbing,
+    next: &AtomicUsize,
+    abort: &AtomicBool,
+    link: PolicyLink,
+) {
+    let (env, rig) = match simulator(cfg, p.size) {
+        Ok(x) => x,
+        Err(e) => {
+            let _ = link.to_policy.send(ToPolicy::Done(Err(e)));
+            return;
+        }
+    };
+    let mut runner = EpisodeRunner { cfg, plumbing: p, env, rig, policy: link };
+    loop {
+        let k = next.fetch_add(1, Ordering::Relaxed);
+        if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
+            break;
+        }
+        let r = runner.run(k);
+        let failed = r.is_err();
+        if runner.policy.to_policy.send(ToPolicy::Done(r)).is_err() || failed {
+            break;
+        }
+    }
+}
