@@ -485,7 +485,7 @@ mod tests {
         // NMS-free: both overlapping boxes stay, as the model gave them.
         assert_eq!(dets.len(), 2);
         assert_eq!(dets[0].bbox, [1.0, 2.0, 11.0, 12.0]);
-        assert!(decode(&[1, 8, 5], &vec![0.0; 40], YoloLayout::V10, 0.25).is_err());
+        assert!(decode(&[1, 8, 5], &[0.0; 40], YoloLayout::V10, 0.25).is_err());
         assert!(decode(&[8, 6, 1, 1], &data, YoloLayout::Auto, 0.25).is_err());
     }
 

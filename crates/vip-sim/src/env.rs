@@ -297,7 +297,8 @@ impl TabletopEnv {
         let gripper = match *action {
             Action::EndEffector { pos, quat, gripper } => {
                 let n = quat.iter().map(|v| v * v).sum::<f64>().sqrt();
-                if !(n > 1e-6)
+                if n.is_nan()
+                    || n <= 1e-6
                     || pos.iter().chain(quat.iter()).any(|v| !v.is_finite())
                     || !gripper.is_finite()
                 {

@@ -45,7 +45,7 @@ impl EpisodeRunner<'_> {
         };
         let layout = env.reset(seed);
         let (width, height) = p.size;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_E7A1);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005E_ED0F_E7A1);
         let record = cfg.video_every > 0 && k % cfg.video_every == 0;
         let mut video = EpisodeVideo::new(cfg, k, seed);
         let first = p.state_vector(env);

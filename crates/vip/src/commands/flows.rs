@@ -129,6 +129,9 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
     Ok((i, n))
 }
 
+/// Makes a new tracker each call (one per worker thread).
+type TrackerFactory = Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>;
+
 /// Makes a tracker by name on the calling thread.
 fn tracker_factory(
     name: &str,
@@ -136,7 +139,7 @@ fn tracker_factory(
     cameras: &[String],
     w: usize,
     h: usize,
-) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+) -> Result<TrackerFactory> {
     match name {
         "klt" => Ok(Box::new(|| Ok(Box::new(KltTracker::default()) as Box<dyn Tracker>))),
         "sim" => {
@@ -159,9 +162,7 @@ fn tracker_factory(
 }
 
 #[cfg(feature = "onnx")]
-fn onnx_factory(
-    model: PathBuf,
-) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+fn onnx_factory(model: PathBuf) -> Result<TrackerFactory> {
     let lib = vip_flow::onnx::default_library();
     vip_flow::onnx::OnnxTracker::load(&lib, &model)?; // check the model once, with a clear error
     Ok(Box::new(move || {
@@ -170,9 +171,7 @@ fn onnx_factory(
 }
 
 #[cfg(not(feature = "onnx"))]
-fn onnx_factory(
-    _model: PathBuf,
-) -> Result<Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>> {
+fn onnx_factory(_model: PathBuf) -> Result<TrackerFactory> {
     bail!("--tracker onnx:PATH needs a build with the `onnx` feature: `make setup-onnx && cargo build --release -p vip --features onnx`")
 }
 
