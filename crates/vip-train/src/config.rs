@@ -95,7 +95,7 @@ pub struct TrainConfig {
     /// when not visible), written by `vip collect`.
     pub box_key: String,
     /// Box files with the target boxes (one per dataset, in the datasets' order; see
-    /// [`crate::boxes`]). Empty: the boxes come from `box_key`.
+    /// [`vip_flow::boxes`]). Empty: the boxes come from `box_key`.
     pub boxes: Vec<std::path::PathBuf>,
     /// Feature holding the sub-task stage per frame (for the stage head).
     pub stage_key: String,

@@ -19,8 +19,8 @@ use vip_nn::checkpoint::{DataSpec, NormStats};
 use vip_nn::policy::PolicyIo;
 use vip_nn::preprocess::InputBatch;
 
-use crate::boxes::BoxTable;
 use crate::config::TrainConfig;
+use vip_flow::boxes::BoxTable;
 
 mod batch;
 mod loader;

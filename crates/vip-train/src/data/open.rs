@@ -12,9 +12,9 @@ use vip_nn::checkpoint::{DataSpec, InstructionMode, NormStats};
 use vip_nn::policy::PolicyIo;
 
 use super::{SourceDataset, TrainData};
-use crate::boxes::{camera_size, read_box_file, BoxTable};
 use crate::config::{Stage, TrainConfig, IDLE_LOOKAHEAD, IDLE_TOLERANCE};
 use crate::error::{Result, TrainError};
+use vip_flow::boxes::{camera_size, read_box_file, BoxTable};
 
 /// What every dataset of the mix is checked against and opened with (resolved on the first).
 struct MixPlan<'a> {

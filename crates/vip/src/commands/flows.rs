@@ -129,7 +129,7 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
     Ok((i, n))
 }
 
-/// Makes one tracker per worker thread.
+/// Makes a new tracker each call (one per worker thread).
 type TrackerFactory = Box<dyn Fn() -> vip_flow::Result<Box<dyn Tracker>> + Sync>;
 
 /// Makes a tracker by name on the calling thread.
