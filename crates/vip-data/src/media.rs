@@ -10,7 +10,7 @@ use std::process::{Child, Command, Stdio};
 use vip_core::fs::{publish, temp_sibling, write_atomic};
 
 use crate::error::{DataError, Result};
-use crate::video::tool_missing;
+use crate::video::tool_error;
 
 fn video_err(path: &Path, msg: impl ToString) -> DataError {
     DataError::Video { path: path.to_path_buf(), msg: msg.to_string() }
@@ -173,13 +173,7 @@ impl Mp4Writer {
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
-            .map_err(|e| {
-                if e.kind() == std::io::ErrorKind::NotFound {
-                    tool_missing(path, "ffmpeg")
-                } else {
-                    video_err(path, e)
-                }
-            })?;
+            .map_err(|e| tool_error(path, "ffmpeg", e))?;
         Ok(Self { child, path: path.to_path_buf(), tmp, width, height, frames: 0 })
     }
 

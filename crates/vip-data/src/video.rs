@@ -21,7 +21,11 @@ pub struct VideoProbe {
     pub frames: usize,
 }
 
-pub(crate) fn tool_missing(path: &Path, tool: &str) -> DataError {
+/// The error of running `tool` on `path`: a missing program says how to install it.
+pub(crate) fn tool_error(path: &Path, tool: &str, error: std::io::Error) -> DataError {
+    if error.kind() != std::io::ErrorKind::NotFound {
+        return DataError::io(path, error);
+    }
     DataError::Video {
         path: path.to_path_buf(),
         msg: format!(
@@ -52,13 +56,7 @@ pub fn probe(path: &Path) -> Result<VideoProbe> {
         ])
         .arg(path)
         .output()
-        .map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                tool_missing(path, "ffprobe")
-            } else {
-                DataError::io(path, e)
-            }
-        })?;
+        .map_err(|e| tool_error(path, "ffprobe", e))?;
     let text = String::from_utf8_lossy(&out.stdout);
     let bad = || DataError::Video {
         path: path.to_path_buf(),
@@ -106,13 +104,7 @@ pub fn decode_frames(
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                tool_missing(path, "ffmpeg")
-            } else {
-                DataError::io(path, e)
-            }
-        })?;
+        .map_err(|e| tool_error(path, "ffmpeg", e))?;
     let mut stdout = child.stdout.take().expect("piped");
     let frame_bytes = width * height * 3;
     let mut buf = vec![0u8; frame_bytes];
