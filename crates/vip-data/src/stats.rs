@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde_json::{json, Map, Value};
+use vip_core::stats::quantile_sorted;
 
 use crate::error::{DataError, Result};
 
@@ -74,23 +75,12 @@ impl VectorStats {
             s.mean.push(mean);
             s.std.push(var.sqrt());
             for (qi, (_, q)) in QUANTILES.iter().enumerate() {
-                s.quantiles[qi].push(quantile_sorted(&sorted, *q));
+                s.quantiles[qi].push(quantile_sorted(&sorted, *q).unwrap_or(0.0));
             }
             s.count = col.len() as u64;
         }
         s
     }
-}
-
-/// Linear-interpolated quantile of sorted values (numpy's default).
-pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }
 
 /// Per-channel histogram of RGB pixels (exact statistics of 8-bit data).

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
+use vip_core::stats::quantile_sorted;
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::preprocess::{ImageRef, InstructionInput};
 use vip_nn::runner::RunnerInput;
@@ -220,9 +221,9 @@ pub fn run(config: &LoadConfig) -> Result<LoadReport> {
         duration_s,
         throughput_rps: latencies.len() as f64 / duration_s,
         latency_ms: Latency {
-            p50: percentile(&latencies, 50.0),
-            p90: percentile(&latencies, 90.0),
-            p99: percentile(&latencies, 99.0),
+            p50: quantile_sorted(&latencies, 0.50).unwrap_or(0.0),
+            p90: quantile_sorted(&latencies, 0.90).unwrap_or(0.0),
+            p99: quantile_sorted(&latencies, 0.99).unwrap_or(0.0),
             max: latencies.last().copied().unwrap_or(0.0),
             mean: mean(&latencies),
         },
@@ -230,27 +231,4 @@ pub fn run(config: &LoadConfig) -> Result<LoadReport> {
         server_queue_ms_mean: mean(&queue),
         mean_batch_size: mean(&batches),
     })
-}
-
-/// Nearest-rank percentile of sorted values (0 for none).
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
-
-#[cfg(test)]
-mod tests {
-    use super::percentile;
-
-    #[test]
-    fn percentiles_use_nearest_rank() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        assert_eq!(percentile(&v, 50.0), 50.0);
-        assert_eq!(percentile(&v, 99.0), 99.0);
-        assert_eq!(percentile(&[3.0], 99.0), 3.0);
-        assert_eq!(percentile(&[], 50.0), 0.0);
-    }
 }

@@ -9,8 +9,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 use serde::Serialize;
+use vip_core::stats::quantile;
 use vip_eval::eval::{evaluate, markdown, write_report, EvalConfig, EvalReport, DEFAULT_EVAL_SEED};
-use vip_eval::stats::quantile;
 use vip_nn::checkpoint::DataSpec;
 use vip_nn::policy::PolicyIo;
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
@@ -129,8 +129,9 @@ pub fn run(a: RolloutArgs) -> Result<()> {
     let lat = backend.latencies_ms.lock().expect("not poisoned").clone();
     let latency = Latency {
         requests: lat.len(),
-        p50_ms: quantile(&lat, 0.5),
-        p99_ms: quantile(&lat, 0.99),
+        // No requests: NaN, written as null.
+        p50_ms: quantile(&lat, 0.5).unwrap_or(f64::NAN),
+        p99_ms: quantile(&lat, 0.99).unwrap_or(f64::NAN),
         mean_ms: lat.iter().sum::<f64>() / lat.len().max(1) as f64,
         max_ms: lat.iter().copied().fold(0.0, f64::max),
     };
