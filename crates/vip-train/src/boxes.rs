@@ -231,3 +231,37 @@ pub fn camera_size(ds: &LeRobotDataset, camera: &str) -> Result<(usize, usize)> 
         ))),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_files_round_trip_and_replace_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("boxes.csv");
+        let rec = |frame: i64, score: Option<f32>| BoxRecord {
+            episode_index: 0,
+            frame_index: frame,
+            camera: "front".into(),
+            x1: 1.0,
+            y1: 2.0,
+            x2: 3.5,
+            y2: 4.0,
+            score,
+        };
+        let records = vec![rec(0, Some(0.25)), rec(1, Some(0.5))];
+        write_box_file(&path, &records).unwrap();
+        assert_eq!(read_box_file(&path).unwrap(), records);
+        let unscored = vec![rec(2, None)];
+        write_box_file(&path, &unscored).unwrap();
+        assert_eq!(read_box_file(&path).unwrap(), unscored);
+        // No boxes: a header alone, which reads back as none.
+        write_box_file(&path, &[]).unwrap();
+        assert!(std::fs::read_to_string(&path).unwrap().starts_with("episode_index,frame_index"));
+        assert_eq!(read_box_file(&path).unwrap(), vec![]);
+        let names: Vec<_> =
+            std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("boxes.csv")], "a temporary was left");
+    }
+}
