@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use memmap2::Mmap;
 use rayon::prelude::*;
+use vip_core::fs::{publish, temp_sibling, write_atomic};
 
 use crate::arrow_io::decode_png;
 use crate::error::{DataError, Result};
@@ -235,20 +236,19 @@ fn load_video(
     }
     std::fs::create_dir_all(raw.parent().expect("cache folder"))
         .map_err(|e| DataError::io(&raw, e))?;
-    let tmp = raw.with_extension(format!("partial.{}", std::process::id()));
+    let tmp = temp_sibling(&raw);
     let mut out = BufWriter::new(std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?);
     let n = decode_frames(src, width, height, |f| {
         out.write_all(f).map_err(|e| DataError::io(&tmp, e))
     })?;
-    out.flush().map_err(|e| DataError::io(&tmp, e))?;
-    drop(out);
-    std::fs::rename(&tmp, &raw).map_err(|e| DataError::io(&raw, e))?;
-    std::fs::write(
-        &sidecar,
-        serde_json::json!({"source": stamp, "frames": n, "width": width, "height": height})
-            .to_string(),
-    )
-    .map_err(|e| DataError::io(&sidecar, e))?;
+    let file = out.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?;
+    file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
+    drop(file);
+    publish(&tmp, &raw).map_err(|e| DataError::io(&raw, e))?;
+    let stamp_json =
+        serde_json::json!({"source": stamp, "frames": n, "width": width, "height": height});
+    write_atomic(&sidecar, stamp_json.to_string().as_bytes())
+        .map_err(|e| DataError::io(&sidecar, e))?;
     let f = std::fs::File::open(&raw).map_err(|e| DataError::io(&raw, e))?;
     // SAFETY: as above.
     let map = unsafe { Mmap::map(&f) }.map_err(|e| DataError::io(&raw, e))?;

@@ -453,7 +453,7 @@ impl DatasetWriter {
         let text = serde_json::to_string_pretty(&info).expect("info serialises");
         write_file_synced(&self.tmp.join("meta/info.json"), text.as_bytes())?;
         sync_dir(&self.tmp);
-        std::fs::rename(&self.tmp, &self.root).map_err(|e| DataError::io(&self.root, e))?;
+        vip_core::fs::publish(&self.tmp, &self.root).map_err(|e| DataError::io(&self.root, e))?;
         Ok(self.root)
     }
 

@@ -19,6 +19,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use vip_core::fs::{publish, temp_sibling, write_atomic};
 use vip_data::arrow_io::{
     bool_array, f32_vector_array, i64_array, read_columns, write_columns, Column,
 };
@@ -149,9 +150,9 @@ pub fn extract_dataset(
         }
         Ok(_) => {}
         Err(_) => {
-            let tmp = meta_path.with_extension("json.partial");
-            std::fs::write(&tmp, serde_json::to_string_pretty(&meta).expect("meta serialises")).map_err(|e| FlowError::Usage(format!("{}: {e}", tmp.display())))?;
-            std::fs::rename(&tmp, &meta_path).map_err(|e| FlowError::Usage(format!("{}: {e}", meta_path.display())))?;
+            let text = serde_json::to_string_pretty(&meta).expect("meta serialises");
+            write_atomic(&meta_path, text.as_bytes())
+                .map_err(|e| FlowError::Usage(format!("{}: {e}", meta_path.display())))?;
         }
     }
     let mine: Vec<usize> = (0..ds.episodes.len()).filter(|e| e % sn == si).collect();
@@ -249,7 +250,7 @@ fn write_part(
 ) -> Result<()> {
     let ep = &ds.episodes[e];
     let path = part_path(root, ep.episode_index);
-    let tmp = path.with_extension("parquet.partial");
+    let tmp = temp_sibling(&path);
     let n = clips.len();
     let points: Vec<f32> = clips.iter().flat_map(|c| c.flows.points.iter().copied()).collect();
     let valid: Vec<f32> =
@@ -276,9 +277,9 @@ fn write_part(
         ("points".to_string(), f32_vector_array(&points, cfg.budget * cfg.time_samples * 3)),
         ("valid".to_string(), f32_vector_array(&valid, cfg.budget)),
     ];
+    // write_columns syncs the file; readers list `*.parquet` only, so never see the temporary.
     write_columns(&tmp, cols, Default::default())?;
-    std::fs::rename(&tmp, &path)
-        .map_err(|err| FlowError::Usage(format!("{}: {err}", path.display())))
+    publish(&tmp, &path).map_err(|err| FlowError::Usage(format!("{}: {err}", path.display())))
 }
 
 /// All stored flows of a dataset, by (dataset row of frame t, camera).

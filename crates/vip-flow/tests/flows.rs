@@ -247,6 +247,14 @@ fn sim_flows_sidecar_resume_and_settings() {
         (1, 1, 2),
         "resumes: only episode 1 is new"
     );
+    for sub in ["flows", "flows/parts"] {
+        let hidden: Vec<_> = std::fs::read_dir(root.join(sub))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(hidden.is_empty(), "temporaries left in {sub}: {hidden:?}");
+    }
     let side = FlowSidecar::open(&root).unwrap();
     assert_eq!(side.meta.tracker, "sim");
     let usable = side.usable_rows();

@@ -17,7 +17,6 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
-use std::io::Write;
 use std::path::Path;
 use std::str::FromStr;
 
@@ -499,28 +498,7 @@ pub fn write_safetensors(
     let meta = (!metadata.is_empty()).then_some(metadata);
     let buffer = safetensors::serialize(views, &meta)
         .map_err(|e| NnError::Format(format!("serialising {}: {e}", path.display())))?;
-    write_atomic(path, &buffer)
-}
-
-/// Writes `bytes` to `path` through a temporary sibling file, fsynced, then renamed.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        NnError::io(path, e)
-    })
+    vip_core::fs::write_atomic(path, &buffer).map_err(|e| NnError::io(path, e))
 }
 
 #[cfg(test)]

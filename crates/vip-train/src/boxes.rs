@@ -74,28 +74,16 @@ pub fn read_box_file(path: &Path) -> Result<Vec<BoxRecord>> {
 
 /// Writes a box file (atomically: a partial file never takes the name).
 pub fn write_box_file(path: &Path, records: &[BoxRecord]) -> Result<()> {
-    let tmp = path.with_extension("csv.partial");
-    {
-        let mut w = csv::Writer::from_path(&tmp).map_err(|e| csv_error(&tmp, e))?;
-        if records.is_empty() {
-            w.write_record([
-                "episode_index",
-                "frame_index",
-                "camera",
-                "x1",
-                "y1",
-                "x2",
-                "y2",
-                "score",
-            ])
-            .map_err(|e| csv_error(&tmp, e))?;
-        }
-        for r in records {
-            w.serialize(r).map_err(|e| csv_error(&tmp, e))?;
-        }
-        w.flush().map_err(|e| TrainError::io(&tmp, e))?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    if records.is_empty() {
+        w.write_record(["episode_index", "frame_index", "camera", "x1", "y1", "x2", "y2", "score"])
+            .map_err(|e| csv_error(path, e))?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))
+    for r in records {
+        w.serialize(r).map_err(|e| csv_error(path, e))?;
+    }
+    let bytes = w.into_inner().map_err(|e| TrainError::io(path, e.into_error()))?;
+    vip_core::fs::write_atomic(path, &bytes).map_err(|e| TrainError::io(path, e))
 }
 
 fn csv_message(e: &csv::Error) -> String {

@@ -16,9 +16,10 @@
 //!     last -> 000500             newest complete checkpoint
 //! ```
 //!
-//! A checkpoint is written into `checkpoints/.NNNNNN.partial/`, synced, renamed, and only
-//! then does `last` move (a new symlink renamed over the old one), so a run killed at any
-//! moment leaves the previous `last` whole.
+//! A checkpoint is written into `checkpoints/.NNNNNN.partial/` (a fixed name, so the next run
+//! finds and removes what a crash left), synced and published (renamed, parent synced), and
+//! only then does `last` move (a new symlink published over the old one), so a run killed at
+//! any moment leaves the previous `last` whole.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
@@ -26,6 +27,7 @@ use std::path::{Path, PathBuf};
 
 use burn::optim::ModuleOptimizer;
 use serde::{Deserialize, Serialize};
+use vip_core::fs::{publish, temp_sibling};
 use vip_nn::checkpoint::{self, DataSpec, NormStats};
 use vip_nn::policies::{AnyPolicy, PolicyConfig};
 
@@ -202,12 +204,12 @@ impl RunDir {
         if final_dir.exists() {
             fs::remove_dir_all(&final_dir).map_err(io_err(&final_dir))?;
         }
-        fs::rename(&tmp, &final_dir).map_err(io_err(&final_dir))?;
-        let link_tmp = dir.join(".last.tmp");
+        publish(&tmp, &final_dir).map_err(io_err(&final_dir))?;
+        let link = dir.join("last");
+        let link_tmp = temp_sibling(&link);
         let _ = fs::remove_file(&link_tmp);
         std::os::unix::fs::symlink(&name, &link_tmp).map_err(io_err(&link_tmp))?;
-        fs::rename(&link_tmp, dir.join("last")).map_err(io_err(&dir))?;
-        sync_dir(&dir);
+        publish(&link_tmp, &link).map_err(io_err(&dir))?;
         Ok(final_dir)
     }
 
