@@ -358,3 +358,35 @@ fn metrics_line(m: &StepMetrics) -> String {
     }
     v.to_string()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Fine-tuning takes the encoder and decoder: every prefix names some parameters of the
+    /// policy, and some (heads, queries, embeddings) start fresh.
+    #[test]
+    fn init_prefixes_name_the_pretrained_parts_of_every_kind() {
+        let want: [(&str, &[&str]); 4] = [
+            ("virt-tiny", &["encoder.", "input_proj.", "decoder."]),
+            ("act-tiny", &["backbone.", "input_proj.", "encoder.", "decoder."]),
+            ("diffusion-tiny", &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]),
+            ("convmlp-tiny", &["backbone."]),
+        ];
+        for (preset, prefixes) in want {
+            let config = vip_nn::policies::preset(preset).unwrap();
+            let got = default_init_prefixes(config.kind());
+            assert_eq!(got, prefixes, "{preset}");
+            let names: Vec<String> =
+                vip_nn::import::module_tensors(&config.init(&Device::flex()).unwrap())
+                    .unwrap()
+                    .into_keys()
+                    .collect();
+            for p in &got {
+                assert!(names.iter().any(|n| n.starts_with(p.as_str())), "{preset}: {p}");
+            }
+            let fresh = names.iter().filter(|n| !got.iter().any(|p| n.starts_with(p.as_str())));
+            assert!(fresh.count() > 0, "{preset}: nothing starts fresh");
+        }
+    }
+}
