@@ -1,8 +1,10 @@
 //! The TOML presets under `configs/` parse and equal the presets built in code.
 //! `VIP_WRITE_PRESETS=1 cargo test -p vip-nn --test presets` rewrites them from code.
+//! What the registry says about each policy (pre-trained parts) holds.
 
 use std::path::PathBuf;
 
+use burn::prelude::*;
 use vip_nn::policies::{preset, PolicyConfig, PRESETS};
 
 fn configs_dir() -> PathBuf {
@@ -29,4 +31,31 @@ fn unknown_field_values_are_errors() {
     let err =
         PolicyConfig::from_toml("kind = \"virt\"\n[model]\ncameras = 2\n").unwrap_err().to_string();
     assert!(err.contains("missing field"), "{err}");
+}
+
+/// Fine-tuning takes the encoder and decoder: every prefix names some parameters of the
+/// policy, and some (heads, queries, embeddings) start fresh.
+#[test]
+fn init_prefixes_name_the_pretrained_parts_of_every_kind() {
+    let want: [(&str, &[&str]); 4] = [
+        ("virt-tiny", &["encoder.", "input_proj.", "decoder."]),
+        ("act-tiny", &["backbone.", "input_proj.", "encoder.", "decoder."]),
+        ("diffusion-tiny", &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]),
+        ("convmlp-tiny", &["backbone."]),
+    ];
+    for (name, prefixes) in want {
+        let config = preset(name).unwrap();
+        let got = config.pretrained_prefixes();
+        assert_eq!(got, prefixes, "{name}");
+        let names: Vec<String> =
+            vip_nn::import::module_tensors(&config.init(&Device::flex()).unwrap())
+                .unwrap()
+                .into_keys()
+                .collect();
+        for p in got {
+            assert!(names.iter().any(|n| n.starts_with(p)), "{name}: {p}");
+        }
+        let fresh = names.iter().filter(|n| !got.iter().any(|p| n.starts_with(p)));
+        assert!(fresh.count() > 0, "{name}: nothing starts fresh");
+    }
 }

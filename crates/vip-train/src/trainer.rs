@@ -37,7 +37,8 @@ pub struct TrainPlan {
     /// Initialise parameters with these name prefixes from a checkpoint (fine-tuning from a
     /// pre-trained model); `None`: from scratch.
     pub init_from: Option<PathBuf>,
-    /// Prefixes to load from `init_from` (empty: [`default_init_prefixes`]).
+    /// Prefixes to load from `init_from` (empty: the policy's own,
+    /// [`PolicyConfig::pretrained_prefixes`]).
     pub init_prefixes: Vec<String>,
     /// Memory-map decoded frames from this folder (see `vip_data::frames`).
     pub cache_dir: Option<PathBuf>,
@@ -113,18 +114,6 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
 }
 
-/// Parameter prefixes fine-tuning takes from a pre-trained checkpoint: the encoder and the
-/// decoder (DESIGN.md §6); heads, query and token embeddings start fresh.
-pub fn default_init_prefixes(kind: &str) -> Vec<String> {
-    let p: &[&str] = match kind {
-        "virt" => &["encoder.", "input_proj.", "decoder."],
-        "act" => &["backbone.", "input_proj.", "encoder.", "decoder."],
-        "diffusion" => &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."],
-        _ => &["backbone."],
-    };
-    p.iter().map(|s| s.to_string()).collect()
-}
-
 /// Starts a new run (see [`TrainPlan`]); `stop_after` ends this call early after that many
 /// steps in total (the run can then be resumed).
 pub fn train(
@@ -144,7 +133,7 @@ pub fn train(
     *policy_config.io_mut() = data.io.clone();
     policy_config.validate()?;
     let init_prefixes = if plan.init_prefixes.is_empty() {
-        default_init_prefixes(policy_config.kind())
+        policy_config.pretrained_prefixes().iter().map(|s| s.to_string()).collect()
     } else {
         plan.init_prefixes.clone()
     };
@@ -357,36 +346,4 @@ fn metrics_line(m: &StepMetrics) -> String {
         v[format!("loss.{k}")] = serde_json::json!(x);
     }
     v.to_string()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Fine-tuning takes the encoder and decoder: every prefix names some parameters of the
-    /// policy, and some (heads, queries, embeddings) start fresh.
-    #[test]
-    fn init_prefixes_name_the_pretrained_parts_of_every_kind() {
-        let want: [(&str, &[&str]); 4] = [
-            ("virt-tiny", &["encoder.", "input_proj.", "decoder."]),
-            ("act-tiny", &["backbone.", "input_proj.", "encoder.", "decoder."]),
-            ("diffusion-tiny", &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]),
-            ("convmlp-tiny", &["backbone."]),
-        ];
-        for (preset, prefixes) in want {
-            let config = vip_nn::policies::preset(preset).unwrap();
-            let got = default_init_prefixes(config.kind());
-            assert_eq!(got, prefixes, "{preset}");
-            let names: Vec<String> =
-                vip_nn::import::module_tensors(&config.init(&Device::flex()).unwrap())
-                    .unwrap()
-                    .into_keys()
-                    .collect();
-            for p in &got {
-                assert!(names.iter().any(|n| n.starts_with(p.as_str())), "{preset}: {p}");
-            }
-            let fresh = names.iter().filter(|n| !got.iter().any(|p| n.starts_with(p.as_str())));
-            assert!(fresh.count() > 0, "{preset}: nothing starts fresh");
-        }
-    }
 }

@@ -84,6 +84,13 @@ impl ActConfig {
         down(h) * down(w)
     }
 
+    /// Parameter prefixes fine-tuning takes from a pre-trained ACT: the backbone, the input
+    /// projection, the encoder and the decoder; the CVAE encoder, the latent, proprioception,
+    /// flow and box projections, heads and queries start fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        &["backbone.", "input_proj.", "encoder.", "decoder."]
+    }
+
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> Act {
         let d = self.d_model;

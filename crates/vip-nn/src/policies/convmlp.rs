@@ -41,6 +41,12 @@ impl ConvMlpConfig {
             .with_cond_dim(16)
     }
 
+    /// Parameter prefixes fine-tuning takes from a pre-trained ConvMLP: the backbone; the MLP,
+    /// its head and the box and flow encoders start fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        &["backbone."]
+    }
+
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> ConvMlp {
         let c = self.backbone.out_channels();

@@ -108,6 +108,13 @@ impl DiffusionConfig {
         }
     }
 
+    /// Parameter prefixes fine-tuning takes from a pre-trained Diffusion Policy: the backbone
+    /// and U-Net of the trained weights and of their EMA; the keypoint, box and flow encoders
+    /// start fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]
+    }
+
     /// Builds the policy; the EMA copy starts equal to the model.
     pub fn init(&self, device: &Device) -> Diffusion {
         let net = self.init_net(device);

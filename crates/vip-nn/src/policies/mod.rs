@@ -126,6 +126,12 @@ impl PolicyConfig {
         }
     }
 
+    /// Parameter-name prefixes fine-tuning takes from a pre-trained checkpoint of this policy
+    /// (its encoder and decoder, DESIGN.md §6); the rest starts fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        with_config!(self, c => c.pretrained_prefixes())
+    }
+
     /// Builds the policy with fresh weights.
     pub fn init(&self, device: &Device) -> Result<AnyPolicy> {
         self.validate()?;

@@ -132,6 +132,13 @@ impl VirtConfig {
         Ok(())
     }
 
+    /// Parameter prefixes fine-tuning takes from a pre-trained VIRT: the DINOv2 encoder, the
+    /// input projection and the decoder (DESIGN.md §6); heads, queries, token embeddings and
+    /// the flow, box and proprioception projections start fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        &["encoder.", "input_proj.", "decoder."]
+    }
+
     /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
     pub fn init(&self, device: &Device) -> Virt {
         let d = self.d_model;
