@@ -44,6 +44,9 @@ pub trait PolicyBackend: Send + Sync {
     fn spec(&self) -> &DataSpec;
     /// Kind of policy (`virt`, `act`, `diffusion`, `convmlp`).
     fn kind(&self) -> &str;
+    /// Number of sub-task stages the policy's stage head predicts (0: no stage head), so a
+    /// caller can tell whether [`RunnerOutput::stage`] will be set without looking at the kind.
+    fn stages(&self) -> usize;
     /// Answers a batch of requests, in order.
     fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>>;
 }
@@ -57,6 +60,9 @@ impl PolicyBackend for PolicyRunner {
     }
     fn kind(&self) -> &str {
         self.checkpoint.config.kind()
+    }
+    fn stages(&self) -> usize {
+        self.checkpoint.config.stages()
     }
     fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>> {
         PolicyRunner::infer(self, inputs)

@@ -108,9 +108,9 @@ fn next_message(socket: &mut Socket) -> Result<Message> {
     }
 }
 
-/// A policy server behind the [`PolicyBackend`] trait. `io`, `spec` and `kind` come from the
-/// server's metadata; `infer` sends a batch as sequential requests on one connection (the
-/// server batches requests of *different* connections).
+/// A policy server behind the [`PolicyBackend`] trait. `io`, `spec`, `kind` and `stages` come
+/// from the server's metadata; `infer` sends a batch as sequential requests on one connection
+/// (the server batches requests of *different* connections).
 pub struct RemoteBackend {
     connection: Mutex<Connection>,
     info: PolicyInfo,
@@ -141,6 +141,10 @@ impl PolicyBackend for RemoteBackend {
 
     fn kind(&self) -> &str {
         &self.info.kind
+    }
+
+    fn stages(&self) -> usize {
+        self.info.stages
     }
 
     fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {

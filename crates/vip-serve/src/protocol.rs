@@ -57,6 +57,8 @@ pub const PROTOCOL: &str = "vip-serve/1 (openpi websocket, msgpack-numpy)";
 pub struct PolicyInfo {
     /// Policy kind (`virt`, `act`, `diffusion`, `convmlp`).
     pub kind: String,
+    /// Sub-task stages the policy's stage head predicts (0: none).
+    pub stages: usize,
     /// Input and output shapes.
     pub io: PolicyIo,
     /// Cameras, state features, instruction mode, control rate.
@@ -126,6 +128,7 @@ pub fn metadata(info: &PolicyInfo) -> Value {
             "policy",
             map(vec![
                 ("kind", info.kind.as_str().into()),
+                ("stages", (info.stages as u64).into()),
                 ("task", spec.task.as_deref().map_or(Value::Nil, Value::from)),
             ]),
         ),
@@ -214,6 +217,10 @@ pub fn parse_metadata(bytes: &[u8]) -> Result<PolicyInfo> {
         .and_then(text_of)
         .ok_or_else(|| missing("policy.kind"))?
         .to_string();
+    let stages = get(&value, "policy")
+        .and_then(|p| get(p, "stages"))
+        .and_then(|v| v.as_u64())
+        .ok_or_else(|| missing("policy.stages"))? as usize;
     let outputs: Vec<&str> = match get(&value, "outputs") {
         Some(ValueRef::Array(items)) => items.iter().filter_map(text_of).collect(),
         _ => Vec::new(),
@@ -224,6 +231,7 @@ pub fn parse_metadata(bytes: &[u8]) -> Result<PolicyInfo> {
     };
     Ok(PolicyInfo {
         kind,
+        stages,
         io,
         spec,
         has_sigma: outputs.contains(&"sigma"),

@@ -184,6 +184,7 @@ impl Server {
         }
         let mut info = PolicyInfo {
             kind: backend.kind().to_string(),
+            stages: backend.stages(),
             io,
             spec,
             has_sigma: false,

@@ -74,6 +74,7 @@ fn remote_answers_match_the_local_runner() {
     let server = serve(runner.clone(), ServerConfig::default());
     let remote = RemoteBackend::connect(&server.url(), None).unwrap();
     assert_eq!(remote.kind(), "virt");
+    assert_eq!((remote.stages(), runner.stages()), (3, 3), "virt-tiny's stage head");
     assert_eq!(remote.io(), runner.io());
     assert_eq!(remote.spec(), runner.spec());
     let (front, hand, small) = (frame(64, 48, 1), frame(42, 28, 2), frame(20, 20, 3));
@@ -111,6 +112,8 @@ fn metadata_tells_a_client_how_to_build_a_request() {
             .collect()
     };
     assert_eq!(text(get(&meta, "policy").and_then(|p| get(p, "kind"))).as_deref(), Some("virt"));
+    let stages = get(&meta, "policy").and_then(|p| get(p, "stages")).and_then(msgpack::number);
+    assert_eq!(stages, Some(3.0));
     let obs = get(&meta, "observation").unwrap();
     let keys: Vec<String> = msgpack::entries(obs)
         .unwrap()

@@ -77,6 +77,9 @@ impl PolicyBackend for Recording {
     fn kind(&self) -> &str {
         self.inner.kind()
     }
+    fn stages(&self) -> usize {
+        self.inner.stages()
+    }
     fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
         std::thread::sleep(self.delay);
         self.batches.lock().unwrap().push(inputs.len());

@@ -71,6 +71,9 @@ impl PolicyBackend for Timed {
     fn kind(&self) -> &str {
         self.inner.kind()
     }
+    fn stages(&self) -> usize {
+        self.inner.stages()
+    }
     fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
         let mut out = Vec::with_capacity(inputs.len());
         for input in inputs {
