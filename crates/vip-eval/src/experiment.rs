@@ -20,7 +20,9 @@ use crate::plot::{bar_chart, BarChart, BarSeries};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SizePreset {
-    /// Policy preset per policy kind (e.g. `virt = "virt-tiny"`).
+    /// Policy preset per policy kind (e.g. `virt = "virt-tiny"`); a kind the `paper` size
+    /// leaves out gets its paper-size preset (`vip_nn::policies::paper_preset`).
+    #[serde(default)]
     pub presets: BTreeMap<String, String>,
     /// Camera image size of the collected datasets, WIDTHxHEIGHT.
     pub image_size: String,
@@ -94,6 +96,22 @@ impl ExperimentSpec {
             )));
         }
         Ok(spec)
+    }
+}
+
+impl SizePreset {
+    /// The policy preset of `policy` at this size, named `size` in its spec: the spec's own,
+    /// or for the `paper` size the registry's paper-size preset of that kind.
+    pub fn preset_for(&self, size: &str, policy: &str) -> Result<String> {
+        if let Some(name) = self.presets.get(policy) {
+            return Ok(name.clone());
+        }
+        match vip_nn::policies::paper_preset(policy) {
+            Some(name) if size == "paper" => Ok(name.to_string()),
+            _ => Err(EvalError::Usage(format!(
+                "size `{size}` names no policy preset for `{policy}`"
+            ))),
+        }
     }
 }
 
@@ -260,7 +278,7 @@ pub fn run_experiment(
             ])?;
         }
         for policy in &spec.policies {
-            let preset = preset_for(z, policy)?;
+            let preset = z.preset_for(size, policy)?;
             let run = out.join("runs").join(format!("pretrain-{policy}"));
             let mut args = vec![
                 s("pretrain"),
@@ -297,7 +315,7 @@ pub fn run_experiment(
                 if pt {
                     args.extend([s("--from"), s(pretrained_runs[policy].display())]);
                 } else {
-                    args.extend([s("--from-scratch"), s("--preset"), preset_for(z, policy)?]);
+                    args.extend([s("--from-scratch"), s("--preset"), z.preset_for(size, policy)?]);
                 }
                 args.extend([
                     s("--steps"),
@@ -371,12 +389,6 @@ pub fn run_experiment(
     }
     write_report(out, spec, size, &results)?;
     Ok(results)
-}
-
-fn preset_for(z: &SizePreset, policy: &str) -> Result<String> {
-    z.presets.get(policy).cloned().ok_or_else(|| {
-        EvalError::Usage(format!("the size preset names no policy preset for `{policy}`"))
-    })
 }
 
 /// Writes `report.md`, `results.json` and one bar chart per (instruction, perturbation).

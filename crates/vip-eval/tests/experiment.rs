@@ -30,11 +30,11 @@ fn shipped_specs_parse_and_are_complete() {
         }
         for (name, size) in &spec.sizes {
             for p in &spec.policies {
-                let preset = size.presets.get(p).unwrap_or_else(|| {
-                    panic!("{}: size {name} has no preset for {p}", path.display())
+                let preset = size.preset_for(name, p).unwrap_or_else(|e| {
+                    panic!("{}: size {name} has no preset for {p}: {e}", path.display())
                 });
                 assert!(
-                    vip_nn::policies::preset(preset).is_some(),
+                    vip_nn::policies::preset(&preset).is_some(),
                     "{}: unknown preset {preset}",
                     path.display()
                 );
@@ -44,6 +44,36 @@ fn shipped_specs_parse_and_are_complete() {
             t.parse::<vip_sim::task::TaskKind>().unwrap();
         }
     }
+}
+
+#[test]
+fn the_paper_size_defaults_to_the_registrys_paper_presets() {
+    let size = r#"presets = { act = "act-tiny" }
+image_size = "64x48"
+finetune_episodes = 1
+pretrain_episodes = 1
+pretrain_task = "pretrain_mix"
+flow_tracker = "klt"
+pretrain_steps = 1
+finetune_steps = 1
+batch_size = 1
+lr = 1e-4
+eval_episodes = 1
+"#;
+    let head = r#"name = "x"
+title = "t"
+policies = ["virt", "act"]
+pretrain = [true]
+tasks = ["move_box"]
+"#;
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x.toml");
+    std::fs::write(&p, format!("{head}[sizes.paper]\n{size}[sizes.cpu]\n{size}")).unwrap();
+    let spec = ExperimentSpec::from_file(&p).unwrap();
+    let (paper, cpu) = (&spec.sizes["paper"], &spec.sizes["cpu"]);
+    assert_eq!(paper.preset_for("paper", "virt").unwrap(), "virt-s14");
+    assert_eq!(paper.preset_for("paper", "act").unwrap(), "act-tiny", "the spec's own wins");
+    assert!(cpu.preset_for("cpu", "virt").unwrap_err().to_string().contains("virt"));
 }
 
 #[test]

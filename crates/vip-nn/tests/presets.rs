@@ -1,11 +1,11 @@
 //! The TOML presets under `configs/` parse and equal the presets built in code.
 //! `VIP_WRITE_PRESETS=1 cargo test -p vip-nn --test presets` rewrites them from code.
-//! What the registry says about each policy (pre-trained parts) holds.
+//! What the registry says about each policy (paper-size preset, pre-trained parts) holds.
 
 use std::path::PathBuf;
 
 use burn::prelude::*;
-use vip_nn::policies::{preset, PolicyConfig, PRESETS};
+use vip_nn::policies::{paper_preset, preset, PolicyConfig, PAPER_PRESETS, PRESETS};
 
 fn configs_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs")
@@ -58,4 +58,18 @@ fn init_prefixes_name_the_pretrained_parts_of_every_kind() {
         let fresh = names.iter().filter(|n| !got.iter().any(|p| n.starts_with(p)));
         assert!(fresh.count() > 0, "{name}: nothing starts fresh");
     }
+}
+
+#[test]
+fn every_kind_has_one_paper_preset_of_that_kind() {
+    for (kind, name) in PAPER_PRESETS {
+        assert_eq!(preset(name).map(|c| c.kind()), Some(*kind), "{name}");
+        assert_eq!(paper_preset(kind), Some(*name));
+    }
+    for name in PRESETS {
+        let kind = preset(name).unwrap().kind();
+        assert!(paper_preset(kind).is_some(), "{name}: kind {kind} has no paper preset");
+    }
+    assert_eq!(paper_preset("virt"), Some("virt-s14"));
+    assert_eq!(paper_preset("nope"), None);
 }

@@ -43,6 +43,16 @@ pub const PRESETS: &[&str] = &[
     "convmlp-tiny",
 ];
 
+/// The paper-size preset of each policy kind, `(kind, preset)`: what `--policy KIND` trains
+/// and what the `paper` size of an experiment uses unless its spec names another.
+pub const PAPER_PRESETS: &[(&str, &str)] =
+    &[("virt", "virt-s14"), ("act", "act"), ("diffusion", "diffusion"), ("convmlp", "convmlp")];
+
+/// The paper-size preset of a policy kind (`virt` → `virt-s14`); `None` for an unknown kind.
+pub fn paper_preset(kind: &str) -> Option<&'static str> {
+    PAPER_PRESETS.iter().find(|(k, _)| *k == kind).map(|(_, name)| *name)
+}
+
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
 pub fn preset(name: &str) -> Option<PolicyConfig> {

@@ -2,7 +2,7 @@
 //! step training runs, `vip_train::optim::step` — loss, backward, global-norm clipping, AdamW)
 //! of a policy preset on burn's flex CPU backend.
 
-use super::{load_preset, parse_size};
+use super::{load_preset, parse_size, PresetArg};
 use std::time::Instant;
 
 use anyhow::Result;
@@ -33,9 +33,8 @@ enum BenchCommand {
 /// Arguments of `vip bench model`.
 #[derive(Args, Debug)]
 struct ModelArgs {
-    /// Preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny, convmlp,
-    /// convmlp-tiny) or a preset TOML file.
-    #[arg(long)]
+    /// Preset name or a preset TOML file.
+    #[arg(long, value_parser = PresetArg)]
     preset: String,
     /// Override the number of cameras.
     #[arg(long)]

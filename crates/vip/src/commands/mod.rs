@@ -46,6 +46,39 @@ pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
     Ok((parse(w)?, parse(h)?))
 }
 
+/// `--preset`: a preset name (the registry's, `vip_nn::policies::PRESETS`, listed by `--help`)
+/// or a preset TOML file; [`load_preset`] reads it.
+#[derive(Clone, Debug)]
+pub struct PresetArg;
+
+impl clap::builder::TypedValueParser for PresetArg {
+    type Value = String;
+
+    fn parse_ref(
+        &self,
+        cmd: &clap::Command,
+        arg: Option<&clap::Arg>,
+        value: &std::ffi::OsStr,
+    ) -> Result<String, clap::Error> {
+        clap::builder::NonEmptyStringValueParser::new().parse_ref(cmd, arg, value)
+    }
+
+    fn possible_values(
+        &self,
+    ) -> Option<Box<dyn Iterator<Item = clap::builder::PossibleValue> + '_>> {
+        Some(Box::new(
+            vip_nn::policies::PRESETS.iter().map(|n| clap::builder::PossibleValue::new(*n)),
+        ))
+    }
+}
+
+/// `--policy`: a policy kind that has a paper-size preset (`vip_nn::policies::PAPER_PRESETS`).
+pub fn policy_kind_parser() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        vip_nn::policies::PAPER_PRESETS.iter().map(|(k, _)| *k),
+    )
+}
+
 /// A policy preset by name (`configs/<name>.toml` as built in code) or a preset TOML file.
 pub fn load_preset(name: &str) -> anyhow::Result<vip_nn::policies::PolicyConfig> {
     use anyhow::Context;

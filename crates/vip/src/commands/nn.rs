@@ -31,9 +31,8 @@ enum NnCommand {
 /// Arguments of `vip nn init`.
 #[derive(Args, Debug)]
 struct InitArgs {
-    /// Preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny, convmlp,
-    /// convmlp-tiny).
-    #[arg(long)]
+    /// Preset name.
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(vip_nn::policies::PRESETS.iter().copied()))]
     preset: String,
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0)]

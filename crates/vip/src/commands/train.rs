@@ -6,12 +6,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use vip_nn::checkpoint::{self, InstructionMode};
-use vip_nn::policies::PolicyConfig;
+use vip_nn::policies::{paper_preset, PolicyConfig};
 use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
 
-use super::{load_preset, parse_size, progress_bar};
+use super::{load_preset, parse_size, policy_kind_parser, progress_bar, PresetArg};
 
 /// Options both stages share.
 #[derive(Args, Debug)]
@@ -26,13 +26,12 @@ pub struct CommonArgs {
     /// Continue the run in --out from its last checkpoint, with the settings saved in its run.json.
     #[arg(long)]
     resume: bool,
-    /// Policy kind at paper size: virt (virt-s14), act, diffusion, convmlp. Default: the
-    /// CPU-sized virt-tiny preset.
-    #[arg(long, conflicts_with = "preset")]
+    /// Policy kind, trained with its paper-size preset (virt: virt-s14; the others: the preset
+    /// of the same name). Default: the CPU-sized virt-tiny preset.
+    #[arg(long, conflicts_with = "preset", value_parser = policy_kind_parser())]
     policy: Option<String>,
-    /// Policy preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny,
-    /// convmlp, convmlp-tiny) or a preset TOML file.
-    #[arg(long)]
+    /// Policy preset name or a preset TOML file.
+    #[arg(long, value_parser = PresetArg)]
     preset: Option<String>,
     /// Training settings TOML (the fields of vip_train::TrainConfig); flags below override it.
     #[arg(long)]
@@ -160,11 +159,7 @@ fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig>
 
 fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig> {
     if let Some(kind) = &a.policy {
-        let name = match kind.as_str() {
-            "virt" => "virt-s14",
-            "act" | "diffusion" | "convmlp" => kind.as_str(),
-            other => bail!("unknown policy `{other}` (virt, act, diffusion, convmlp)"),
-        };
+        let name = paper_preset(kind).with_context(|| format!("unknown policy kind `{kind}`"))?;
         return load_preset(name);
     }
     if let Some(p) = &a.preset {
