@@ -96,7 +96,7 @@ pub(super) fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<
         history: io.history,
         chunk: io.chunk,
         action_dim: io.action_dim,
-        has_stage_head: backend.kind() == "virt" && !cfg.oracle_stage,
+        has_stage_head: backend.stages() > 0 && !cfg.oracle_stage,
     })
 }
 

@@ -43,6 +43,16 @@ pub const PRESETS: &[&str] = &[
     "convmlp-tiny",
 ];
 
+/// The paper-size preset of each policy kind, `(kind, preset)`: what `--policy KIND` trains
+/// and what the `paper` size of an experiment uses unless its spec names another.
+pub const PAPER_PRESETS: &[(&str, &str)] =
+    &[("virt", "virt-s14"), ("act", "act"), ("diffusion", "diffusion"), ("convmlp", "convmlp")];
+
+/// The paper-size preset of a policy kind (`virt` → `virt-s14`); `None` for an unknown kind.
+pub fn paper_preset(kind: &str) -> Option<&'static str> {
+    PAPER_PRESETS.iter().find(|(k, _)| *k == kind).map(|(_, name)| *name)
+}
+
 /// The preset of that name as built in code (the TOML files under `configs/` are these,
 /// serialised; a test keeps them equal).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
@@ -124,6 +134,12 @@ impl PolicyConfig {
             PolicyConfig::Virt(c) => c.stages,
             _ => 0,
         }
+    }
+
+    /// Parameter-name prefixes fine-tuning takes from a pre-trained checkpoint of this policy
+    /// (its encoder and decoder, DESIGN.md §6); the rest starts fresh.
+    pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
+        with_config!(self, c => c.pretrained_prefixes())
     }
 
     /// Builds the policy with fresh weights.

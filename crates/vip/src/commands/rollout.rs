@@ -9,8 +9,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{ArgGroup, Args};
 use serde::Serialize;
+use vip_core::stats::quantile;
 use vip_eval::eval::{evaluate, markdown, write_report, EvalReport};
-use vip_eval::stats::quantile;
 use vip_nn::checkpoint::DataSpec;
 use vip_nn::policy::PolicyIo;
 use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
@@ -50,6 +50,9 @@ impl PolicyBackend for Timed {
     }
     fn kind(&self) -> &str {
         self.inner.kind()
+    }
+    fn stages(&self) -> usize {
+        self.inner.stages()
     }
     fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
         let mut out = Vec::with_capacity(inputs.len());
@@ -96,8 +99,9 @@ pub fn run(a: RolloutArgs) -> Result<()> {
     let lat = backend.latencies_ms.lock().expect("not poisoned").clone();
     let latency = Latency {
         requests: lat.len(),
-        p50_ms: quantile(&lat, 0.5),
-        p99_ms: quantile(&lat, 0.99),
+        // No requests: NaN, written as null.
+        p50_ms: quantile(&lat, 0.5).unwrap_or(f64::NAN),
+        p99_ms: quantile(&lat, 0.99).unwrap_or(f64::NAN),
         mean_ms: lat.iter().sum::<f64>() / lat.len().max(1) as f64,
         max_ms: lat.iter().copied().fold(0.0, f64::max),
     };
