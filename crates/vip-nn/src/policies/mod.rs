@@ -155,6 +155,8 @@ impl PolicyConfig {
 }
 
 /// Any policy of this crate behind the [`Policy`] interface.
+// One policy per process, moved rarely: boxing the large variants would only add indirection.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum AnyPolicy {
     /// VIRT.
