@@ -106,6 +106,22 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     serde_json::from_slice(&text).map_err(|e| TrainError::Usage(format!("{}: {e}", path.display())))
 }
 
+/// What a checkpoint holds besides the optimiser and the loop's position: the policy, its config,
+/// the training settings, the normalisation statistics and what the policy was trained on.
+#[derive(Clone, Copy)]
+pub struct CheckpointContent<'a> {
+    /// The weights.
+    pub policy: &'a AnyPolicy,
+    /// The policy's config.
+    pub config: &'a PolicyConfig,
+    /// The training settings.
+    pub train: &'a TrainConfig,
+    /// Normalisation statistics.
+    pub stats: &'a NormStats,
+    /// What the policy was trained on (cameras, state, actions, instruction).
+    pub spec: &'a DataSpec,
+}
+
 impl RunDir {
     /// Starts a new run: `root` must not exist or be empty (a finished or running run is
     /// never overwritten; continue one with [`RunDir::open`]).
@@ -166,18 +182,14 @@ impl RunDir {
     }
 
     /// Writes the checkpoint of `step` atomically and points `last` at it.
-    #[allow(clippy::too_many_arguments)]
     pub fn save_checkpoint(
         &self,
         step: usize,
-        policy: &AnyPolicy,
-        config: &PolicyConfig,
-        train: &TrainConfig,
-        stats: &NormStats,
-        spec: &DataSpec,
+        content: &CheckpointContent,
         optim: &ModuleOptimizer,
         state: &TrainingState,
     ) -> Result<PathBuf> {
+        let CheckpointContent { policy, config, train, stats, spec } = *content;
         let name = format!("{step:06}");
         let dir = self.checkpoints();
         let tmp = dir.join(format!(".{name}.partial"));

@@ -21,7 +21,9 @@ use crate::config::{Stage, TrainConfig};
 use crate::data::{Loader, TrainData};
 use crate::error::{Result, TrainError};
 use crate::optim::{adamw, param_ids, step, with_param_ids, StepOutput};
-use crate::run::{resolve_checkpoint, RunDir, RunMeta, TrainingState, MODEL_FILE, RUN_FORMAT};
+use crate::run::{
+    resolve_checkpoint, CheckpointContent, RunDir, RunMeta, TrainingState, MODEL_FILE, RUN_FORMAT,
+};
 
 /// A new training run.
 #[derive(Debug, Clone)]
@@ -162,7 +164,8 @@ pub fn train(
     }
     let run = RunDir::create(&plan.out, &meta)?;
     let optim = adamw(&plan.train);
-    run_loop(&run, &meta, Arc::new(data), policy, optim, 0, 0.0, stop_after, on_event)
+    let from = LoopStart { policy, optim, step: 0, elapsed_s: 0.0 };
+    run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
 }
 
 /// Continues a run from its `last` checkpoint with the settings in its `run.json`.
@@ -201,35 +204,31 @@ pub fn resume(
     let optim = adamw(&meta.train)
         .load(&opt_path)
         .map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
-    run_loop(
-        &run,
-        &meta,
-        Arc::new(data),
-        policy,
-        optim,
-        state.step,
-        state.elapsed_s,
-        stop_after,
-        on_event,
-    )
+    let from = LoopStart { policy, optim, step: state.step, elapsed_s: state.elapsed_s };
+    run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
 }
 
 fn step_seed(seed: u64, step: usize) -> u64 {
     seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Where [`run_loop`] starts: the model and its optimiser, and how far an earlier call got.
+struct LoopStart {
+    policy: AnyPolicy,
+    optim: burn::optim::ModuleOptimizer,
+    step: usize,
+    elapsed_s: f64,
+}
+
 fn run_loop(
     run: &RunDir,
     meta: &RunMeta,
     data: Arc<TrainData>,
-    mut policy: AnyPolicy,
-    mut optim: burn::optim::ModuleOptimizer,
-    start: usize,
-    elapsed_before: f64,
+    from: LoopStart,
     stop_after: Option<usize>,
     on_event: &mut dyn FnMut(&TrainEvent),
 ) -> Result<TrainSummary> {
+    let LoopStart { mut policy, mut optim, step: start, elapsed_s: elapsed_before } = from;
     let cfg = &meta.train;
     let total = cfg.steps;
     let end = stop_after.map_or(total, |s| s.min(total));
@@ -297,16 +296,14 @@ fn run_loop(
                 param_ids: param_ids(&policy),
                 elapsed_s: elapsed_before + t0.elapsed().as_secs_f64(),
             };
-            let dir = run.save_checkpoint(
-                done,
-                &policy,
-                &meta.policy,
-                cfg,
-                &data.stats,
-                &data.spec,
-                &optim,
-                &state,
-            )?;
+            let content = CheckpointContent {
+                policy: &policy,
+                config: &meta.policy,
+                train: cfg,
+                stats: &data.stats,
+                spec: &data.spec,
+            };
+            let dir = run.save_checkpoint(done, &content, &optim, &state)?;
             last_ckpt = Some(dir.join(MODEL_FILE));
             on_event(&TrainEvent::Checkpoint(dir));
         }
