@@ -53,13 +53,8 @@ pub enum PlotError {
     #[error("invalid chart: {0}")]
     Invalid(String),
     /// Reading the metrics or writing the picture failed.
-    #[error("{path}: {error}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// What the OS said (shown in the message, so not chained as a source).
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] vip_core::IoError),
     /// A metrics file is malformed or holds none of the requested values.
     #[error("{path}: {reason}")]
     Metrics {
@@ -168,7 +163,7 @@ fn render(
 }
 
 fn write_png_atomic(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), PlotError> {
-    let io_err = |error| PlotError::Io { path: path.to_path_buf(), error };
+    let io_err = |error| PlotError::Io(vip_core::IoError::new(path, error));
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io_err)?;
     }

@@ -151,10 +151,7 @@ fn errors_say_what_is_wrong() {
     assert!(matches!(bar_chart(&path, &bars), Err(PlotError::Empty(_))));
 
     let err = plot_metrics(dir.path(), &path, &[]).unwrap_err();
-    assert!(
-        matches!(err, PlotError::Io { .. }) && err.to_string().contains("metrics.jsonl"),
-        "{err}"
-    );
+    assert!(matches!(err, PlotError::Io(_)) && err.to_string().contains("metrics.jsonl"), "{err}");
     std::fs::write(dir.path().join("metrics.jsonl"), "{\"step\":1,\"note\":\"hi\"}\n\n").unwrap();
     let err = plot_metrics(dir.path(), &path, &[]).unwrap_err();
     assert!(

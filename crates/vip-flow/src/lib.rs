@@ -42,19 +42,14 @@ pub enum FlowError {
     #[error("{0}")]
     Usage(String),
     /// A file could not be read or written.
-    #[error("{path}: {error}")]
-    Io {
-        /// The file.
-        path: std::path::PathBuf,
-        /// What the OS said.
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] vip_core::IoError),
 }
 
 impl FlowError {
     /// Wraps an I/O error with the path it concerns.
     pub fn io(path: impl Into<std::path::PathBuf>, error: std::io::Error) -> Self {
-        FlowError::Io { path: path.into(), error }
+        FlowError::Io(vip_core::IoError::new(path, error))
     }
 }
 

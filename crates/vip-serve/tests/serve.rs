@@ -24,37 +24,18 @@ fn inputs<'a>(
     let f = ImageRef::new(front, 64, 48).unwrap();
     let h = ImageRef::new(hand, 42, 28).unwrap();
     let s = ImageRef::new(small, 20, 20).unwrap();
+    let crop = |p: f32, image: ImageRef<'a>, bbox: [f32; 4], expand: f32| RunnerInput {
+        cameras: vec![f, h],
+        proprio: proprio(io, p),
+        instruction: InstructionInput::Crop { image, bbox, expand },
+    };
     vec![
         // The crop camera's own image: sent as a box, cropped on the server.
-        RunnerInput {
-            cameras: vec![f, h],
-            proprio: proprio(io, 0.0),
-            instruction: InstructionInput::Crop {
-                image: f,
-                bbox: [0.3, 0.2, 0.5, 0.6],
-                expand: 1.5,
-            },
-        },
+        crop(0.0, f, [0.3, 0.2, 0.5, 0.6], 1.5),
         // Another camera: sent as a box with `instruction.camera`.
-        RunnerInput {
-            cameras: vec![f, h],
-            proprio: proprio(io, 1.0),
-            instruction: InstructionInput::Crop {
-                image: h,
-                bbox: [0.1, 0.1, 0.4, 0.5],
-                expand: 2.0,
-            },
-        },
+        crop(1.0, h, [0.1, 0.1, 0.4, 0.5], 2.0),
         // An image that is no camera: cropped by the client, sent as an image with its box.
-        RunnerInput {
-            cameras: vec![f, h],
-            proprio: proprio(io, 0.5),
-            instruction: InstructionInput::Crop {
-                image: s,
-                bbox: [0.2, 0.3, 0.6, 0.9],
-                expand: 1.2,
-            },
-        },
+        crop(0.5, s, [0.2, 0.3, 0.6, 0.9], 1.2),
         RunnerInput {
             cameras: vec![h, f],
             proprio: proprio(io, -1.0),

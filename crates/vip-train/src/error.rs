@@ -6,13 +6,8 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// A file could not be read or written.
-    #[error("{path}: {error}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// What the OS said.
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] vip_core::IoError),
     /// A user mistake (missing dataset feature, bad option, run folder in the wrong state).
     #[error("{0}")]
     Usage(String),
@@ -33,6 +28,6 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 impl TrainError {
     /// Wraps an I/O error with the path it concerns.
     pub fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
-        TrainError::Io { path: path.into(), error }
+        TrainError::Io(vip_core::IoError::new(path, error))
     }
 }

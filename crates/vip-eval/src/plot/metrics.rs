@@ -86,7 +86,7 @@ type MetricsLine = (i64, BTreeMap<String, f64>);
 /// The lines of a metrics file that have a numeric `step` and at least one numeric field.
 fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
     let text = std::fs::read_to_string(file)
-        .map_err(|error| PlotError::Io { path: file.to_path_buf(), error })?;
+        .map_err(|error| PlotError::Io(vip_core::IoError::new(file, error)))?;
     let lines: Vec<(usize, &str)> =
         text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
     let mut rows = Vec::with_capacity(lines.len());
