@@ -100,6 +100,16 @@ impl ExperimentSpec {
 }
 
 impl SizePreset {
+    /// The flags `vip pretrain` and `vip finetune` share at this size: steps, batch, learning
+    /// rate, workers, the run folder, then the spec's extra training arguments.
+    fn training_flags(&self, steps: usize, workers: &str, run: &Path) -> Vec<String> {
+        let mut args = vec![s("--steps"), s(steps), s("--batch-size"), s(self.batch_size)];
+        args.extend([s("--lr"), s(self.lr), s("--workers"), s(workers)]);
+        args.extend([s("--out"), s(run.display())]);
+        args.extend(self.train_args.iter().cloned());
+        args
+    }
+
     /// The policy preset of `policy` at this size, named `size` in its spec: the spec's own,
     /// or for the `paper` size the registry's paper-size preset of that kind.
     pub fn preset_for(&self, size: &str, policy: &str) -> Result<String> {
@@ -280,26 +290,9 @@ pub fn run_experiment(
         for policy in &spec.policies {
             let preset = z.preset_for(size, policy)?;
             let run = out.join("runs").join(format!("pretrain-{policy}"));
-            let mut args = vec![
-                s("pretrain"),
-                s("--dataset"),
-                s(ds.display()),
-                s("--preset"),
-                preset,
-                s("--steps"),
-                s(z.pretrain_steps),
-            ];
-            args.extend([
-                s("--batch-size"),
-                s(z.batch_size),
-                s("--lr"),
-                s(z.lr),
-                s("--workers"),
-                w.clone(),
-                s("--out"),
-                s(run.display()),
-            ]);
-            args.extend(z.train_args.iter().cloned());
+            let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
+            args.extend([s("--preset"), preset]);
+            args.extend(z.training_flags(z.pretrain_steps, &w, &run));
             train(&mut r, &run, z.pretrain_steps, args)?;
             pretrained_runs.insert(policy.clone(), run);
         }
@@ -317,18 +310,7 @@ pub fn run_experiment(
                 } else {
                     args.extend([s("--from-scratch"), s("--preset"), z.preset_for(size, policy)?]);
                 }
-                args.extend([
-                    s("--steps"),
-                    s(z.finetune_steps),
-                    s("--batch-size"),
-                    s(z.batch_size),
-                    s("--lr"),
-                    s(z.lr),
-                    s("--workers"),
-                    w.clone(),
-                ]);
-                args.extend([s("--out"), s(run.display())]);
-                args.extend(z.train_args.iter().cloned());
+                args.extend(z.training_flags(z.finetune_steps, &w, &run));
                 train(&mut r, &run, z.finetune_steps, args)?;
                 let _ = r.run(&[s("plot"), s(run.display())]);
                 for instruction in &spec.instructions {
