@@ -1,4 +1,4 @@
-//! The tabletop scene as MJCF, generated from the numbers in [`crate::scene`] (DESIGN.md §4):
+//! The tabletop scene as MJCF, generated from the numbers in [`crate::scene`] (docs/architecture.md, *Simulator facts*):
 //! table, container, objects, the Panda-like arm (from [`crate::robot`]) and the four cameras.
 //!
 //! The XML is generated rather than stored so that the arm's body tree follows the DH table

@@ -137,7 +137,7 @@ impl PolicyConfig {
     }
 
     /// Parameter-name prefixes fine-tuning takes from a pre-trained checkpoint of this policy
-    /// (its encoder and decoder, DESIGN.md §6); the rest starts fresh.
+    /// (its encoder and decoder, docs/architecture.md, *Models*); the rest starts fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
         with_config!(self, c => c.pretrained_prefixes())
     }

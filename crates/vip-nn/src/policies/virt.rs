@@ -133,7 +133,7 @@ impl VirtConfig {
     }
 
     /// Parameter prefixes fine-tuning takes from a pre-trained VIRT: the DINOv2 encoder, the
-    /// input projection and the decoder (DESIGN.md §6); heads, queries, token embeddings and
+    /// input projection and the decoder (docs/architecture.md, *Models*); heads, queries, token embeddings and
     /// the flow, box and proprioception projections start fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
         &["encoder.", "input_proj.", "decoder."]
