@@ -170,7 +170,8 @@ fn video_camera(
         let r = &e.videos[key];
         let fi = files[&(r.chunk, r.file)];
         let nframes = decoded[fi as usize].1;
-        for row in e.from_index..e.to_index {
+        let rows = e.from_index..e.to_index;
+        for (row, slot) in rows.clone().zip(&mut loc[rows]) {
             let t = r.from_timestamp + ds.timestamp(row);
             let k = (t * fps).round();
             if (k / fps - t).abs() > TIMESTAMP_TOLERANCE_S || k < 0.0 || k as usize >= nframes {
@@ -180,7 +181,7 @@ fn video_camera(
                     msg: format!("row {row} (episode {}) at {t:.5} s has no frame among {nframes} at {fps} fps", e.episode_index),
                 });
             }
-            loc[row] = (fi, k as u32);
+            *slot = (fi, k as u32);
         }
     }
     let total_decoded = decoded.iter().map(|d| d.2).sum();

@@ -100,8 +100,8 @@ impl ImageStats {
     /// Adds one interleaved RGB frame, using every `stride`-th pixel.
     pub fn add_frame(&mut self, rgb: &[u8], stride: usize) {
         for px in rgb.chunks_exact(3).step_by(stride.max(1)) {
-            for c in 0..3 {
-                self.hist[c][px[c] as usize] += 1;
+            for (hist, &v) in self.hist.iter_mut().zip(px) {
+                hist[v as usize] += 1;
             }
         }
         self.frames += 1;

@@ -101,6 +101,7 @@ pub struct ExtractSummary {
 
 /// Extracts flows for the episodes of shard `shard.0` of `shard.1`, `workers` in parallel,
 /// each with its own tracker from `make_tracker` (called on the worker's thread).
+#[allow(clippy::too_many_arguments)] // each is a separate setting of `vip flows`
 pub fn extract_dataset(
     ds: Arc<LeRobotDataset>,
     frames: Arc<FrameStore>,

@@ -155,6 +155,9 @@ impl PolicyConfig {
 }
 
 /// Any policy of this crate behind the [`Policy`] interface.
+// A process holds one or two, and moving ~10 KB per training step is nothing beside the step;
+// boxing the variants would put a Box between burn's Module derive and every policy.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum AnyPolicy {
     /// VIRT.

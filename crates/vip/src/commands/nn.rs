@@ -70,8 +70,6 @@ struct FeaturesArgs {
     out: PathBuf,
 }
 
-/// Parses `WIDTHxHEIGHT`.
-
 /// Runs `vip nn`.
 pub fn run(args: NnArgs) -> Result<()> {
     match args.command {
