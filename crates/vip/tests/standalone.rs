@@ -8,7 +8,7 @@ use std::process::Command;
 fn no_file_cites_a_document_outside_the_repository() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let files = Command::new("git").arg("-C").arg(&root).args(["ls-files", "-z"]).output();
-    let Ok(files) = files.filter(|o| o.status.success()) else {
+    let Some(files) = files.ok().filter(|o| o.status.success()) else {
         eprintln!("not a git checkout: nothing to check");
         return;
     };
