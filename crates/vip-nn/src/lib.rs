@@ -17,6 +17,7 @@ pub mod checkpoint;
 pub mod error;
 pub mod gradcheck;
 pub mod import;
+pub mod limits;
 pub mod loss;
 pub mod policies;
 pub mod policy;

@@ -172,6 +172,24 @@ impl PolicyIo {
 }
 
 impl PolicyIo {
+    /// Checks the shapes are usable (`prefix` names the table, e.g. `model.io`): every count
+    /// at least 1 and within [`crate::limits`].
+    pub fn validate_at(&self, prefix: &str) -> crate::Result<()> {
+        use crate::limits::{count, MAX_CAMERAS, MAX_IMAGE_SIDE, MAX_SEQUENCE, MAX_WIDTH};
+        let f = |name: &str| format!("{prefix}.{name}");
+        count(&f("cameras"), self.cameras, 1..=MAX_CAMERAS)?;
+        count(&f("image_height"), self.image_height, 1..=MAX_IMAGE_SIDE)?;
+        count(&f("image_width"), self.image_width, 1..=MAX_IMAGE_SIDE)?;
+        count(&f("instruction_height"), self.instruction_height, 1..=MAX_IMAGE_SIDE)?;
+        count(&f("instruction_width"), self.instruction_width, 1..=MAX_IMAGE_SIDE)?;
+        count(&f("chunk"), self.chunk, 1..=MAX_SEQUENCE)?;
+        count(&f("action_dim"), self.action_dim, 1..=MAX_WIDTH)?;
+        count(&f("proprio_dim"), self.proprio_dim, 1..=MAX_WIDTH)?;
+        count(&f("history"), self.history, 1..=MAX_SEQUENCE)?;
+        count(&f("flow_frames"), self.flow_frames, 1..=MAX_SEQUENCE)?;
+        Ok(())
+    }
+
     /// Checks an observation + instruction against these shapes (one error naming the tensor).
     pub fn check_inputs(
         &self,

@@ -36,6 +36,23 @@ impl ResNetConfig {
         Self::new().with_widths([8, 16, 16, 32]).with_norm(norm)
     }
 
+    /// Checks the widths (`prefix` names the table, e.g. `model.backbone`): each in
+    /// 1..=[`crate::limits::MAX_WIDTH`] and, with GroupNorm, divisible into its groups.
+    pub fn validate_at(&self, prefix: &str) -> crate::Result<()> {
+        for (i, &w) in self.widths.iter().enumerate() {
+            let field = format!("{prefix}.widths[{i}]");
+            crate::limits::count(&field, w, 1..=crate::limits::MAX_WIDTH)?;
+            let groups = (w / 16).max(1);
+            if self.norm == NormKind::Group && w % groups != 0 {
+                return Err(crate::NnError::Config(format!(
+                    "{field} = {w}: GroupNorm puts 16 channels in a group, so it must be a \
+                     multiple of {groups} (e.g. a multiple of 16)"
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Channels of the output feature map.
     pub fn out_channels(&self) -> usize {
         self.widths[3]

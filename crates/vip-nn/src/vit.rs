@@ -80,18 +80,39 @@ impl VitConfig {
 
     /// Checks the configuration is consistent.
     pub fn validate(&self) -> crate::Result<()> {
-        if self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
+        self.validate_at("vit")
+    }
+
+    /// [`VitConfig::validate`], naming fields under `prefix` (e.g. `model.encoder`).
+    pub fn validate_at(&self, prefix: &str) -> crate::Result<()> {
+        use crate::limits::{at_least, count, heads, real, MAX_IMAGE_SIDE, MAX_LAYERS, MAX_WIDTH};
+        let f = |name: &str| format!("{prefix}.{name}");
+        count(&f("embed_dim"), self.embed_dim, 1..=MAX_WIDTH)?;
+        count(&f("depth"), self.depth, 1..=MAX_LAYERS)?;
+        heads(&f("num_heads"), self.num_heads, &f("embed_dim"), self.embed_dim)?;
+        real(&f("mlp_ratio"), self.mlp_ratio, 0.0, MAX_WIDTH as f64, false)?;
+        let hidden = (self.embed_dim as f64 * self.mlp_ratio) as usize;
+        if !(1..=MAX_WIDTH).contains(&hidden) {
             return Err(NnError::Config(format!(
-                "vit embed_dim {} is not divisible by num_heads {}",
-                self.embed_dim, self.num_heads
+                "{} = {}: embed_dim x mlp_ratio = {hidden} must be in 1..={MAX_WIDTH}",
+                f("mlp_ratio"),
+                self.mlp_ratio
             )));
         }
-        if self.patch_size == 0 || self.pos_grid() == 0 {
+        count(&f("patch_size"), self.patch_size, 1..=MAX_IMAGE_SIDE)?;
+        count(&f("pretrain_image_size"), self.pretrain_image_size, 1..=MAX_IMAGE_SIDE)?;
+        if self.pos_grid() == 0 {
             return Err(NnError::Config(format!(
-                "vit pretrain_image_size {} gives an empty position grid with patch {}",
-                self.pretrain_image_size, self.patch_size
+                "{} = {}: gives an empty position grid with patch_size {}",
+                f("pretrain_image_size"),
+                self.pretrain_image_size,
+                self.patch_size
             )));
         }
+        count(&f("in_channels"), self.in_channels, 1..=MAX_WIDTH)?;
+        real(&f("layer_norm_eps"), self.layer_norm_eps, f64::MIN_POSITIVE, 1.0, false)?;
+        real(&f("layer_scale_init"), self.layer_scale_init, -1e6, 1e6, false)?;
+        at_least(&f("interpolate_offset"), self.interpolate_offset, 0.0)?;
         Ok(())
     }
 

@@ -71,6 +71,23 @@ impl ActConfig {
             .with_dropout(0.0)
     }
 
+    /// Checks the configuration (one error naming the field and what it may be).
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::limits::{at_least, count, heads, real, MAX_LAYERS, MAX_WIDTH};
+        self.io.validate_at("model.io")?;
+        self.backbone.validate_at("model.backbone")?;
+        count("model.d_model", self.d_model, 1..=MAX_WIDTH)?;
+        heads("model.n_heads", self.n_heads, "model.d_model", self.d_model)?;
+        count("model.d_ffn", self.d_ffn, 1..=MAX_WIDTH)?;
+        count("model.encoder_layers", self.encoder_layers, 0..=MAX_LAYERS)?;
+        count("model.decoder_layers", self.decoder_layers, 1..=MAX_LAYERS)?;
+        count("model.vae_encoder_layers", self.vae_encoder_layers, 0..=MAX_LAYERS)?;
+        count("model.latent_dim", self.latent_dim, 1..=MAX_WIDTH)?;
+        at_least("model.kl_weight", self.kl_weight, 0.0)?;
+        real("model.dropout", self.dropout, 0.0, 1.0, true)?;
+        Ok(())
+    }
+
     /// Feature-map size of the backbone for an image (stride 32, as the convolutions round).
     fn feature_grid(h: usize, w: usize) -> usize {
         let down = |x: usize| {

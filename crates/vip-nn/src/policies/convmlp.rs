@@ -41,6 +41,17 @@ impl ConvMlpConfig {
             .with_cond_dim(16)
     }
 
+    /// Checks the configuration (one error naming the field and what it may be).
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::limits::{count, MAX_LAYERS, MAX_WIDTH};
+        self.io.validate_at("model.io")?;
+        self.backbone.validate_at("model.backbone")?;
+        count("model.hidden", self.hidden, 1..=MAX_WIDTH)?;
+        count("model.hidden_layers", self.hidden_layers, 0..=MAX_LAYERS)?;
+        count("model.cond_dim", self.cond_dim, 1..=MAX_WIDTH)?;
+        Ok(())
+    }
+
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> ConvMlp {
         let c = self.backbone.out_channels();

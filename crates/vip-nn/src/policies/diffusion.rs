@@ -82,18 +82,42 @@ impl DiffusionConfig {
 
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
-        let m = self.unet().length_multiple();
-        if self.down_dims.is_empty() || self.io.chunk % m != 0 {
+        use crate::limits::{at_least, count, real, MAX_DIFFUSION_STEPS, MAX_WIDTH};
+        self.io.validate_at("model.io")?;
+        self.backbone.validate_at("model.backbone")?;
+        count("model.keypoints", self.keypoints, 1..=MAX_WIDTH)?;
+        // Each resolution halves the sequence: more than 8 would need chunks of 128+ steps.
+        count("model.down_dims (length)", self.down_dims.len(), 1..=8)?;
+        let groups = Unet1dConfig::new(1, 1).n_groups;
+        for (i, &d) in self.down_dims.iter().enumerate() {
+            let field = format!("model.down_dims[{i}]");
+            count(&field, d, 1..=MAX_WIDTH)?;
+            if d % groups != 0 {
+                return Err(crate::NnError::Config(format!(
+                    "{field} = {d}: must be a multiple of {groups} (the U-Net's GroupNorm groups)"
+                )));
+            }
+        }
+        if self.step_embed_dim < 2 || self.step_embed_dim % 2 != 0 {
             return Err(crate::NnError::Config(format!(
-                "diffusion chunk {} must be a multiple of {m}",
+                "model.step_embed_dim = {}: must be even, in 2..={MAX_WIDTH} (sine and cosine halves)",
+                self.step_embed_dim
+            )));
+        }
+        count("model.step_embed_dim", self.step_embed_dim, 2..=MAX_WIDTH)?;
+        count("model.cond_dim", self.cond_dim, 1..=MAX_WIDTH)?;
+        let m = self.unet().length_multiple();
+        if self.io.chunk % m != 0 {
+            return Err(crate::NnError::Config(format!(
+                "model.io.chunk = {}: must be a multiple of {m} (2^(resolutions - 1))",
                 self.io.chunk
             )));
         }
-        if self.inference_steps == 0 || self.inference_steps > self.train_steps {
-            return Err(crate::NnError::Config(
-                "diffusion inference_steps must be in 1..=train_steps".into(),
-            ));
-        }
+        count("model.train_steps", self.train_steps, 1..=MAX_DIFFUSION_STEPS)?;
+        count("model.inference_steps", self.inference_steps, 1..=self.train_steps)?;
+        at_least("model.clip_sample", self.clip_sample, 0.0)?;
+        at_least("model.ema_power", self.ema_power, 0.0)?;
+        real("model.ema_max_decay", self.ema_max_decay, 0.0, 1.0, false)?;
         Ok(())
     }
 
@@ -110,9 +134,16 @@ impl DiffusionConfig {
 
     /// Builds the policy; the EMA copy starts equal to the model.
     pub fn init(&self, device: &Device) -> Diffusion {
+        self.init_unloaded(device).with_ema_from_net()
+    }
+
+    /// Builds the policy with its weights not yet allocated (burn initialises parameters
+    /// lazily), for a checkpoint to fill: unlike [`DiffusionConfig::init`], the EMA is not
+    /// copied from the model, which would allocate both.
+    pub fn init_unloaded(&self, device: &Device) -> Diffusion {
         let net = self.init_net(device);
         // A second init gives the EMA its own parameter ids, so the optimiser never sees it.
-        let ema = ema_update(self.init_net(device), &net, 0.0).no_grad();
+        let ema = self.init_net(device).no_grad();
         let alphas_cumprod = squared_cosine_alphas_cumprod(self.train_steps);
         Diffusion {
             net,
@@ -249,6 +280,12 @@ pub fn ema_update(ema: DiffusionNet, model: &DiffusionNet, decay: f64) -> Diffus
 }
 
 impl Diffusion {
+    /// The policy with its EMA set equal to its weights (what a fresh policy starts with).
+    pub fn with_ema_from_net(self) -> Self {
+        let ema = ema_update(self.ema, &self.net, 0.0).no_grad();
+        Self { ema, ..self }
+    }
+
     /// Diffusion Policy's EMA decay after `updates` optimiser steps.
     pub fn ema_decay(&self, updates: usize) -> f64 {
         let step = updates.saturating_sub(1) as f64;

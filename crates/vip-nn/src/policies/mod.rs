@@ -73,15 +73,21 @@ macro_rules! with_config {
 }
 
 impl PolicyConfig {
-    /// Parses a preset TOML.
+    /// Parses a preset TOML and [validates](Self::validate) it.
     pub fn from_toml(text: &str) -> Result<Self> {
-        toml::from_str(text).map_err(|e| NnError::Config(e.to_string()))
+        let config: Self =
+            toml::from_str(text).map_err(|e| NnError::Config(crate::limits::toml_error(&e)))?;
+        config.validate()?;
+        Ok(config)
     }
 
-    /// Reads a preset TOML file.
+    /// Reads a preset TOML file and [validates](Self::validate) it (errors name the file).
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| NnError::io(path, e))?;
-        Self::from_toml(&text).map_err(|e| NnError::Config(format!("{}: {e}", path.display())))
+        Self::from_toml(&text).map_err(|e| match e {
+            NnError::Config(m) => NnError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })
     }
 
     /// The preset as TOML text.
@@ -109,13 +115,10 @@ impl PolicyConfig {
         with_config!(self, c => &mut c.io)
     }
 
-    /// Checks the configuration.
+    /// Checks the configuration: every field in range ([`crate::limits`]), one error naming
+    /// the field. Everything that builds a policy calls it first.
     pub fn validate(&self) -> Result<()> {
-        match self {
-            PolicyConfig::Virt(c) => c.validate(),
-            PolicyConfig::Diffusion(c) => c.validate(),
-            _ => Ok(()),
-        }
+        with_config!(self, c => c.validate())
     }
 
     /// Number of sub-task stages the policy predicts (0: no stage head).
@@ -128,13 +131,25 @@ impl PolicyConfig {
 
     /// Builds the policy with fresh weights.
     pub fn init(&self, device: &Device) -> Result<AnyPolicy> {
+        Ok(match self.init_unloaded(device)? {
+            AnyPolicy::Diffusion(p) => AnyPolicy::Diffusion(p.with_ema_from_net()),
+            p => p,
+        })
+    }
+
+    /// Validates the config and builds the policy with its weights not yet allocated (burn
+    /// initialises parameters lazily): what a checkpoint's tensors are checked against and
+    /// then fill. Refuses a model of more than [`crate::limits::MAX_PARAMETERS`].
+    pub fn init_unloaded(&self, device: &Device) -> Result<AnyPolicy> {
         self.validate()?;
-        Ok(match self {
+        let policy = match self {
             PolicyConfig::Virt(c) => AnyPolicy::Virt(c.init(device)),
             PolicyConfig::Act(c) => AnyPolicy::Act(c.init(device)),
-            PolicyConfig::Diffusion(c) => AnyPolicy::Diffusion(c.init(device)),
+            PolicyConfig::Diffusion(c) => AnyPolicy::Diffusion(c.init_unloaded(device)),
             PolicyConfig::Convmlp(c) => AnyPolicy::Convmlp(c.init(device)),
-        })
+        };
+        crate::limits::check_parameters(&crate::import::module_tensor_shapes(&policy))?;
+        Ok(policy)
     }
 }
 

@@ -112,7 +112,20 @@ impl VirtConfig {
 
     /// Checks the configuration.
     pub fn validate(&self) -> crate::Result<()> {
-        self.encoder.validate()?;
+        use crate::limits::{at_least, count, heads, real, MAX_IMAGE_SIDE, MAX_LAYERS};
+        use crate::limits::{MAX_STAGES, MAX_WIDTH};
+        self.io.validate_at("model.io")?;
+        self.encoder.validate_at("model.encoder")?;
+        count("model.encoder.in_channels", self.encoder.in_channels, 3..=3)?;
+        count("model.d_model", self.d_model, 1..=MAX_WIDTH)?;
+        heads("model.n_heads", self.n_heads, "model.d_model", self.d_model)?;
+        count("model.d_ffn", self.d_ffn, 1..=MAX_WIDTH)?;
+        count("model.decoder_layers", self.decoder_layers, 1..=MAX_LAYERS)?;
+        real("model.dropout", self.dropout, 0.0, 1.0, true)?;
+        count("model.stages", self.stages, 0..=MAX_STAGES)?;
+        at_least("model.stage_weight", self.stage_weight, 0.0)?;
+        real("model.pixel_mask_ratio", self.pixel_mask_ratio, 0.0, 1.0, false)?;
+        count("model.grid_mask_cell", self.grid_mask_cell, 1..=MAX_IMAGE_SIDE)?;
         let p = self.encoder.patch_size;
         if self.io.image_height < p
             || self.io.image_width < p
@@ -121,12 +134,6 @@ impl VirtConfig {
         {
             return Err(crate::NnError::Config(format!(
                 "VIRT images must be at least one {p}px patch"
-            )));
-        }
-        if self.d_model % self.n_heads != 0 {
-            return Err(crate::NnError::Config(format!(
-                "d_model {} not divisible by n_heads {}",
-                self.d_model, self.n_heads
             )));
         }
         Ok(())
