@@ -12,9 +12,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{NnError, Result};
 use crate::import::{
-    apply_tensors, module_tensors, read_safetensors_bytes, write_safetensors, TensorMap,
+    apply_tensors, check_tensor_shapes, module_tensor_shapes, module_tensors,
+    read_safetensors_bytes, read_weight_file, safetensors_shapes, write_safetensors,
 };
 use crate::policies::{AnyPolicy, PolicyConfig};
+use crate::policy::PolicyIo;
 
 /// Metadata key of the format marker.
 pub const FORMAT_KEY: &str = "vip.format";
@@ -92,6 +94,56 @@ pub struct DataSpec {
     pub relative_position_offset: Option<usize>,
 }
 
+impl DataSpec {
+    /// Checks the spec fits a policy of these shapes (`vip.data_spec` of a checkpoint):
+    /// one camera per policy camera, the crop camera among them, finite numbers.
+    pub fn validate(&self, io: &PolicyIo) -> Result<()> {
+        let bad = |m: String| Err(NnError::Config(format!("`{SPEC_KEY}`: {m}")));
+        if self.cameras.len() != io.cameras {
+            return bad(format!(
+                "cameras lists {} cameras; the policy takes {}",
+                self.cameras.len(),
+                io.cameras
+            ));
+        }
+        if self.crop_camera >= self.cameras.len() {
+            return bad(format!(
+                "crop_camera = {}: must be in 0..{} (an index into cameras)",
+                self.crop_camera,
+                self.cameras.len()
+            ));
+        }
+        if !(self.fps.is_finite() && self.fps > 0.0) {
+            return bad(format!("fps = {}: must be a finite number > 0", self.fps));
+        }
+        if !(self.crop_expand.is_finite() && (1.0..=100.0).contains(&self.crop_expand)) {
+            return bad(format!(
+                "crop_expand = {}: must be a finite number in [1, 100]",
+                self.crop_expand
+            ));
+        }
+        if let Some((w, h)) = self.source_size {
+            let side = 1..=crate::limits::MAX_IMAGE_SIDE * 4;
+            if !side.contains(&w) || !side.contains(&h) {
+                return bad(format!(
+                    "source_size = {w}x{h}: each side must be in 1..={}",
+                    side.end()
+                ));
+            }
+        }
+        if let Some(offset) = self.relative_position_offset {
+            if offset.checked_add(3).is_none_or(|end| end > io.proprio_dim) {
+                return bad(format!(
+                    "relative_position_offset = {offset}: the 3 position values must lie in \
+                     the {} proprioception values",
+                    io.proprio_dim
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Per-dimension mean and std used to normalise actions and proprioception.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct NormStats {
@@ -106,6 +158,33 @@ pub struct NormStats {
 }
 
 impl NormStats {
+    /// Checks the statistics fit a policy of these shapes (`vip.norm_stats` of a checkpoint):
+    /// one mean and one std per action and proprioception value, finite, stds > 0.
+    pub fn validate(&self, io: &PolicyIo) -> Result<()> {
+        for (name, values, dim, std) in [
+            ("action_mean", &self.action_mean, io.action_dim, false),
+            ("action_std", &self.action_std, io.action_dim, true),
+            ("proprio_mean", &self.proprio_mean, io.proprio_dim, false),
+            ("proprio_std", &self.proprio_std, io.proprio_dim, true),
+        ] {
+            if values.len() != dim {
+                return Err(NnError::Config(format!(
+                    "`{STATS_KEY}`: {name} has {} values; the policy needs {dim}",
+                    values.len()
+                )));
+            }
+            if let Some((i, v)) =
+                values.iter().enumerate().find(|(_, v)| !v.is_finite() || (std && **v <= 0.0))
+            {
+                let allowed = if std { "a finite number > 0" } else { "a finite number" };
+                return Err(NnError::Config(format!(
+                    "`{STATS_KEY}`: {name}[{i}] = {v}: must be {allowed}"
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Identity statistics (mean 0, std 1).
     pub fn identity(action_dim: usize, proprio_dim: usize) -> Self {
         Self {
@@ -198,11 +277,12 @@ pub fn save_with_spec(
     write_safetensors(path, &tensors, meta)
 }
 
-type Contents = (PolicyConfig, NormStats, Option<DataSpec>, TensorMap);
+type Header = (PolicyConfig, NormStats, Option<DataSpec>);
 
-fn read(path: &Path) -> Result<Contents> {
-    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+/// Parses and validates a checkpoint's metadata: the config, the statistics and the data spec
+/// must each be valid and fit the config's shapes. Nothing of the tensors is read.
+fn read_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| NnError::Format(format!("{}: not a safetensors file: {e}", path.display())))?;
     let meta = meta.metadata().clone().unwrap_or_default();
     if meta.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
@@ -216,27 +296,47 @@ fn read(path: &Path) -> Result<Contents> {
             NnError::Format(format!("{}: checkpoint metadata lacks `{key}`", path.display()))
         })
     };
+    let in_file = |e: NnError| match e {
+        NnError::Config(m) => NnError::Config(format!("{}: {m}", path.display())),
+        other => other,
+    };
     let config: PolicyConfig = serde_json::from_str(field(CONFIG_KEY)?)
         .map_err(|e| NnError::Config(format!("{}: `{CONFIG_KEY}`: {e}", path.display())))?;
+    config.validate().map_err(|e| match e {
+        NnError::Config(m) => NnError::Config(format!("{}: `{CONFIG_KEY}`: {m}", path.display())),
+        other => other,
+    })?;
     let stats: NormStats = serde_json::from_str(field(STATS_KEY)?)
         .map_err(|e| NnError::Config(format!("{}: `{STATS_KEY}`: {e}", path.display())))?;
-    let spec = match meta.get(SPEC_KEY) {
+    stats.validate(config.io()).map_err(in_file)?;
+    let spec: Option<DataSpec> = match meta.get(SPEC_KEY) {
         Some(text) => Some(
             serde_json::from_str(text)
                 .map_err(|e| NnError::Config(format!("{}: `{SPEC_KEY}`: {e}", path.display())))?,
         ),
         None => None,
     };
-    Ok((config, stats, spec, read_safetensors_bytes(&bytes)?))
+    if let Some(spec) = &spec {
+        spec.validate(config.io()).map_err(in_file)?;
+    }
+    Ok((config, stats, spec))
 }
 
-/// Loads a checkpoint: builds the policy its config describes and fills every weight.
-/// A missing tensor or a wrong shape is an error naming the tensor.
+/// Loads a checkpoint: validates its metadata, checks every tensor's name and shape against
+/// what the config describes (the first mismatch named) before any weight is converted or
+/// allocated, then fills the policy.
 pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
-    let (config, stats, spec, tensors) = read(path)?;
-    let policy = config.init(device)?;
-    let policy = apply_tensors(policy, &tensors, "vip checkpoint", true)
-        .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
+    let in_file = |e: NnError| NnError::Format(format!("{}: {e}", path.display()));
+    let bytes = read_weight_file(path)?;
+    let (config, stats, spec) = read_header(path, &bytes)?;
+    // Built with its weights unallocated (lazy), only to say which tensors it expects.
+    let policy = config.init_unloaded(device).map_err(in_file)?;
+    let found = safetensors_shapes(&bytes).map_err(in_file)?;
+    check_tensor_shapes(&module_tensor_shapes(&policy), &found, "vip checkpoint", true)
+        .map_err(in_file)?;
+    let tensors = read_safetensors_bytes(&bytes).map_err(in_file)?;
+    drop(bytes);
+    let policy = apply_tensors(policy, &tensors, "vip checkpoint", true).map_err(in_file)?;
     Ok(Checkpoint { config, stats, spec, policy })
 }
 
@@ -244,7 +344,11 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
 /// `policy` (fine-tuning loads the encoder and decoder of a pre-trained model). Each selected
 /// parameter of `policy` must be in the file with the same shape.
 pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result<AnyPolicy> {
-    let (_, _, _, file) = read(path)?;
+    let bytes = read_weight_file(path)?;
+    read_header(path, &bytes)?;
+    let file = read_safetensors_bytes(&bytes)
+        .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
+    drop(bytes);
     let mut current = module_tensors(&policy)?;
     for (key, value) in current.iter_mut() {
         if !prefixes.iter().any(|p| key.starts_with(p)) {

@@ -40,42 +40,152 @@ pub struct RawTensor {
 /// A checkpoint's tensors by name.
 pub type TensorMap = BTreeMap<String, RawTensor>;
 
-/// Reads every floating-point tensor of a `.safetensors` or PyTorch `.pth`/`.pt` file
-/// (told apart by their first bytes), converting f16/bf16/f64 to f32.
-pub fn read_tensors(path: &Path) -> Result<TensorMap> {
-    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
-    // PyTorch's zip container starts with "PK"; the legacy pickle format with 0x80.
-    if bytes.starts_with(b"PK") || bytes.first() == Some(&0x80) {
-        read_pytorch(path)
-    } else {
-        read_safetensors_bytes(&bytes).map_err(|e| match e {
-            NnError::Format(msg) => NnError::Format(format!("{}: {msg}", path.display())),
-            other => other,
-        })
+/// The container of a weight file, told from its first bytes ([`sniff_format`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightFormat {
+    /// safetensors: an 8-byte little-endian header length N (with N + 8 within the file),
+    /// then the JSON header starting with `{`.
+    Safetensors,
+    /// PyTorch 1.6+ zip container (`PK\x03\x04`).
+    PytorchZip,
+    /// PyTorch's legacy pickle stream: 0x80 and a protocol byte 2..=5.
+    PytorchLegacy,
+}
+
+/// Tells a weight file's container from its first bytes and its size. A safetensors file
+/// whose header length happens to start with 0x80 or "PK" is still safetensors: its length
+/// fits in the file and a `{` follows it, which a PyTorch file never has at byte 8.
+pub fn sniff_format(head: &[u8], file_len: u64) -> Option<WeightFormat> {
+    if head.len() >= 9 {
+        let n = u64::from_le_bytes(head[..8].try_into().expect("8 bytes"));
+        if n.checked_add(8).is_some_and(|end| end <= file_len) && head[8] == b'{' {
+            return Some(WeightFormat::Safetensors);
+        }
+    }
+    if head.starts_with(b"PK\x03\x04") {
+        return Some(WeightFormat::PytorchZip);
+    }
+    if head.len() >= 2 && head[0] == 0x80 && (2..=5).contains(&head[1]) {
+        return Some(WeightFormat::PytorchLegacy);
+    }
+    None
+}
+
+/// How many bytes of f32 the tensors of one file may take, as a multiple of the file's size:
+/// f16/bf16 weights double when converted, and views of a PyTorch file may share a storage.
+/// What a hostile header declares beyond that is refused before anything is allocated.
+pub const MAX_EXPANSION: u64 = 4;
+
+/// What the tensors read from one file may still allocate (see [`MAX_EXPANSION`]).
+struct Budget {
+    file_len: u64,
+    left: u64,
+}
+
+impl Budget {
+    fn new(file_len: u64) -> Self {
+        Self { file_len, left: file_len.saturating_mul(MAX_EXPANSION) }
+    }
+
+    /// Charges one tensor of `shape` stored with `elem_size`-byte elements: its stored bytes
+    /// must fit in the file, and its f32 copy in what the file may still allocate.
+    fn charge(&mut self, name: &str, shape: &[usize], elem_size: usize) -> Result<()> {
+        let elements = shape.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64));
+        let stored = elements.and_then(|e| e.checked_mul(elem_size as u64));
+        let converted = elements.and_then(|e| e.checked_mul(4));
+        match (stored, converted) {
+            (Some(stored), Some(converted))
+                if stored <= self.file_len && converted <= self.left =>
+            {
+                self.left -= converted;
+                Ok(())
+            }
+            _ => Err(NnError::Format(format!(
+                "tensor `{name}` of shape {shape:?} does not fit in a file of {} bytes \
+                 (a tensor's data must lie in the file, and all of them may take at most \
+                 {MAX_EXPANSION}x the file's size as f32)",
+                self.file_len
+            ))),
+        }
     }
 }
 
-/// Reads the tensors of a safetensors buffer.
+/// Reads a whole weight file, refusing what is not a regular file (a FIFO or a device would
+/// never end).
+pub fn read_weight_file(path: &Path) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(path).map_err(|e| NnError::io(path, e))?;
+    if !meta.is_file() {
+        return Err(NnError::Format(format!("{}: not a regular file", path.display())));
+    }
+    std::fs::read(path).map_err(|e| NnError::io(path, e))
+}
+
+/// Reads every floating-point tensor of a `.safetensors` or PyTorch `.pth`/`.pt` file
+/// (told apart by [`sniff_format`]), converting f16/bf16/f64 to f32. No tensor may declare
+/// more data than the file holds ([`MAX_EXPANSION`]).
+pub fn read_tensors(path: &Path) -> Result<TensorMap> {
+    let bytes = read_weight_file(path)?;
+    let in_file = |e: NnError| match e {
+        NnError::Format(msg) => NnError::Format(format!("{}: {msg}", path.display())),
+        other => other,
+    };
+    match sniff_format(&bytes, bytes.len() as u64) {
+        Some(WeightFormat::Safetensors) => read_safetensors_bytes(&bytes).map_err(in_file),
+        Some(WeightFormat::PytorchZip | WeightFormat::PytorchLegacy) => {
+            drop(bytes);
+            read_pytorch(path)
+        }
+        None => Err(NnError::Format(format!(
+            "{}: not a weight file: neither safetensors (8-byte header length, then `{{`) \
+             nor PyTorch (zip `PK\\x03\\x04`, or a pickle starting 0x80 0x02..0x05)",
+            path.display()
+        ))),
+    }
+}
+
+/// Reads the tensors of a safetensors buffer (at most [`MAX_EXPANSION`] times its size as f32).
 pub fn read_safetensors_bytes(bytes: &[u8]) -> Result<TensorMap> {
     let st = safetensors::SafeTensors::deserialize(bytes)
         .map_err(|e| NnError::Format(format!("not a safetensors file: {e}")))?;
+    let mut budget = Budget::new(bytes.len() as u64);
     let mut out = TensorMap::new();
-    for (name, view) in st.tensors() {
-        let data = match to_f32(view.dtype(), view.data()) {
-            Some(d) => d,
-            None => continue, // integer buffers (e.g. step counters) are not weights
-        };
+    let mut views = st.tensors();
+    views.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, view) in views {
+        if !is_float(view.dtype()) {
+            continue; // integer buffers (e.g. step counters) are not weights
+        }
+        budget.charge(&name, view.shape(), view.dtype().size())?;
+        let data = to_f32(view.dtype(), view.data()).expect("float dtype");
         out.insert(name, RawTensor { shape: view.shape().to_vec(), data });
     }
     Ok(out)
 }
 
+/// Names and shapes of the floating-point tensors of a safetensors buffer, from its header
+/// alone (nothing is converted).
+pub fn safetensors_shapes(bytes: &[u8]) -> Result<BTreeMap<String, Vec<usize>>> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| NnError::Format(format!("not a safetensors file: {e}")))?;
+    Ok(st
+        .tensors()
+        .into_iter()
+        .filter(|(_, v)| is_float(v.dtype()))
+        .map(|(name, v)| (name, v.shape().to_vec()))
+        .collect())
+}
+
 /// Reads the `__metadata__` string map of a safetensors file.
 pub fn read_safetensors_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    let bytes = std::fs::read(path).map_err(|e| NnError::io(path, e))?;
+    let bytes = read_weight_file(path)?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| NnError::Format(format!("{}: not a safetensors file: {e}", path.display())))?;
     Ok(meta.metadata().clone().unwrap_or_default())
+}
+
+fn is_float(dtype: safetensors::Dtype) -> bool {
+    use safetensors::Dtype as D;
+    matches!(dtype, D::F32 | D::F64 | D::F16 | D::BF16)
 }
 
 fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
@@ -100,11 +210,23 @@ fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
 
 fn read_pytorch(path: &Path) -> Result<TensorMap> {
     use burn::store::pytorch_reader::{DType as P, PytorchReader};
+    let file_len = std::fs::metadata(path).map_err(|e| NnError::io(path, e))?.len();
     let reader = PytorchReader::new(path).map_err(|e| {
         NnError::Format(format!("{}: cannot read PyTorch file: {e}", path.display()))
     })?;
+    let mut budget = Budget::new(file_len);
     let mut out = TensorMap::new();
-    for (name, tensor) in reader.tensors() {
+    let mut tensors: Vec<_> = reader.tensors().iter().collect();
+    tensors.sort_by(|a, b| a.0.cmp(b.0));
+    for (name, tensor) in tensors {
+        if !matches!(tensor.dtype(), P::F32 | P::F64 | P::F16 | P::BF16) {
+            continue;
+        }
+        // A view may declare far more elements than its storage holds (an `expand`): what
+        // it would materialise must fit in the file before it is read.
+        budget
+            .charge(name, tensor.shape(), tensor.dtype().size())
+            .map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
         let bytes =
             tensor.read().map_err(|e| NnError::Format(format!("{}: {e}", path.display())))?;
         let data: Vec<f32> = match tensor.dtype() {
@@ -126,6 +248,15 @@ fn read_pytorch(path: &Path) -> Result<TensorMap> {
                 .collect(),
             _ => continue,
         };
+        if data.len() != tensor.num_elements() {
+            return Err(NnError::Format(format!(
+                "{}: tensor `{name}` holds {} values, its shape {:?} needs {}",
+                path.display(),
+                data.len(),
+                tensor.shape(),
+                tensor.num_elements()
+            )));
+        }
         out.insert(name.clone(), RawTensor { shape: tensor.shape().to_vec(), data });
     }
     Ok(out)
@@ -304,6 +435,9 @@ fn hf_to_hub(mut map: TensorMap) -> Result<TensorMap> {
 
 /// Concatenates tensors along their first axis (q, k, v → qkv).
 fn concat_rows(parts: &[RawTensor], key: &str) -> Result<RawTensor> {
+    if parts.iter().any(|p| p.shape.is_empty()) {
+        return Err(NnError::Format(format!("`{key}`: q/k/v must have at least one dimension")));
+    }
     let tail = &parts[0].shape[1..];
     if parts.iter().any(|p| &p.shape[1..] != tail) {
         return Err(NnError::Format(format!("`{key}`: q/k/v shapes differ")));
@@ -329,6 +463,12 @@ pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<Vit
         ));
     }
     let (dim, channels, patch) = (proj.shape[0], proj.shape[1], proj.shape[2]);
+    if dim == 0 || channels == 0 || patch == 0 || proj.shape[3] != patch {
+        return Err(NnError::Format(format!(
+            "patch_embed.proj.weight has shape {:?}; expected [dim, channels, patch, patch], all > 0",
+            proj.shape
+        )));
+    }
     let n = pos.shape[1].saturating_sub(1);
     let grid = (n as f64).sqrt().round() as usize;
     if grid * grid != n {
@@ -336,12 +476,25 @@ pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<Vit
             "pos_embed has {n} patch positions, not a square grid"
         )));
     }
-    let depth = map
+    let blocks: std::collections::BTreeSet<usize> = map
         .keys()
         .filter_map(|k| k.strip_prefix("blocks.")?.split('.').next()?.parse::<usize>().ok())
-        .max()
-        .map_or(0, |n| n + 1);
+        .collect();
+    // Block indices must run 0..depth: a stray `blocks.4000000000.x` must not build that many.
+    let depth = blocks.len();
+    if let Some(missing) = (0..depth).find(|n| !blocks.contains(n)) {
+        return Err(NnError::MissingKey {
+            key: format!("blocks.{missing}.norm1.weight"),
+            format: "torchhub".into(),
+        });
+    }
     let fc1 = get("blocks.0.mlp.fc1.weight")?;
+    if fc1.shape.len() != 2 || fc1.shape[0] == 0 {
+        return Err(NnError::Format(format!(
+            "blocks.0.mlp.fc1.weight has shape {:?}; expected [hidden, dim] with hidden > 0",
+            fc1.shape
+        )));
+    }
     let heads = num_heads.unwrap_or((dim / 64).max(1));
     let config = VitConfig::new(dim, depth, heads)
         .with_patch_size(patch)
@@ -397,13 +550,104 @@ pub fn vit_from_file(
     Ok((config, vit, format))
 }
 
-/// Expected tensors of a module, PyTorch names and `[out, in]` shapes.
+/// Expected tensors of a module, PyTorch names and `[out, in]` shapes, read from the
+/// parameters' declared shapes: the weights of a freshly built module (burn initialises them
+/// lazily) are not allocated by this, so a file can be checked against a model before the
+/// model exists in memory.
 pub fn module_tensor_shapes<M: Module>(module: &M) -> BTreeMap<String, Vec<usize>> {
-    module
-        .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
-        .into_iter()
-        .map(|t| (t.name.clone(), t.shape.to_vec()))
-        .collect()
+    let mut visitor = ShapeVisitor::default();
+    module.visit(&mut visitor);
+    visitor.shapes
+}
+
+/// Walks a module like burn-store's collector (enum variants left out of the path, the
+/// PyTorch adapter applied), but takes each parameter's lazy shape instead of its value.
+#[derive(Default)]
+struct ShapeVisitor {
+    path: Vec<String>,
+    containers: Vec<String>,
+    shapes: BTreeMap<String, Vec<usize>>,
+}
+
+impl ShapeVisitor {
+    fn record(&mut self, path: String, shape: burn::tensor::Shape) {
+        use burn::store::{burn_pack, ModuleAdapter, ModuleContext};
+        let never = || Err(burn_pack::Error::ValidationError("shape only".into()));
+        let t = bridge::deferred(path, burn::tensor::DType::F32, shape, None, never);
+        let t = BurnToPyTorchAdapter.adapt(t, ModuleContext::new(&self.containers));
+        self.shapes.insert(t.name.clone(), t.shape.iter().copied().collect());
+    }
+}
+
+impl burn::module::ModuleVisitor for ShapeVisitor {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.containers.push(container_type.to_string());
+        if !container_type.starts_with("Enum:") {
+            self.path.push(name.to_string());
+        }
+    }
+
+    fn exit_module(&mut self, _name: &str, container_type: &str) {
+        self.containers.pop();
+        if !container_type.starts_with("Enum:") {
+            self.path.pop();
+        }
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+        self.record(self.path.join("."), param.lazy_shape());
+    }
+
+    fn visit_int<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D, Int>>) {
+        self.record(self.path.join("."), param.lazy_shape());
+    }
+
+    fn visit_bool<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D, Bool>>) {
+        self.record(self.path.join("."), param.lazy_shape());
+    }
+
+    fn visit_float_with_path<const D: usize>(
+        &mut self,
+        path: &[String],
+        _id: burn::module::ParamId,
+        tensor: &Tensor<D>,
+    ) {
+        self.record(path.join("."), tensor.shape());
+    }
+}
+
+/// Checks tensor names and shapes against what a module expects (sorted by name, so the
+/// first mismatch named is always the same): every expected tensor present with its exact
+/// shape and, with `strict`, nothing else.
+pub fn check_tensor_shapes(
+    expected: &BTreeMap<String, Vec<usize>>,
+    found: &BTreeMap<String, Vec<usize>>,
+    format: &str,
+    strict: bool,
+) -> Result<()> {
+    for (key, shape) in expected {
+        match found.get(key) {
+            None => {
+                return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() })
+            }
+            Some(s) if s != shape => {
+                return Err(NnError::ShapeMismatch {
+                    key: key.clone(),
+                    expected: shape.clone(),
+                    found: s.clone(),
+                });
+            }
+            Some(_) => {}
+        }
+    }
+    if strict {
+        if let Some(extra) = found.keys().find(|k| !expected.contains_key(*k)) {
+            return Err(NnError::Format(format!(
+                "checkpoint tensor `{extra}` ({format}) has no place in the model; wrong model size or format?"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Copies `map` (PyTorch names and layouts) into `module`'s parameters. Every parameter must
@@ -416,27 +660,17 @@ pub fn apply_tensors<M: Module>(
     strict: bool,
 ) -> Result<M> {
     let expected = module_tensor_shapes(&module);
-    for (key, shape) in &expected {
-        match map.get(key) {
-            None => {
-                return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() })
-            }
-            Some(t) if &t.shape != shape => {
-                return Err(NnError::ShapeMismatch {
-                    key: key.clone(),
-                    expected: shape.clone(),
-                    found: t.shape.clone(),
-                });
-            }
-            Some(_) => {}
-        }
-    }
-    if strict {
-        if let Some(extra) = map.keys().find(|k| !expected.contains_key(*k)) {
-            return Err(NnError::Format(format!(
-                "checkpoint tensor `{extra}` ({format}) has no place in the model; wrong model size or format?"
-            )));
-        }
+    let found = map.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
+    check_tensor_shapes(&expected, &found, format, strict)?;
+    if let Some((key, t)) =
+        map.iter().find(|(_, t)| t.data.len() != t.shape.iter().product::<usize>())
+    {
+        return Err(NnError::Format(format!(
+            "tensor `{key}` holds {} values, its shape {:?} needs {}",
+            t.data.len(),
+            t.shape,
+            t.shape.iter().product::<usize>()
+        )));
     }
     let tensors = expected
         .keys()
