@@ -187,33 +187,93 @@ impl TrainConfig {
         (self.flow_mask_rate * n as f64 / self.steps as f64).min(1.0)
     }
 
-    /// Checks the numbers make sense (one message naming the setting).
+    /// Checks every setting is usable: counts at least 1 where a run needs one, every float
+    /// finite and in range. One message naming the setting and what it may be; called
+    /// wherever a config is built or read (the CLI, a `--config` file, `run.json`) and by the
+    /// trainer before any thread starts.
     pub fn validate(&self) -> crate::Result<()> {
-        let bad = |m: String| Err(crate::TrainError::Usage(m));
-        if self.steps == 0 {
-            return bad("steps must be at least 1".into());
+        fn bad(field: &str, value: impl std::fmt::Display, allowed: &str) -> crate::Result<()> {
+            Err(crate::TrainError::Usage(format!(
+                "training setting {field} = {value}: must be {allowed}"
+            )))
         }
-        if self.batch_size == 0 {
-            return bad("batch_size must be at least 1".into());
+        let count = |field: &str, v: usize, lo: usize, hi: usize| {
+            if (lo..=hi).contains(&v) {
+                Ok(())
+            } else if hi == usize::MAX {
+                bad(field, v, &format!("at least {lo}"))
+            } else {
+                bad(field, v, &format!("in {lo}..={hi}"))
+            }
+        };
+        let real = |field: &str, v: f64, lo: f64, hi: f64, open: bool| {
+            let ok = v.is_finite() && v >= lo && if open { v < hi } else { v <= hi };
+            if ok {
+                Ok(())
+            } else {
+                let close = if open { ")" } else { "]" };
+                bad(field, v, &format!("a finite number in [{lo}, {hi}{close}"))
+            }
+        };
+        let at_least = |field: &str, v: f64, lo: f64| {
+            if v.is_finite() && v >= lo {
+                Ok(())
+            } else {
+                bad(field, v, &format!("a finite number >= {lo}"))
+            }
+        };
+        count("steps", self.steps, 1, usize::MAX)?;
+        count("batch_size", self.batch_size, 1, MAX_BATCH_SIZE)?;
+        if !(self.lr > 0.0 && self.lr <= MAX_LR) {
+            return bad("lr", self.lr, &format!("a finite number in (0, {MAX_LR}]"));
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return bad(format!("lr must be positive, got {}", self.lr));
+        real("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0, false)?;
+        at_least("weight_decay", self.weight_decay.into(), 0.0)?;
+        real("beta_1", self.beta_1.into(), 0.0, 1.0, true)?;
+        real("beta_2", self.beta_2.into(), 0.0, 1.0, true)?;
+        if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
+            return bad("epsilon", self.epsilon, "a finite number > 0");
         }
-        if !(0.0..1.0).contains(&self.beta_1) || !(0.0..1.0).contains(&self.beta_2) {
-            return bad(format!(
-                "AdamW betas must be in [0, 1), got {} and {}",
-                self.beta_1, self.beta_2
-            ));
-        }
-        if self.checkpoint_every == 0 || self.log_every == 0 {
-            return bad("checkpoint_every and log_every must be at least 1".into());
-        }
-        if self.crop_expand < 1.0 {
-            return bad(format!("crop_expand must be >= 1, got {}", self.crop_expand));
-        }
+        at_least("clip_grad_norm", self.clip_grad_norm.into(), 0.0)?;
+        count("checkpoint_every", self.checkpoint_every, 1, usize::MAX)?;
+        count("log_every", self.log_every, 1, usize::MAX)?;
+        count("workers", self.workers, 1, MAX_WORKERS)?;
+        count("prefetch", self.prefetch, 0, MAX_PREFETCH)?;
+        real("crop_expand", self.crop_expand.into(), 1.0, 100.0, false)?;
+        at_least("proprio_noise", self.proprio_noise.into(), 0.0)?;
+        at_least("flow_mask_rate", self.flow_mask_rate, 0.0)?;
         Ok(())
     }
+
+    /// Reads a training-settings TOML (the fields of this struct, no table header) and
+    /// validates it; errors name the file.
+    pub fn from_file(path: &std::path::Path) -> crate::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| crate::TrainError::io(path, e))?;
+        Self::from_toml(&text).map_err(|e| match e {
+            crate::TrainError::Usage(m) => {
+                crate::TrainError::Usage(format!("{}: {m}", path.display()))
+            }
+            other => other,
+        })
+    }
+
+    /// Parses a training-settings TOML and validates it.
+    pub fn from_toml(text: &str) -> crate::Result<Self> {
+        let config: Self = toml::from_str(text)
+            .map_err(|e| crate::TrainError::Usage(vip_nn::limits::toml_error(&e)))?;
+        config.validate()?;
+        Ok(config)
+    }
 }
+
+/// Largest peak learning rate.
+pub const MAX_LR: f64 = 10.0;
+/// Most samples in one batch.
+pub const MAX_BATCH_SIZE: usize = 1 << 16;
+/// Most data-loading threads.
+pub const MAX_WORKERS: usize = 256;
+/// Most batches a worker may prepare ahead.
+pub const MAX_PREFETCH: usize = 64;
 
 #[cfg(test)]
 mod tests {
@@ -246,6 +306,43 @@ mod tests {
         assert!((c.flow_mask_at(40) - 0.5).abs() < 1e-12);
         assert_eq!(c.flow_mask_at(80), 1.0);
         assert_eq!(TrainConfig { steps: 0, ..Default::default() }.flow_mask_at(0), 1.0);
+    }
+
+    #[test]
+    fn every_setting_is_validated_naming_it() {
+        let refused = |c: TrainConfig, needle: &str| {
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(needle) && !err.contains('\n'), "{needle}: {err}");
+        };
+        let d = TrainConfig::default;
+        refused(TrainConfig { proprio_noise: f32::INFINITY, ..d() }, "proprio_noise = inf");
+        refused(TrainConfig { proprio_noise: f32::NAN, ..d() }, "proprio_noise = NaN");
+        refused(TrainConfig { proprio_noise: -0.1, ..d() }, "proprio_noise = -0.1");
+        refused(TrainConfig { crop_expand: f32::NAN, ..d() }, "crop_expand = NaN");
+        refused(TrainConfig { lr: f64::NAN, ..d() }, "lr = NaN");
+        refused(TrainConfig { lr: 1e308, ..d() }, "lr = 1e308");
+        refused(TrainConfig { min_lr_ratio: 2.0, ..d() }, "min_lr_ratio = 2");
+        refused(TrainConfig { weight_decay: f32::NAN, ..d() }, "weight_decay = NaN");
+        refused(TrainConfig { beta_2: 1.0, ..d() }, "beta_2 = 1");
+        refused(TrainConfig { epsilon: 0.0, ..d() }, "epsilon = 0");
+        refused(TrainConfig { clip_grad_norm: f32::NEG_INFINITY, ..d() }, "clip_grad_norm");
+        refused(TrainConfig { flow_mask_rate: f64::NAN, ..d() }, "flow_mask_rate = NaN");
+        refused(TrainConfig { batch_size: 0, ..d() }, "batch_size = 0");
+        refused(TrainConfig { workers: 0, ..d() }, "workers = 0");
+        refused(TrainConfig { steps: 0, ..d() }, "steps = 0: must be at least 1");
+        TrainConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn toml_files_are_validated_naming_file_and_setting() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("train.toml");
+        std::fs::write(&path, "steps = 10\nproprio_noise = inf\n").unwrap();
+        let err = TrainConfig::from_file(&path).unwrap_err().to_string();
+        assert!(err.contains("train.toml") && err.contains("proprio_noise = inf"), "{err}");
+        std::fs::write(&path, "steps = [\n").unwrap();
+        let err = TrainConfig::from_file(&path).unwrap_err().to_string();
+        assert!(err.contains("train.toml") && !err.contains('\n'), "{err}");
     }
 
     #[test]

@@ -132,6 +132,9 @@ pub fn train(
     stop_after: Option<usize>,
     on_event: &mut dyn FnMut(&TrainEvent),
 ) -> Result<TrainSummary> {
+    // Settings and shapes first: nothing is read, built or started on a bad number.
+    plan.train.validate()?;
+    plan.policy.validate()?;
     let stages = plan.policy.stages();
     let data = TrainData::open(
         &plan.datasets,
@@ -192,6 +195,9 @@ pub fn resume(
         ))
     })?;
     let state = RunDir::training_state(&last)?;
+    let in_run = |e: TrainError| TrainError::Usage(format!("{}: run.json: {e}", root.display()));
+    meta.train.validate().map_err(in_run)?;
+    meta.policy.validate().map_err(|e| in_run(e.into()))?;
     let data = TrainData::open(
         &meta.datasets,
         &meta.train,

@@ -32,7 +32,7 @@ enum NnCommand {
 #[derive(Args, Debug)]
 struct InitArgs {
     /// Preset name (virt-tiny, virt-s14, act, act-tiny, diffusion, diffusion-tiny, convmlp,
-    /// convmlp-tiny).
+    /// convmlp-tiny) or a preset TOML file.
     #[arg(long)]
     preset: String,
     /// Seed of the random weights.
@@ -132,9 +132,8 @@ fn features(a: FeaturesArgs) -> Result<()> {
 const SIM_CAMERAS: [&str; 4] = ["front", "left", "right", "hand"];
 
 fn init(a: InitArgs) -> Result<()> {
-    let config = vip_nn::policies::preset(&a.preset).with_context(|| {
-        format!("unknown preset `{}` (known: {})", a.preset, vip_nn::policies::PRESETS.join(", "))
-    })?;
+    let config = super::load_preset(&a.preset)?;
+    config.validate()?;
     if a.out.exists() {
         bail!("{} exists; choose another --out or remove it", a.out.display());
     }

@@ -182,11 +182,7 @@ fn policy_config(a: &CommonArgs, from: Option<&PathBuf>) -> Result<PolicyConfig>
 
 fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
     let mut c = match &a.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            toml::from_str::<TrainConfig>(&text).with_context(|| format!("{}", p.display()))?
-        }
+        Some(p) => TrainConfig::from_file(p)?,
         None => TrainConfig::default(),
     };
     c.stage = stage;
