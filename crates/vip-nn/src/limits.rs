@@ -45,7 +45,7 @@ pub(crate) fn real(field: &str, value: f64, min: f64, max: f64, open_max: bool) 
     } else {
         let close = if open_max { ")" } else { "]" };
         Err(NnError::Config(format!(
-            "{field} = {value}: must be a finite number in [{min}, {max}{close}"
+            "{field} = {value:?}: must be a finite number in [{min}, {max}{close}"
         )))
     }
 }
@@ -55,7 +55,7 @@ pub(crate) fn at_least(field: &str, value: f64, min: f64) -> Result<()> {
     if value.is_finite() && value >= min {
         Ok(())
     } else {
-        Err(NnError::Config(format!("{field} = {value}: must be a finite number >= {min}")))
+        Err(NnError::Config(format!("{field} = {value:?}: must be a finite number >= {min}")))
     }
 }
 

@@ -192,12 +192,12 @@ impl TrainConfig {
     /// wherever a config is built or read (the CLI, a `--config` file, `run.json`) and by the
     /// trainer before any thread starts.
     pub fn validate(&self) -> crate::Result<()> {
-        fn bad(field: &str, value: impl std::fmt::Display, allowed: &str) -> crate::Result<()> {
+        fn bad(field: &str, value: impl std::fmt::Debug, allowed: &str) -> crate::Result<()> {
             Err(crate::TrainError::Usage(format!(
-                "training setting {field} = {value}: must be {allowed}"
+                "training setting {field} = {value:?}: must be {allowed}"
             )))
         }
-        let count = |field: &str, v: usize, lo: usize, hi: usize| {
+        fn count(field: &str, v: usize, lo: usize, hi: usize) -> crate::Result<()> {
             if (lo..=hi).contains(&v) {
                 Ok(())
             } else if hi == usize::MAX {
@@ -205,42 +205,54 @@ impl TrainConfig {
             } else {
                 bad(field, v, &format!("in {lo}..={hi}"))
             }
-        };
-        let real = |field: &str, v: f64, lo: f64, hi: f64, open: bool| {
+        }
+        fn real<T: Into<f64> + Copy + std::fmt::Debug>(
+            field: &str,
+            value: T,
+            lo: f64,
+            hi: f64,
+            open: bool,
+        ) -> crate::Result<()> {
+            let v: f64 = value.into();
             let ok = v.is_finite() && v >= lo && if open { v < hi } else { v <= hi };
             if ok {
                 Ok(())
             } else {
                 let close = if open { ")" } else { "]" };
-                bad(field, v, &format!("a finite number in [{lo}, {hi}{close}"))
+                bad(field, value, &format!("a finite number in [{lo}, {hi}{close}"))
             }
-        };
-        let at_least = |field: &str, v: f64, lo: f64| {
+        }
+        fn at_least<T: Into<f64> + Copy + std::fmt::Debug>(
+            field: &str,
+            value: T,
+            lo: f64,
+        ) -> crate::Result<()> {
+            let v: f64 = value.into();
             if v.is_finite() && v >= lo {
                 Ok(())
             } else {
-                bad(field, v, &format!("a finite number >= {lo}"))
+                bad(field, value, &format!("a finite number >= {lo}"))
             }
-        };
+        }
         count("steps", self.steps, 1, usize::MAX)?;
         count("batch_size", self.batch_size, 1, MAX_BATCH_SIZE)?;
         if !(self.lr > 0.0 && self.lr <= MAX_LR) {
             return bad("lr", self.lr, &format!("a finite number in (0, {MAX_LR}]"));
         }
         real("min_lr_ratio", self.min_lr_ratio, 0.0, 1.0, false)?;
-        at_least("weight_decay", self.weight_decay.into(), 0.0)?;
-        real("beta_1", self.beta_1.into(), 0.0, 1.0, true)?;
-        real("beta_2", self.beta_2.into(), 0.0, 1.0, true)?;
+        at_least("weight_decay", self.weight_decay, 0.0)?;
+        real("beta_1", self.beta_1, 0.0, 1.0, true)?;
+        real("beta_2", self.beta_2, 0.0, 1.0, true)?;
         if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return bad("epsilon", self.epsilon, "a finite number > 0");
         }
-        at_least("clip_grad_norm", self.clip_grad_norm.into(), 0.0)?;
+        at_least("clip_grad_norm", self.clip_grad_norm, 0.0)?;
         count("checkpoint_every", self.checkpoint_every, 1, usize::MAX)?;
         count("log_every", self.log_every, 1, usize::MAX)?;
         count("workers", self.workers, 1, MAX_WORKERS)?;
         count("prefetch", self.prefetch, 0, MAX_PREFETCH)?;
-        real("crop_expand", self.crop_expand.into(), 1.0, 100.0, false)?;
-        at_least("proprio_noise", self.proprio_noise.into(), 0.0)?;
+        real("crop_expand", self.crop_expand, 1.0, 100.0, false)?;
+        at_least("proprio_noise", self.proprio_noise, 0.0)?;
         at_least("flow_mask_rate", self.flow_mask_rate, 0.0)?;
         Ok(())
     }

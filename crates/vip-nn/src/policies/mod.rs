@@ -154,6 +154,9 @@ impl PolicyConfig {
 }
 
 /// Any policy of this crate behind the [`Policy`] interface.
+// A few policies live at a time, each holding its weights elsewhere: the size gap between
+// variants is a few KiB of shapes and handles, not worth a Box in every match.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum AnyPolicy {
     /// VIRT.
