@@ -1,5 +1,5 @@
 //! Property tests with a fixed budget (256 cases each, nothing persisted, same seeds every
-//! run): weight files and policy presets from hostile hands give Ok or a one-line Err, never
+//! run; `VIP_FUZZ_CASES=N` searches deeper by hand): weight files and policy presets from hostile hands give Ok or a one-line Err, never
 //! a panic, and reading a file never allocates much more than the file.
 //!
 //! - safetensors: a file written by this crate's own writer, its header mutated (bytes
@@ -27,11 +27,14 @@ use vip_nn::policies::{PolicyConfig, VirtConfig, PRESETS};
 #[global_allocator]
 static ALLOC: Counting = Counting;
 
-const CASES: u32 = 256;
+/// Cases per target; `VIP_FUZZ_CASES=N` runs more by hand (a deeper search, same seeds).
+fn cases() -> u32 {
+    std::env::var("VIP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
+}
 
 /// A runner with a fixed budget and a fixed seed, so CI runs the same cases every time.
 fn runner(name: &str) -> TestRunner {
-    let config = Config { cases: CASES, failure_persistence: None, ..Config::default() };
+    let config = Config { cases: cases(), failure_persistence: None, ..Config::default() };
     let mut seed = [0u8; 32];
     for (i, b) in name.bytes().enumerate() {
         seed[i % 32] ^= b;

@@ -105,7 +105,9 @@ fn mutate(text: &str, edits: &[Edit]) -> String {
 #[test]
 fn mutated_train_config_tomls_never_panic() {
     let seed = toml::to_string(&TrainConfig::default()).unwrap();
-    let config = Config { cases: 256, failure_persistence: None, ..Config::default() };
+    // 256 cases in CI; `VIP_FUZZ_CASES=N` searches deeper by hand (same seed).
+    let cases = std::env::var("VIP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256);
+    let config = Config { cases, failure_persistence: None, ..Config::default() };
     let rng = TestRng::from_seed(RngAlgorithm::ChaCha, &[7u8; 32]);
     let mut runner = TestRunner::new_with_rng(config, rng);
     let edit = prop_oneof![
