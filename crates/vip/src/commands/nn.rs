@@ -1,7 +1,7 @@
 //! `vip nn …`: the neural-net pieces on their own, e.g. the bare DINOv2 encoder on one image
 //! so that parity with a reference implementation can be checked from outside the tests.
 
-use super::args::parse_image_size;
+use super::args::{parse_image_size, PresetArg};
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -31,8 +31,8 @@ enum NnCommand {
 /// Arguments of `vip nn init`.
 #[derive(Args, Debug)]
 struct InitArgs {
-    /// Preset name.
-    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(vip_nn::policies::PRESETS.iter().copied()))]
+    /// Preset name, or a preset TOML file.
+    #[arg(long, value_parser = PresetArg)]
     preset: String,
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0)]
@@ -131,9 +131,8 @@ fn features(a: FeaturesArgs) -> Result<()> {
 const SIM_CAMERAS: [&str; 4] = ["front", "left", "right", "hand"];
 
 fn init(a: InitArgs) -> Result<()> {
-    let config = vip_nn::policies::preset(&a.preset).with_context(|| {
-        format!("unknown preset `{}` (known: {})", a.preset, vip_nn::policies::PRESETS.join(", "))
-    })?;
+    let config = super::load_preset(&a.preset)?;
+    config.validate()?;
     if a.out.exists() {
         bail!("{} exists; choose another --out or remove it", a.out.display());
     }
