@@ -68,5 +68,25 @@ impl DataError {
     }
 }
 
+/// Reads a UTF-8 text file of at most `max` bytes: metadata files are small, and a size
+/// read from the disk is checked before anything is allocated for it.
+pub(crate) fn read_text(path: &Path, max: u64) -> Result<String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut text = String::new();
+    let read = file.take(max + 1).read_to_string(&mut text);
+    match read {
+        Ok(n) if n as u64 > max => Err(DataError::invalid(
+            path,
+            format!("larger than {} MB: not a metadata file", max >> 20),
+        )),
+        Ok(_) => Ok(text),
+        Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
+            Err(DataError::invalid(path, "not UTF-8 text"))
+        }
+        Err(e) => Err(DataError::io(path, e)),
+    }
+}
+
 /// Result alias of this crate.
 pub type Result<T, E = DataError> = std::result::Result<T, E>;

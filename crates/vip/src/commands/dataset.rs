@@ -112,7 +112,10 @@ fn info(a: InfoArgs) -> Result<()> {
             .info
             .features
             .cameras()
-            .map(|(n, f)| format!("{n} ({}, {}x{})", f.dtype, f.shape[1], f.shape[0]))
+            .map(|(n, f)| match f.camera_size() {
+                Some((w, h)) => format!("{n} ({}, {w}x{h})", f.dtype),
+                None => format!("{n} ({}, shape {:?})", f.dtype, f.shape),
+            })
             .collect(),
         features: ds
             .info
@@ -202,7 +205,10 @@ fn bench(a: BenchArgs) -> Result<()> {
     let Some((_, first)) = ds.info.features.cameras().next() else {
         bail!("{} has no camera features", a.dir.display());
     };
-    let (w, h) = a.image_size.unwrap_or((first.shape[1], first.shape[0]));
+    let Some(size) = a.image_size.or_else(|| first.camera_size()) else {
+        bail!("{}: camera shape {:?} is not [height, width, 3]", a.dir.display(), first.shape);
+    };
+    let (w, h) = size;
     let workers = a.workers.unwrap_or_else(super::default_workers).max(1);
     // What `vip finetune --instruction future` loads: every camera, the future frame K steps
     // ahead (1 s for DROID) as instruction.
