@@ -3,14 +3,16 @@
 //! them back is [`crate::video`]. Files are written under [`temp_sibling`] names and
 //! [`publish`]ed when complete.
 
+use std::ffi::OsStr;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{ChildStdin, Command, Stdio};
+use std::time::Duration;
 
 use vip_core::fs::{publish, temp_sibling, write_atomic};
 
 use crate::error::{DataError, Result};
-use crate::video::spawn_error;
+use crate::video::{time_limit, Watched};
 
 fn video_err(path: &Path, msg: impl ToString) -> DataError {
     DataError::Video { path: path.to_path_buf(), msg: msg.to_string() }
@@ -130,14 +132,19 @@ impl VideoCodec {
 }
 
 /// Streams RGB frames into an MP4 (constant frame rate, pts = k / fps, a key frame every
-/// second) via `ffmpeg`.
+/// second) via `ffmpeg`. ffmpeg must take each frame within 60 s and finish within 60 s +
+/// 0.1 s per frame ([`crate::video::TIMEOUT_ENV`] replaces both), or it is killed and the
+/// call fails; the time between frames is the caller's and is not limited.
 pub struct Mp4Writer {
-    child: Child,
+    child: Watched,
+    stdin: Option<ChildStdin>,
     path: PathBuf,
     tmp: PathBuf,
     width: usize,
     height: usize,
     frames: usize,
+    /// Replaces both limits (tests).
+    limit: Option<Duration>,
 }
 
 impl Mp4Writer {
@@ -155,11 +162,23 @@ impl Mp4Writer {
         fps: f64,
         codec: VideoCodec,
     ) -> Result<Self> {
+        Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, None)
+    }
+
+    fn spawn(
+        program: &OsStr,
+        path: &Path,
+        width: usize,
+        height: usize,
+        fps: f64,
+        codec: VideoCodec,
+        limit: Option<Duration>,
+    ) -> Result<Self> {
         ensure_parent(path)?;
         // The temporary name does not end in .mp4: the container is named (`-f mp4`).
         let tmp = temp_sibling(path);
-        let child = Command::new("ffmpeg")
-            .args(["-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s"])
+        let mut cmd = Command::new(program);
+        cmd.args(["-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s"])
             .arg(format!("{width}x{height}"))
             .arg("-r")
             .arg(format!("{fps}"))
@@ -170,11 +189,9 @@ impl Mp4Writer {
             .args(["-movflags", "+faststart", "-f", "mp4"])
             .arg(&tmp)
             .stdin(Stdio::piped())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| spawn_error(path, "ffmpeg", e))?;
-        Ok(Self { child, path: path.to_path_buf(), tmp, width, height, frames: 0 })
+            .stdout(Stdio::null());
+        let (child, stdin, _) = Watched::spawn(&mut cmd, "ffmpeg", path)?;
+        Ok(Self { child, stdin, path: path.to_path_buf(), tmp, width, height, frames: 0, limit })
     }
 
     /// Appends one frame (`height * width * 3` RGB bytes).
@@ -185,9 +202,14 @@ impl Mp4Writer {
                 format!("frame has {} bytes, expected {}", rgb.len(), self.width * self.height * 3),
             ));
         }
-        let stdin =
-            self.child.stdin.as_mut().ok_or_else(|| video_err(&self.path, "encoder closed"))?;
-        stdin.write_all(rgb).map_err(|e| video_err(&self.path, format!("ffmpeg stopped: {e}")))?;
+        let stdin = self.stdin.as_mut().ok_or_else(|| video_err(&self.path, "encoder closed"))?;
+        self.child.arm(self.limit.unwrap_or_else(|| time_limit(Duration::from_secs(60))));
+        let written = stdin.write_all(rgb);
+        self.child.disarm();
+        if let Some(e) = self.child.timed_out() {
+            return Err(e);
+        }
+        written.map_err(|e| video_err(&self.path, format!("ffmpeg stopped: {e}")))?;
         self.frames += 1;
         Ok(())
     }
@@ -204,14 +226,18 @@ impl Mp4Writer {
 
     /// Finishes the file, syncs it and [`publish`]es it; returns the number of frames.
     pub fn finish(mut self) -> Result<usize> {
-        drop(self.child.stdin.take());
-        let out = self.child.wait_with_output().map_err(|e| video_err(&self.path, e))?;
-        if !out.status.success() {
+        drop(self.stdin.take());
+        let default = Duration::from_secs(60 + self.frames as u64 / 10);
+        self.child.arm(self.limit.unwrap_or_else(|| time_limit(default)));
+        let waited = self.child.wait();
+        let (status, stderr) = waited.inspect_err(|_| {
             let _ = std::fs::remove_file(&self.tmp);
-            let msg = String::from_utf8_lossy(&out.stderr);
+        })?;
+        if !status.success() {
+            let _ = std::fs::remove_file(&self.tmp);
             return Err(video_err(
                 &self.path,
-                format!("ffmpeg failed: {}", msg.lines().next().unwrap_or("no message")),
+                format!("ffmpeg failed: {}", stderr.lines().next().unwrap_or("no message")),
             ));
         }
         let synced = std::fs::File::open(&self.tmp).and_then(|f| f.sync_all());
@@ -265,5 +291,31 @@ mod tests {
             .collect();
         names.sort();
         assert_eq!(names, ["sub", "v.mp4"]);
+    }
+
+    #[test]
+    fn a_hanging_encoder_is_killed_at_its_limit_and_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let tool = crate::video::tests::hanging_tool(dir.path());
+        let limit = Some(Duration::from_millis(300));
+        let start = std::time::Instant::now();
+        // A frame that fits the pipe is taken; finishing waits for the encoder: killed.
+        let mp4 = dir.path().join("a.mp4");
+        let mut w =
+            Mp4Writer::spawn(tool.as_os_str(), &mp4, 6, 4, 30.0, VideoCodec::H264, limit).unwrap();
+        w.write_frame(&[0; 6 * 4 * 3]).unwrap();
+        let e = w.finish().unwrap_err().to_string();
+        assert!(e.contains("a.mp4") && e.contains("ffmpeg was still running after 0.3 s"), "{e}");
+        // A frame larger than the pipe blocks the write: killed there.
+        let mp4 = dir.path().join("b.mp4");
+        let (width, height) = (256, 256);
+        let mut w =
+            Mp4Writer::spawn(tool.as_os_str(), &mp4, width, height, 30.0, VideoCodec::H264, limit)
+                .unwrap();
+        let e = w.write_frame(&vec![0; width * height * 3]).unwrap_err().to_string();
+        assert!(e.contains("b.mp4") && e.contains("still running after 0.3 s"), "{e}");
+        drop(w);
+        assert!(start.elapsed() < Duration::from_secs(5), "{:?}", start.elapsed());
+        assert!(!dir.path().join("a.mp4").exists() && !mp4.exists());
     }
 }
