@@ -75,8 +75,11 @@ pub fn check(root: &Path) -> Vec<Problem> {
         }
     }
     if !root.join("meta/stats.json").exists() {
-        problems.push(problem(&root.join("meta/stats.json"), "missing (normalisation needs it)"));
-    } else if let Err(e) = crate::stats::load_stats(root) {
+        problems.push(problem(
+            &root.join("meta/stats.json"),
+            "missing, and training normalises with it: this dataset has no meta/stats.json; LeRobot writes one with every dataset",
+        ));
+    } else if let Err(e) = crate::stats::load_stats(root, &info.features) {
         problems.push(from_error(e));
     }
     let episodes = match load_episodes(root) {

@@ -55,8 +55,11 @@ pub struct LeRobotDataset {
     pub tasks: Vec<String>,
     /// Episodes in index order.
     pub episodes: Vec<EpisodeMeta>,
-    /// `meta/stats.json` (empty when absent).
+    /// `meta/stats.json`, validated against the features (empty when absent: reading needs
+    /// no statistics; what normalises asks [`LeRobotDataset::feature_stats`]).
     pub stats: BTreeMap<String, FeatureStats>,
+    /// Whether `meta/stats.json` exists.
+    stats_found: bool,
     columns: BTreeMap<String, Column>,
     /// Columns of types vip does not read.
     pub skipped_columns: Vec<String>,
@@ -236,8 +239,9 @@ impl LeRobotDataset {
         let info = DatasetInfo::load(root)?;
         let tasks = load_tasks(root)?;
         let episodes = load_episodes(root)?;
-        let stats =
-            if root.join("meta/stats.json").exists() { load_stats(root)? } else { BTreeMap::new() };
+        let stats_path = root.join("meta/stats.json");
+        let stats_found = stats_path.try_exists().map_err(|e| DataError::io(&stats_path, e))?;
+        let stats = if stats_found { load_stats(root, &info.features)? } else { BTreeMap::new() };
         let files: BTreeSet<(usize, usize)> =
             episodes.iter().map(|e| (e.data_chunk, e.data_file)).collect();
         let mut columns: BTreeMap<String, Column> = BTreeMap::new();
@@ -275,6 +279,19 @@ impl LeRobotDataset {
                 }
             }
             first_file = false;
+        }
+        for (name, spec) in info.features.iter() {
+            if let Some(Column::F32 { dim, .. }) = columns.get(name) {
+                if *dim != spec.numel() {
+                    return Err(DataError::invalid(
+                        &root.join("meta/info.json"),
+                        format!(
+                            "feature '{name}' has shape {:?} but the data files hold {dim} values per frame",
+                            spec.shape
+                        ),
+                    ));
+                }
+            }
         }
         let index = match columns.get("index") {
             Some(Column::I64(v)) => v.clone(),
@@ -365,9 +382,28 @@ impl LeRobotDataset {
             tasks,
             episodes,
             stats,
+            stats_found,
             columns,
             skipped_columns: skipped,
             episode_of_row,
+        })
+    }
+
+    /// The statistics of `feature` for normalising it: an error naming `meta/stats.json` and
+    /// the fix when the dataset has no such file or it lists nothing for `feature`.
+    pub fn feature_stats(&self, feature: &str) -> Result<&FeatureStats> {
+        let path = self.root.join("meta/stats.json");
+        if !self.stats_found {
+            return Err(DataError::invalid(
+                &path,
+                format!("not found, and normalising '{feature}' needs it: this dataset has no meta/stats.json; LeRobot writes one with every dataset"),
+            ));
+        }
+        self.stats.get(feature).ok_or_else(|| {
+            DataError::invalid(
+                &path,
+                format!("no statistics for feature '{feature}', which normalisation needs"),
+            )
         })
     }
 

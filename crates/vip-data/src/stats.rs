@@ -8,6 +8,7 @@ use std::path::Path;
 use serde_json::{json, Map, Value};
 
 use crate::error::{DataError, Result};
+use crate::info::Features;
 
 /// The quantiles LeRobot stores, with their key names.
 pub const QUANTILES: [(&str, f64); 5] =
@@ -110,8 +111,8 @@ impl ImageStats {
     /// Adds one interleaved RGB frame, using every `stride`-th pixel.
     pub fn add_frame(&mut self, rgb: &[u8], stride: usize) {
         for px in rgb.chunks_exact(3).step_by(stride.max(1)) {
-            for c in 0..3 {
-                self.hist[c][px[c] as usize] += 1;
+            for (hist, &v) in self.hist.iter_mut().zip(px) {
+                hist[v as usize] += 1;
             }
         }
         self.frames += 1;
@@ -183,44 +184,106 @@ impl FeatureStats {
         Value::Object(m)
     }
 
-    /// Parses LeRobot's JSON (flattening `[3, 1, 1]` camera entries).
-    pub fn from_json(v: &Value) -> Option<Self> {
-        fn flat(v: &Value, out: &mut Vec<f64>) {
+    /// Parses LeRobot's JSON (flattening `[3, 1, 1]` camera entries). `min`, `max`, `mean`
+    /// and `std` are required, `count` and the quantiles optional; every value must be a
+    /// number (nested lists allowed). Lengths and ranges are [`FeatureStats::validate`]'s.
+    pub fn from_json(v: &Value) -> std::result::Result<Self, String> {
+        fn flat(v: &Value, out: &mut Vec<f64>) -> bool {
             match v {
-                Value::Array(a) => a.iter().for_each(|x| flat(x, out)),
-                Value::Number(n) => out.push(n.as_f64().unwrap_or(f64::NAN)),
-                _ => {}
+                Value::Array(a) => a.iter().all(|x| flat(x, out)),
+                Value::Number(n) => n.as_f64().map(|x| out.push(x)).is_some(),
+                _ => false,
             }
         }
-        let get = |k: &str| {
+        if !v.is_object() {
+            return Err("expected an object of statistics".into());
+        }
+        let get = |k: &str| -> std::result::Result<Option<Vec<f64>>, String> {
+            let Some(entry) = v.get(k) else { return Ok(None) };
             let mut out = Vec::new();
-            flat(v.get(k)?, &mut out);
-            Some(out)
+            if flat(entry, &mut out) {
+                Ok(Some(out))
+            } else {
+                Err(format!("'{k}' holds something other than numbers"))
+            }
         };
-        let count = get("count").and_then(|c| c.first().copied()).unwrap_or(0.0) as u64;
-        Some(FeatureStats {
-            min: get("min")?,
-            max: get("max")?,
-            mean: get("mean")?,
-            std: get("std")?,
-            count,
-            quantiles: QUANTILES.iter().map(|(k, _)| get(k).unwrap_or_default()).collect(),
+        let need = |k: &str| get(k)?.ok_or_else(|| format!("no '{k}'"));
+        let count = match get("count") {
+            Ok(c) => c.and_then(|c| c.first().copied()).unwrap_or(0.0),
+            Err(_) => 0.0,
+        };
+        Ok(FeatureStats {
+            min: need("min")?,
+            max: need("max")?,
+            mean: need("mean")?,
+            std: need("std")?,
+            count: count.max(0.0) as u64,
+            quantiles: QUANTILES
+                .iter()
+                .map(|(k, _)| Ok(get(k)?.unwrap_or_default()))
+                .collect::<std::result::Result<_, String>>()?,
         })
+    }
+
+    /// Checks the statistics are usable for a feature of `dim` values per frame (per channel
+    /// for cameras): `min`, `max`, `mean`, `std` (and each quantile present) have exactly
+    /// `dim` entries, every value is finite in single precision (what normalisation computes
+    /// in) and `std` is not negative. `dim` `None` (a feature info.json does not list) only
+    /// asks that the statistics agree with each other.
+    pub fn validate(&self, dim: Option<usize>) -> std::result::Result<(), String> {
+        let dim = dim.unwrap_or(self.mean.len());
+        let named =
+            [("min", &self.min), ("max", &self.max), ("mean", &self.mean), ("std", &self.std)];
+        let quantiles = QUANTILES.iter().zip(&self.quantiles).map(|((k, _), v)| (*k, v));
+        for (k, v) in named.into_iter().chain(quantiles) {
+            let optional = !matches!(k, "min" | "max" | "mean" | "std");
+            if optional && v.is_empty() {
+                continue;
+            }
+            if v.len() != dim {
+                return Err(format!(
+                    "'{k}' has {} values, the feature has {dim} (one per dimension{})",
+                    v.len(),
+                    if dim == 3 { ", or per colour channel for cameras" } else { "" }
+                ));
+            }
+            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !(**x as f32).is_finite()) {
+                return Err(format!(
+                    "'{k}'[{i}] is {x:e}: statistics must be finite single-precision numbers"
+                ));
+            }
+        }
+        if let Some((i, x)) = self.std.iter().enumerate().find(|(_, x)| **x < 0.0) {
+            return Err(format!("'std'[{i}] is {x:e}: a standard deviation is never negative"));
+        }
+        Ok(())
     }
 }
 
-/// Reads `meta/stats.json` into per-feature statistics.
-pub fn load_stats(root: &Path) -> Result<BTreeMap<String, FeatureStats>> {
+/// Largest `meta/stats.json` read (bytes).
+pub const MAX_STATS_BYTES: u64 = 64 << 20;
+
+/// Reads `meta/stats.json` into per-feature statistics, each validated against its feature
+/// in `features` ([`FeatureStats::validate`]: one value per dimension, per channel for
+/// cameras, all finite), so whatever normalises with them can index them safely.
+pub fn load_stats(root: &Path, features: &Features) -> Result<BTreeMap<String, FeatureStats>> {
     let path = root.join("meta/stats.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+    let text = crate::error::read_text(&path, MAX_STATS_BYTES)?;
     let v: Value = serde_json::from_str(&text)
         .map_err(|e| DataError::invalid(&path, format!("not valid JSON: {e}")))?;
     let obj = v.as_object().ok_or_else(|| DataError::invalid(&path, "expected a JSON object"))?;
     let mut out = BTreeMap::new();
     for (k, s) in obj {
-        if let Some(fs) = FeatureStats::from_json(s) {
-            out.insert(k.clone(), fs);
+        let spec = features.get(k);
+        // LeRobot keeps no statistics of strings; nothing reads them.
+        if spec.is_some_and(|f| f.dtype == "string") {
+            continue;
         }
+        let dim = spec.map(|f| if f.is_camera() { 3 } else { f.numel() });
+        let stats = FeatureStats::from_json(s)
+            .and_then(|fs| fs.validate(dim).map(|()| fs))
+            .map_err(|e| DataError::invalid(&path, format!("feature '{k}': {e}")))?;
+        out.insert(k.clone(), stats);
     }
     Ok(out)
 }
@@ -268,5 +331,35 @@ mod tests {
         assert_eq!(j["mean"][0], json!([[0.5]]));
         let back = FeatureStats::from_json(&j).unwrap();
         assert_eq!(back.mean, f.mean);
+        assert_eq!(back.validate(Some(3)), Ok(()));
+    }
+
+    #[test]
+    fn statistics_of_the_wrong_length_or_not_finite_are_refused() {
+        let mut s = VectorStats::new(2);
+        s.extend(&[1.0, 10.0, 2.0, 20.0]);
+        let good = s.finish();
+        assert_eq!(good.validate(Some(2)), Ok(()));
+        let e = good.validate(Some(3)).unwrap_err();
+        assert!(e.contains("'min' has 2 values, the feature has 3"), "{e}");
+        let mut short = good.clone();
+        short.std.pop();
+        assert!(short.validate(Some(2)).unwrap_err().contains("'std' has 1 values"));
+        assert!(
+            short.validate(None).unwrap_err().contains("'std'"),
+            "unknown features agree with themselves"
+        );
+        let mut big = good.clone();
+        big.mean[1] = 1e300;
+        assert!(big.validate(Some(2)).unwrap_err().contains("'mean'[1] is 1e300"));
+        let mut neg = good.clone();
+        neg.std[0] = -1.0;
+        assert!(neg.validate(Some(2)).unwrap_err().contains("never negative"));
+        let mut j = good.to_json(false);
+        j["std"] = json!([1.0, null]);
+        assert!(FeatureStats::from_json(&j).unwrap_err().contains("'std'"));
+        j.as_object_mut().unwrap().remove("std");
+        assert_eq!(FeatureStats::from_json(&j).unwrap_err(), "no 'std'");
+        assert!(FeatureStats::from_json(&json!([1])).is_err());
     }
 }

@@ -32,16 +32,28 @@ pub struct Normalizer {
 }
 
 impl Normalizer {
+    /// The identity on `dim` values.
+    pub fn identity(dim: usize) -> Self {
+        Self { shift: vec![0.0; dim], scale: vec![1.0; dim] }
+    }
+
     /// From a feature's statistics (`dim` values); near-constant dimensions get scale 1.
-    pub fn from_stats(stats: Option<&FeatureStats>, dim: usize, mode: NormMode) -> Self {
-        let ident = Self { shift: vec![0.0; dim], scale: vec![1.0; dim] };
-        let Some(s) = stats else { return ident };
-        if s.mean.len() != dim {
-            return ident;
+    /// Statistics of another length are an error (`meta/stats.json` is validated on load, so
+    /// this only meets columns info.json does not describe).
+    pub fn from_stats(stats: &FeatureStats, dim: usize, mode: NormMode) -> Result<Self, String> {
+        let s = stats;
+        if [&s.mean, &s.std, &s.min, &s.max].iter().any(|v| v.len() != dim) {
+            return Err(format!(
+                "statistics of {} values (mean) / {} (std) / {} (min) / {} (max) for a feature of {dim}",
+                s.mean.len(),
+                s.std.len(),
+                s.min.len(),
+                s.max.len()
+            ));
         }
         let eps = 1e-6;
-        match mode {
-            NormMode::Identity => ident,
+        Ok(match mode {
+            NormMode::Identity => Self::identity(dim),
             NormMode::MeanStd => Self {
                 shift: s.mean.iter().map(|&m| m as f32).collect(),
                 scale: s.std.iter().map(|&v| if v > eps { v as f32 } else { 1.0 }).collect(),
@@ -55,7 +67,7 @@ impl Normalizer {
                     .map(|(a, b)| if b - a > eps { ((b - a) / 2.0) as f32 } else { 1.0 })
                     .collect(),
             },
-        }
+        })
     }
 
     /// Normalises one row in place.
@@ -149,14 +161,26 @@ impl<'a> WindowSampler<'a> {
         };
         let actions = get(&config.action_key)?;
         let states = config.state_keys.iter().map(|k| get(k)).collect::<Result<Vec<_>>>()?;
-        let action_norm =
-            Normalizer::from_stats(ds.stats.get(&config.action_key), actions.1, config.norm);
+        // Normalising needs the statistics: a dataset without them is refused, not read raw.
+        let norm = |key: &str, dim: usize| -> Result<Normalizer> {
+            if config.norm == NormMode::Identity {
+                return Ok(Normalizer::identity(dim));
+            }
+            let stats = ds.feature_stats(key)?;
+            Normalizer::from_stats(stats, dim, config.norm).map_err(|e| {
+                DataError::invalid(
+                    &ds.root.join("meta/stats.json"),
+                    format!("feature '{key}': {e}"),
+                )
+            })
+        };
+        let action_norm = norm(&config.action_key, actions.1)?;
         let state_norms = config
             .state_keys
             .iter()
             .zip(&states)
-            .map(|(k, s)| Normalizer::from_stats(ds.stats.get(k), s.1, config.norm))
-            .collect();
+            .map(|(k, s)| norm(k, s.1))
+            .collect::<Result<Vec<_>>>()?;
         Ok(Self { ds, config, actions, states, action_norm, state_norms })
     }
 

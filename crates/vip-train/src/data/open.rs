@@ -394,12 +394,22 @@ fn sim_task(ds: &LeRobotDataset) -> Option<String> {
     ds.info.extra.get(vip_data::info::SIM_TASK_KEY).and_then(|v| v.as_str()).map(str::to_string)
 }
 
-/// Mean/std normalisation of the action and the concatenated state features.
+/// Mean/std normalisation of the action and the concatenated state features, from the
+/// dataset's `meta/stats.json`: a dataset without it (or without statistics of one of these
+/// features) is refused rather than trained on raw values.
 fn norm_stats(ds: &LeRobotDataset, window: &WindowConfig) -> Result<NormStats> {
-    let (_, action_dim) = ds
-        .vector(&window.action_key)
-        .ok_or_else(|| TrainError::Usage(format!("no feature `{}`", window.action_key)))?;
-    let a = Normalizer::from_stats(ds.stats.get(&window.action_key), action_dim, NormMode::MeanStd);
+    let normalizer = |key: &str| -> Result<Normalizer> {
+        let (_, dim) =
+            ds.vector(key).ok_or_else(|| TrainError::Usage(format!("no feature `{key}`")))?;
+        let stats = ds.feature_stats(key)?;
+        Normalizer::from_stats(stats, dim, NormMode::MeanStd).map_err(|e| {
+            TrainError::Usage(format!(
+                "{}: feature '{key}': {e}",
+                ds.root.join("meta/stats.json").display()
+            ))
+        })
+    };
+    let a = normalizer(&window.action_key)?;
     let mut stats = NormStats {
         action_mean: a.shift,
         action_std: a.scale,
@@ -407,9 +417,7 @@ fn norm_stats(ds: &LeRobotDataset, window: &WindowConfig) -> Result<NormStats> {
         proprio_std: vec![],
     };
     for key in &window.state_keys {
-        let (_, d) =
-            ds.vector(key).ok_or_else(|| TrainError::Usage(format!("no feature `{key}`")))?;
-        let n = Normalizer::from_stats(ds.stats.get(key), d, NormMode::MeanStd);
+        let n = normalizer(key)?;
         stats.proprio_mean.extend(n.shift);
         stats.proprio_std.extend(n.scale);
     }
@@ -425,6 +433,13 @@ fn relative_stats(ds: &LeRobotDataset, window: &WindowConfig, stats: &mut NormSt
     let (ee, ed) = ds
         .vector("observation.ee_pose")
         .ok_or_else(|| TrainError::Usage("no feature `observation.ee_pose`".into()))?;
+    if ad < 3 || ed < 3 {
+        return Err(TrainError::Usage(format!(
+            "{}: relative actions need a position (3 values) first in `{}` ({ad} values) and `observation.ee_pose` ({ed} values)",
+            ds.root.display(),
+            window.action_key
+        )));
+    }
     let (mut sum, mut sq, mut n) = ([0f64; 3], [0f64; 3], 0usize);
     for e in &ds.episodes {
         for r in (e.from_index..e.to_index).step_by(3) {
@@ -446,4 +461,97 @@ fn relative_stats(ds: &LeRobotDataset, window: &WindowConfig, stats: &mut NormSt
         stats.action_std[d] = if std > 1e-6 { std as f32 } else { 1.0 };
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use vip_data::info::{FeatureSpec, Features};
+    use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
+
+    use super::*;
+
+    /// Two episodes of one 16x12 PNG camera, a 3-D state and a 2-D action.
+    fn dataset(dir: &Path) -> PathBuf {
+        let (w, h) = (16, 12);
+        let mut features = Features::default();
+        features.insert("observation.images.front", FeatureSpec::image(h, w));
+        features.insert("observation.state", FeatureSpec::vector(&["a", "b", "c"]));
+        features.insert("action", FeatureSpec::vector(&["u", "v"]));
+        let root = dir.join("ds");
+        let options = WriterOptions::new(30, "test", features, Storage::Image);
+        let mut writer = DatasetWriter::create(&root, options).unwrap();
+        for len in [8usize, 6] {
+            let columns = BTreeMap::from([
+                ("action".to_string(), ColumnData::F32((0..len * 2).map(|i| i as f32).collect())),
+                (
+                    "observation.state".to_string(),
+                    ColumnData::F32((0..len * 3).map(|i| (i as f32).sin()).collect()),
+                ),
+            ]);
+            let cameras = BTreeMap::from([(
+                "observation.images.front".to_string(),
+                (0..len * w * h * 3).map(|i| (i % 251) as u8).collect(),
+            )]);
+            writer
+                .add_episode(&EpisodeRecord { task: "t".into(), length: len, columns, cameras })
+                .unwrap();
+        }
+        writer.finish().unwrap();
+        root
+    }
+
+    fn open(root: &Path) -> Result<TrainData> {
+        let config = TrainConfig {
+            instruction: InstructionMode::Future,
+            future_offset: 2,
+            batch_size: 4,
+            ..TrainConfig::default()
+        };
+        TrainData::open(&[root.to_path_buf()], &config, &PolicyIo::tiny(), 0, None)
+    }
+
+    #[test]
+    fn statistics_shorter_or_longer_than_the_feature_are_refused_before_training() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dataset(dir.path());
+        assert!(open(&root).is_ok());
+        let path = root.join("meta/stats.json");
+        let original = std::fs::read_to_string(&path).unwrap();
+        for (key, feature, value) in [
+            ("std", "action", serde_json::json!([1.0])),
+            ("std", "observation.state", serde_json::json!([1.0, 1.0, 1.0, 1.0])),
+            ("mean", "action", serde_json::json!([0.0, 1e39])),
+        ] {
+            let mut v: serde_json::Value = serde_json::from_str(&original).unwrap();
+            v[feature][key] = value;
+            std::fs::write(&path, v.to_string()).unwrap();
+            // It used to open, and the loader thread panicked indexing the short std.
+            let e = open(&root).err().expect("refused").to_string();
+            assert!(e.contains("meta/stats.json") && e.contains(feature) && e.contains(key), "{e}");
+            assert_eq!(e.lines().count(), 1, "{e}");
+        }
+    }
+
+    #[test]
+    fn a_dataset_without_stats_json_is_refused_with_the_fix() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dataset(dir.path());
+        std::fs::remove_file(root.join("meta/stats.json")).unwrap();
+        let e = open(&root).err().expect("no training on raw values").to_string();
+        assert!(
+            e.contains("meta/stats.json")
+                && e.contains(
+                    "this dataset has no meta/stats.json; LeRobot writes one with every dataset"
+                ),
+            "{e}"
+        );
+        // Statistics present but without the action feature: also refused, naming it.
+        let root2 = dir.path().join("partial");
+        std::fs::rename(&root, &root2).unwrap();
+        std::fs::write(root2.join("meta/stats.json"), "{}").unwrap();
+        let e = open(&root2).err().expect("refused").to_string();
+        assert!(e.contains("no statistics for feature 'action'"), "{e}");
+    }
 }
