@@ -142,6 +142,12 @@ pub fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), 
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(|e| e.to_string())?;
+    let (w, h) = (reader.info().width as usize, reader.info().height as usize);
+    let side = crate::info::MAX_CAMERA_SIDE;
+    if w > side || h > side {
+        // Checked before the frame buffer is allocated from the header's size.
+        return Err(format!("a {w}x{h} PNG: image sides are at most {side}"));
+    }
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
     let (w, h) = (info.width as usize, info.height as usize);
