@@ -1,0 +1,174 @@
+//! One client's connection: the handshake, then a loop of requests and replies.
+
+use std::net::TcpStream;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, SendTimeoutError};
+use tungstenite::handshake::server::{Request as HttpRequest, Response as HttpResponse};
+use tungstenite::http::StatusCode;
+use tungstenite::protocol::frame::coding::CloseCode;
+use tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tungstenite::{Error as WsError, Message, WebSocket};
+
+use super::accept::{authorised, refusal, Slot};
+use super::policy::Job;
+use super::{Shared, PING_INTERVAL};
+use crate::protocol;
+
+pub(super) fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
+    let counters = &shared.counters;
+    let config = &shared.config;
+    let over_limit = counters.active.fetch_add(1, Ordering::SeqCst) >= config.max_clients;
+    let _slot = Slot(counters);
+    let peer = stream.peer_addr().map_or_else(|_| "?".to_string(), |a| a.to_string());
+    let _ = stream.set_nodelay(true);
+    let _ = stream.set_read_timeout(Some(config.io_timeout));
+    let _ = stream.set_write_timeout(Some(config.io_timeout));
+    let ws_config = WebSocketConfig::default()
+        .max_message_size(Some(config.max_message_bytes))
+        .max_frame_size(Some(config.max_message_bytes))
+        .write_buffer_size(0);
+    let callback = |request: &HttpRequest, response: HttpResponse| {
+        if let Some(token) = &config.token {
+            if !authorised(request, token) {
+                counters.refused.fetch_add(1, Ordering::Relaxed);
+                return Err(refusal(StatusCode::UNAUTHORIZED, "missing or wrong token: send `Authorization: Bearer <token>` (openpi-client: api_key=<token>)"));
+            }
+        }
+        if over_limit {
+            counters.refused.fetch_add(1, Ordering::Relaxed);
+            return Err(refusal(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "too many clients; try again later",
+            ));
+        }
+        Ok(response)
+    };
+    let mut ws = match tungstenite::accept_hdr_with_config(stream, callback, Some(ws_config)) {
+        Ok(ws) => ws,
+        Err(e) => {
+            tracing::debug!("{peer}: handshake failed: {e}");
+            return;
+        }
+    };
+    counters.connections.fetch_add(1, Ordering::Relaxed);
+    tracing::info!("{peer}: connected");
+    let _ = ws.get_ref().set_read_timeout(Some(PING_INTERVAL));
+    if ws.send(Message::binary(shared.metadata.clone())).is_err() {
+        return;
+    }
+    let mut prev_total_ms = None;
+    loop {
+        let message = match ws.read() {
+            Ok(m) => m,
+            Err(WsError::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                // Idle: ping, so a vanished peer shows up as a failed write.
+                if ws.send(Message::Ping(Default::default())).is_err() {
+                    break;
+                }
+                continue;
+            }
+            Err(WsError::Capacity(e)) => {
+                // The rest of the oversized frame is still on the wire: say why, then close.
+                counters.bad_requests.fetch_add(1, Ordering::Relaxed);
+                let text = format!(
+                    "bad request: {e} (limit {} bytes, `--max-message-bytes`); closing",
+                    config.max_message_bytes
+                );
+                let _ = ws.send(Message::text(text));
+                close(&mut ws, CloseCode::Size, "message too big");
+                drain(ws.get_mut(), config.max_message_bytes);
+                break;
+            }
+            Err(WsError::ConnectionClosed | WsError::AlreadyClosed) => break,
+            Err(e) => {
+                tracing::debug!("{peer}: {e}");
+                close(&mut ws, CloseCode::Protocol, "protocol error");
+                break;
+            }
+        };
+        let reply = match message {
+            Message::Binary(bytes) => {
+                let start = Instant::now();
+                let reply = answer(&shared, &bytes, prev_total_ms);
+                let ok = ws.send(reply).is_ok();
+                prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+                if !ok {
+                    break;
+                }
+                continue;
+            }
+            Message::Text(_) => {
+                counters.bad_requests.fetch_add(1, Ordering::Relaxed);
+                Message::text("bad request: send observations as binary MessagePack frames (openpi-client's msgpack_numpy), not text")
+            }
+            // Pings are answered by tungstenite; a close is completed by the next read.
+            _ => continue,
+        };
+        if ws.send(reply).is_err() {
+            break;
+        }
+    }
+    tracing::info!("{peer}: disconnected");
+}
+
+fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
+    let _ = ws.close(Some(CloseFrame { code, reason: reason.to_string().into() }));
+    let _ = ws.flush();
+}
+
+/// Reads and drops what the client still sends (the rest of an oversized message) for a
+/// moment: closing a socket with unread input resets it, and the client could lose the error.
+fn drain(stream: &mut TcpStream, limit: usize) {
+    use std::io::Read;
+    let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let (mut buf, mut total) = (vec![0u8; 64 * 1024], 0usize);
+    while Instant::now() < deadline && total <= limit.saturating_mul(4) {
+        match stream.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => total += n,
+        }
+    }
+    let _ = stream.shutdown(std::net::Shutdown::Both);
+}
+
+/// The reply to one binary message: the action map, or a one-line error as text.
+fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message {
+    let counters = &shared.counters;
+    let fail = |text: String| {
+        counters.bad_requests.fetch_add(1, Ordering::Relaxed);
+        Message::text(text)
+    };
+    let request = match protocol::parse_request(bytes, &shared.info.io, &shared.info.spec) {
+        Ok(r) => r,
+        Err(e) => return fail(e.to_string()),
+    };
+    let (reply, answered) = bounded(1);
+    let job = Job { request, enqueued: Instant::now(), reply };
+    match shared.jobs.send_timeout(job, shared.config.queue_timeout) {
+        Ok(()) => {}
+        Err(SendTimeoutError::Timeout(_)) => {
+            return fail("server busy: the request queue stayed full; try again".into())
+        }
+        Err(SendTimeoutError::Disconnected(_)) => {
+            return fail("server error: the policy thread has stopped".into())
+        }
+    }
+    match answered.recv() {
+        Ok(Ok((out, mut timing))) => {
+            counters.requests.fetch_add(1, Ordering::Relaxed);
+            timing.prev_total_ms = prev_total_ms;
+            Message::binary(protocol::encode_reply(&out, &shared.info.io, &timing))
+        }
+        Ok(Err(e)) => fail(e),
+        Err(_) => fail("server error: the policy failed on this request".into()),
+    }
+}
