@@ -33,7 +33,10 @@ use vip_nn::preprocess::{
 use vip_nn::runner::{OwnedImage, OwnedInstruction, OwnedRunnerInput, RunnerInput, RunnerOutput};
 
 use crate::error::{Result, ServeError};
-use crate::msgpack::{self, f32_array, get, map, numbers, text_of, u8_array, DType, NdArrayRef};
+use crate::msgpack::{
+    self, f32_array, get, map, numbers, numbers_at_most, text_of, u8_array, DType, DecodeLimits,
+    NdArrayRef,
+};
 
 /// Key of the proprioception array.
 pub const STATE_KEY: &str = "state";
@@ -51,6 +54,8 @@ pub const IMAGE_BOX_KEY: &str = "instruction.image_box";
 pub const BLANK_KEY: &str = "instruction.blank";
 /// Version of this message layout, in the metadata under `protocol`.
 pub const PROTOCOL: &str = "vip-serve/1 (openpi websocket, msgpack-numpy)";
+/// Largest image accepted (camera frame or instruction image), in pixels: 4096 x 4096.
+pub const MAX_IMAGE_PIXELS: usize = 4096 * 4096;
 
 /// What a server tells each client on connect.
 #[derive(Debug, Clone)]
@@ -247,9 +252,12 @@ fn image(value: &ValueRef, key: &str) -> Result<OwnedImage> {
         )));
     }
     match *array.shape() {
-        [h, w, 3] if h > 0 && w > 0 => {
+        [h, w, 3] if h > 0 && w > 0 && h.saturating_mul(w) <= MAX_IMAGE_PIXELS => {
             Ok(OwnedImage { rgb: array.data.to_vec(), width: w, height: h })
         }
+        [h, w, 3] if h > 0 && w > 0 => Err(bad(format!(
+            "`{key}` is {w} x {h} pixels, more than the {MAX_IMAGE_PIXELS} accepted; send the camera's frames (the server resizes them)"
+        ))),
         _ => Err(bad(format!(
             "`{key}` has shape {:?}, expected [height, width, 3] (HWC)",
             array.shape()
@@ -266,7 +274,7 @@ fn finite(values: &[f32], key: &str) -> Result<()> {
 
 /// One box `[4]`, or one per camera `[cameras, 4]` when `cameras > 0`.
 fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
-    let (values, shape) = numbers(value, key)?;
+    let (values, shape) = numbers_at_most(value, key, 4 * cameras.max(1))?;
     match shape.as_slice() {
         [4] => {}
         [n, 4] if *n == cameras && cameras > 0 => {}
@@ -278,9 +286,11 @@ fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
 }
 
 /// Parses and checks an observation message against the policy's shapes. Every mistake is
-/// one line naming the key and what was expected.
+/// one line naming the key and what was expected. The message is decoded within
+/// [`DecodeLimits::observation`], so what it may cost in memory follows from the policy's
+/// shapes, not from what its headers claim.
 pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<OwnedRunnerInput> {
-    let value = msgpack::decode(bytes)?;
+    let value = msgpack::decode_with(bytes, &DecodeLimits::observation(io, spec))?;
     let ValueRef::Map(entries) = &value else {
         return Err(bad("the observation must be a map (a Python dict) of arrays".into()));
     };
@@ -296,7 +306,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
             continue;
         }
         match key {
-            STATE_KEY => state = Some(numbers(v, key)?),
+            STATE_KEY => state = Some(numbers_at_most(v, key, io.history * io.proprio_dim)?),
             BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY
                 if !allow_instruction =>
             {
@@ -315,7 +325,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
                 })?);
             }
             EXPAND_KEY => {
-                let (values, _) = numbers(v, key)?;
+                let (values, _) = numbers_at_most(v, key, 1)?;
                 match values.as_slice() {
                     [e] if e.is_finite() && *e > 0.0 => expand = Some(*e),
                     _ => return Err(bad(format!("`{key}` must be one positive number"))),
