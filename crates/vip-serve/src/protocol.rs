@@ -56,6 +56,10 @@ pub const BLANK_KEY: &str = "instruction.blank";
 pub const PROTOCOL: &str = "vip-serve/1 (openpi websocket, msgpack-numpy)";
 /// Largest image accepted (camera frame or instruction image), in pixels: 4096 x 4096.
 pub const MAX_IMAGE_PIXELS: usize = 4096 * 4096;
+/// Largest magnitude accepted in a numeric input (`state`, boxes, `instruction.expand`). No
+/// robot's units come near it; a value beyond it is a unit or scaling mistake or a corrupt
+/// reading, and would drive the policy's activations to infinity.
+pub const MAX_ABS_INPUT: f32 = 1e6;
 
 /// What a server tells each client on connect.
 #[derive(Debug, Clone)]
@@ -265,10 +269,17 @@ fn image(value: &ValueRef, key: &str) -> Result<OwnedImage> {
     }
 }
 
-fn finite(values: &[f32], key: &str) -> Result<()> {
-    match values.iter().all(|v| v.is_finite()) {
-        true => Ok(()),
-        false => Err(bad(format!("`{key}` holds NaN or infinite values"))),
+/// Refuses NaN, infinities and values beyond [`MAX_ABS_INPUT`].
+fn in_range(values: &[f32], key: &str) -> Result<()> {
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(bad(format!("`{key}` holds NaN or infinite values")));
+    }
+    match values.iter().position(|v| v.abs() > MAX_ABS_INPUT) {
+        None => Ok(()),
+        Some(i) => Err(bad(format!(
+            "`{key}` holds {:e} (value {i}), beyond +-{MAX_ABS_INPUT:e}: out of range for any robot's units; check the units and scaling of what you send",
+            values[i]
+        ))),
     }
 }
 
@@ -281,7 +292,7 @@ fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
         _ if cameras > 0 => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised) or [{cameras}, 4]"))),
         _ => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised)"))),
     }
-    finite(&values, key)?;
+    in_range(&values, key)?;
     Ok(values.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect())
 }
 
@@ -327,8 +338,12 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
             EXPAND_KEY => {
                 let (values, _) = numbers_at_most(v, key, 1)?;
                 match values.as_slice() {
-                    [e] if e.is_finite() && *e > 0.0 => expand = Some(*e),
-                    _ => return Err(bad(format!("`{key}` must be one positive number"))),
+                    [e] if e.is_finite() && *e > 0.0 && *e <= MAX_ABS_INPUT => expand = Some(*e),
+                    _ => {
+                        return Err(bad(format!(
+                            "`{key}` must be one positive number (at most {MAX_ABS_INPUT:e})"
+                        )))
+                    }
                 }
             }
             IMAGE_KEY => instr_image = Some(image(v, key)?),
@@ -370,7 +385,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
             )));
         }
     };
-    finite(&proprio, STATE_KEY)?;
+    in_range(&proprio, STATE_KEY)?;
     let given = [bbox.is_some(), instr_image.is_some(), blank].iter().filter(|&&b| b).count();
     if given > 1 {
         return Err(bad(format!(
