@@ -1,61 +1,30 @@
-//! One client's connection: the handshake, then a loop of requests and replies.
+//! One authenticated client's connection: a loop of requests and replies.
 
 use std::net::TcpStream;
 use std::sync::atomic::Ordering;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, SendTimeoutError};
-use tungstenite::handshake::server::{Request as HttpRequest, Response as HttpResponse};
-use tungstenite::http::StatusCode;
 use tungstenite::protocol::frame::coding::CloseCode;
-use tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tungstenite::protocol::CloseFrame;
 use tungstenite::{Error as WsError, Message, WebSocket};
 
-use super::accept::{authorised, refusal, Slot};
+use super::handshake::{ClientStream, Slot};
 use super::policy::Job;
-use super::{Shared, PING_INTERVAL};
+use super::Shared;
 use crate::protocol;
 
-pub(super) fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
-    let counters = &shared.counters;
-    let config = &shared.config;
-    let over_limit = counters.active.fetch_add(1, Ordering::SeqCst) >= config.max_clients;
-    let _slot = Slot(counters);
-    let peer = stream.peer_addr().map_or_else(|_| "?".to_string(), |a| a.to_string());
-    let _ = stream.set_nodelay(true);
-    let _ = stream.set_read_timeout(Some(config.io_timeout));
-    let _ = stream.set_write_timeout(Some(config.io_timeout));
-    let ws_config = WebSocketConfig::default()
-        .max_message_size(Some(config.max_message_bytes))
-        .max_frame_size(Some(config.max_message_bytes))
-        .write_buffer_size(0);
-    let callback = |request: &HttpRequest, response: HttpResponse| {
-        if let Some(token) = &config.token {
-            if !authorised(request, token) {
-                counters.refused.fetch_add(1, Ordering::Relaxed);
-                return Err(refusal(StatusCode::UNAUTHORIZED, "missing or wrong token: send `Authorization: Bearer <token>` (openpi-client: api_key=<token>)"));
-            }
-        }
-        if over_limit {
-            counters.refused.fetch_add(1, Ordering::Relaxed);
-            return Err(refusal(
-                StatusCode::SERVICE_UNAVAILABLE,
-                "too many clients; try again later",
-            ));
-        }
-        Ok(response)
-    };
-    let mut ws = match tungstenite::accept_hdr_with_config(stream, callback, Some(ws_config)) {
-        Ok(ws) => ws,
-        Err(e) => {
-            tracing::debug!("{peer}: handshake failed: {e}");
-            return;
-        }
-    };
+/// Serves one authenticated client until it leaves: the metadata, then one reply per request.
+/// `_slot` is its connection slot, given back on return.
+pub(super) fn serve_connection(
+    mut ws: WebSocket<ClientStream>,
+    _slot: Slot,
+    shared: &Shared,
+    peer: &str,
+) {
+    let (config, counters) = (&shared.config, &shared.counters);
     counters.connections.fetch_add(1, Ordering::Relaxed);
     tracing::info!("{peer}: connected");
-    let _ = ws.get_ref().set_read_timeout(Some(PING_INTERVAL));
     if ws.send(Message::binary(shared.metadata.clone())).is_err() {
         return;
     }
@@ -84,7 +53,7 @@ pub(super) fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
                 );
                 let _ = ws.send(Message::text(text));
                 close(&mut ws, CloseCode::Size, "message too big");
-                drain(ws.get_mut(), config.max_message_bytes);
+                drain(ws.get_mut().tcp(), config.max_message_bytes);
                 break;
             }
             Err(WsError::ConnectionClosed | WsError::AlreadyClosed) => break,
@@ -97,7 +66,7 @@ pub(super) fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
         let reply = match message {
             Message::Binary(bytes) => {
                 let start = Instant::now();
-                let reply = answer(&shared, &bytes, prev_total_ms);
+                let reply = answer(shared, &bytes, prev_total_ms);
                 let ok = ws.send(reply).is_ok();
                 prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
                 if !ok {
@@ -119,7 +88,7 @@ pub(super) fn serve_connection(stream: TcpStream, shared: Arc<Shared>) {
     tracing::info!("{peer}: disconnected");
 }
 
-fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
+fn close(ws: &mut WebSocket<ClientStream>, code: CloseCode, reason: &str) {
     let _ = ws.close(Some(CloseFrame { code, reason: reason.to_string().into() }));
     let _ = ws.flush();
 }

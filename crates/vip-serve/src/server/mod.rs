@@ -1,14 +1,31 @@
 //! The policy server: one loaded policy, many WebSocket clients.
 //!
-//! Threads: one accepts connections; one per connection reads, decodes and checks that
-//! client's requests and writes its replies (so a slow or dead client only holds its own
-//! thread); one runs the policy. Checked requests wait in a bounded queue; the policy thread
-//! takes whatever is waiting (up to `max_batch`) and answers it with one
-//! [`PolicyBackend::infer`] call. A connection has at most one request in flight, so a full
-//! queue stops its reader, and TCP pushes back on the client.
+//! Threads: one accepts connections; one per connection does its handshake, then reads,
+//! decodes and checks that client's requests and writes its replies (so a slow or dead
+//! client only holds its own thread); one runs the policy. Checked requests wait in a
+//! bounded queue; the policy thread takes whatever is waiting (up to `max_batch`) and answers
+//! it with one [`PolicyBackend::infer`] call. A connection has at most one request in flight,
+//! so a full queue stops its reader, and TCP pushes back on the client.
+//!
+//! No client can lock others out (`accept.rs`, `handshake.rs`): a socket has
+//! `handshake_timeout` (5 s) to send its upgrade request and be authenticated; a connection
+//! slot (`max_clients`) is taken only then; at most `max_pending` (32) sockets are in their
+//! handshake at once, and when that pool is full the oldest is closed to make room if it has
+//! waited a second, else the new socket is closed at once. So there are at most
+//! `max_pending + max_clients` connection threads (and a few ending), however many sockets
+//! arrive.
+//!
+//! Why threads and not an async runtime (tokio + tokio-tungstenite): the bounds above make a
+//! thread per socket cheap where it matters. With 40 idle sockets (connected, never
+//! handshaking), 32 are held and 8 closed at once: 32 more threads and 0.6 MiB more RSS
+//! (a thread's stack is mapped, not resident; `tests/faults.rs` prints the figures), and a
+//! real client gets actions in about a second. The policy's forward pass is blocking CPU
+//! work on its own thread either way, blocking code keeps each connection a plain loop, and
+//! no runtime joins the build.
 
 mod accept;
 mod connection;
+mod handshake;
 mod policy;
 mod stats;
 
@@ -22,7 +39,7 @@ use crossbeam_channel::{bounded, Sender};
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::PolicyBackend;
 
-use self::accept::accept_loop;
+use self::accept::{accept_loop, PendingPool};
 use self::policy::{run_policy, warm_up_request, Job};
 pub use self::stats::ServerStats;
 use self::stats::{snapshot, Counters};
@@ -46,13 +63,21 @@ pub struct ServerConfig {
     pub queue: usize,
     /// How long a request may wait for room in the queue.
     pub queue_timeout: Duration,
-    /// Connections served at once; more are refused with HTTP 503.
+    /// Authenticated connections served at once; more are refused with HTTP 503. Sockets
+    /// still in their handshake do not count (see `max_pending`).
     pub max_clients: usize,
+    /// Sockets accepted but not yet through their handshake (upgrade and token check). When
+    /// that many are, the oldest of them is closed to make room if it has been waiting a
+    /// second, and otherwise the new socket is closed at once.
+    pub max_pending: usize,
+    /// Time a new socket has to send its upgrade request and be authenticated; then it is
+    /// closed. A real client needs one round trip.
+    pub handshake_timeout: Duration,
     /// Shared secret clients must send (`Authorization: Bearer T` or `Api-Key T`).
     pub token: Option<String>,
     /// After the first request of a batch, wait this long for more (0: take what is waiting).
     pub batch_wait: Duration,
-    /// A client that does not take a reply (or finish its handshake) in this time is dropped.
+    /// A client that does not take a reply in this time is dropped.
     pub io_timeout: Duration,
 }
 
@@ -64,6 +89,8 @@ impl Default for ServerConfig {
             queue: 32,
             queue_timeout: Duration::from_secs(30),
             max_clients: 64,
+            max_pending: 32,
+            handshake_timeout: Duration::from_secs(5),
             token: None,
             batch_wait: Duration::ZERO,
             io_timeout: Duration::from_secs(30),
@@ -77,6 +104,7 @@ struct Shared {
     config: ServerConfig,
     counters: Arc<Counters>,
     jobs: Sender<Job>,
+    pending: PendingPool,
     stop: AtomicBool,
 }
 
@@ -105,11 +133,15 @@ impl Server {
         if config.max_batch == 0
             || config.queue == 0
             || config.max_clients == 0
+            || config.max_pending == 0
             || config.max_message_bytes == 0
         {
             return Err(ServeError::Config(
-                "max batch, queue, max clients and max message bytes must be at least 1".into(),
+                "max batch, queue, max clients, max pending and max message bytes must be at least 1".into(),
             ));
+        }
+        if config.handshake_timeout.is_zero() {
+            return Err(ServeError::Config("the handshake timeout must be above zero".into()));
         }
         let (io, spec) = (backend.io().clone(), backend.spec().clone());
         if spec.cameras.len() != io.cameras {
@@ -160,6 +192,7 @@ impl Server {
                 config,
                 counters,
                 jobs,
+                pending: PendingPool::default(),
                 stop: AtomicBool::new(false),
             }),
         })

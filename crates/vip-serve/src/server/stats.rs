@@ -12,6 +12,11 @@ pub(super) struct Counters {
     pub(super) batches: AtomicU64,
     pub(super) largest_batch: AtomicUsize,
     pub(super) refused: AtomicU64,
+    pub(super) pending: AtomicUsize,
+    pub(super) threads: AtomicUsize,
+    pub(super) shed: AtomicU64,
+    pub(super) evicted: AtomicU64,
+    pub(super) handshake_failures: AtomicU64,
 }
 
 /// A snapshot of the server's counters.
@@ -19,7 +24,7 @@ pub(super) struct Counters {
 pub struct ServerStats {
     /// Connections accepted (handshake done) since start.
     pub connections: u64,
-    /// Connections open now.
+    /// Authenticated connections open now (at most `max_clients`).
     pub active: usize,
     /// Requests answered with actions.
     pub requests: u64,
@@ -31,6 +36,16 @@ pub struct ServerStats {
     pub largest_batch: usize,
     /// Handshakes refused (bad token, too many clients).
     pub refused: u64,
+    /// Sockets in their handshake now (at most `max_pending`).
+    pub pending: usize,
+    /// Connection threads running now (at most `max_pending + max_clients` and a few ending).
+    pub threads: usize,
+    /// Sockets closed at once on accept (the pending pool full of fresh sockets).
+    pub shed: u64,
+    /// Pending sockets closed to make room for a new one (idle in their handshake).
+    pub evicted: u64,
+    /// Handshakes that failed or ran past `handshake_timeout` (refusals not counted).
+    pub handshake_failures: u64,
 }
 
 pub(super) fn snapshot(c: &Counters) -> ServerStats {
@@ -42,5 +57,10 @@ pub(super) fn snapshot(c: &Counters) -> ServerStats {
         batches: c.batches.load(Ordering::Relaxed),
         largest_batch: c.largest_batch.load(Ordering::Relaxed),
         refused: c.refused.load(Ordering::Relaxed),
+        pending: c.pending.load(Ordering::Relaxed),
+        threads: c.threads.load(Ordering::Relaxed),
+        shed: c.shed.load(Ordering::Relaxed),
+        evicted: c.evicted.load(Ordering::Relaxed),
+        handshake_failures: c.handshake_failures.load(Ordering::Relaxed),
     }
 }
