@@ -114,7 +114,7 @@ fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message 
     let counters = &shared.counters;
     let fail = |text: String| {
         counters.bad_requests.fetch_add(1, Ordering::Relaxed);
-        Message::text(text)
+        Message::text(one_line(&text))
     };
     let request = match protocol::parse_request(bytes, &shared.info.io, &shared.info.spec) {
         Ok(r) => r,
@@ -140,4 +140,9 @@ fn answer(shared: &Shared, bytes: &[u8], prev_total_ms: Option<f64>) -> Message 
         Ok(Err(e)) => fail(e),
         Err(_) => fail("server error: the policy failed on this request".into()),
     }
+}
+
+/// `text` on one line (errors are sent as one line of text; a policy's error may hold more).
+fn one_line(text: &str) -> String {
+    text.split(['\n', '\r']).map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join("; ")
 }

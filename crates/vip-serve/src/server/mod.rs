@@ -40,7 +40,7 @@ use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::PolicyBackend;
 
 use self::accept::{accept_loop, PendingPool};
-use self::policy::{run_policy, warm_up_request, Job};
+use self::policy::{checked, run_policy, warm_up_request, Job};
 pub use self::stats::ServerStats;
 use self::stats::{snapshot, Counters};
 use crate::error::{Result, ServeError};
@@ -171,6 +171,11 @@ impl Server {
         let first = out.first().ok_or_else(|| {
             ServeError::Protocol("the policy answered the warm-up with nothing".into())
         })?;
+        if let Err(e) = checked(first.clone()) {
+            return Err(ServeError::Config(format!(
+                "the policy answers a neutral observation (grey frames, zero state) with NaN or infinity: its weights or statistics are broken ({e})"
+            )));
+        }
         info.has_sigma = first.sigma.is_some();
         info.has_stage = first.stage.is_some();
         let listener = TcpListener::bind(addr)

@@ -40,6 +40,29 @@ pub(super) fn warm_up_request(info: &PolicyInfo) -> OwnedRunnerInput {
     }
 }
 
+/// Refuses an answer that holds NaN or infinity, naming the output: such actions would move a
+/// robot anywhere. Whatever the input checks let through (a state in other units that is
+/// still under the bound, weights that overflow on an unusual image), no reply carries a
+/// non-finite number.
+pub(super) fn checked(out: RunnerOutput) -> std::result::Result<RunnerOutput, String> {
+    let finite = |values: &[f32]| values.iter().all(|v| v.is_finite());
+    let broken = if !finite(&out.actions) {
+        Some("actions")
+    } else if !out.sigma.as_deref().is_none_or(finite) {
+        Some("sigma")
+    } else if !finite(&out.instruction_box) {
+        Some("instruction box")
+    } else {
+        None
+    };
+    match broken {
+        None => Ok(out),
+        Some(what) => Err(format!(
+            "policy error: the policy's {what} came out NaN or infinite for this observation, so no actions are sent; likely cause: an input far outside what it was trained on (a `state` in other units or scaled wrongly, a corrupt image)"
+        )),
+    }
+}
+
 fn infer_guarded(
     backend: &dyn PolicyBackend,
     jobs: &[Job],
@@ -90,7 +113,7 @@ pub(super) fn run_policy(
                     let queue_ms = start.duration_since(job.enqueued).as_secs_f64() * 1e3;
                     let timing =
                         ServerTiming { infer_ms, queue_ms, batch_size: size, prev_total_ms: None };
-                    let _ = job.reply.try_send(Ok((out, timing)));
+                    let _ = job.reply.try_send(checked(out).map(|out| (out, timing)));
                 }
             }
             // One request may have broken the batch: answer each on its own.
@@ -104,7 +127,8 @@ pub(super) fn run_policy(
                         batch_size: 1,
                         prev_total_ms: None,
                     };
-                    let _ = job.reply.try_send(one.map(|mut o| (o.remove(0), timing)));
+                    let one = one.and_then(|mut o| checked(o.remove(0)));
+                    let _ = job.reply.try_send(one.map(|out| (out, timing)));
                 }
             }
             Err(e) => {
