@@ -33,7 +33,10 @@ use vip_nn::preprocess::{
 use vip_nn::runner::{OwnedImage, OwnedInstruction, OwnedRunnerInput, RunnerInput, RunnerOutput};
 
 use crate::error::{Result, ServeError};
-use crate::msgpack::{self, f32_array, get, map, numbers, text_of, u8_array, DType, NdArrayRef};
+use crate::msgpack::{
+    self, f32_array, get, map, numbers, numbers_at_most, text_of, u8_array, DType, DecodeLimits,
+    NdArrayRef,
+};
 
 /// Key of the proprioception array.
 pub const STATE_KEY: &str = "state";
@@ -51,6 +54,12 @@ pub const IMAGE_BOX_KEY: &str = "instruction.image_box";
 pub const BLANK_KEY: &str = "instruction.blank";
 /// Version of this message layout, in the metadata under `protocol`.
 pub const PROTOCOL: &str = "vip-serve/1 (openpi websocket, msgpack-numpy)";
+/// Largest image accepted (camera frame or instruction image), in pixels: 4096 x 4096.
+pub const MAX_IMAGE_PIXELS: usize = 4096 * 4096;
+/// Largest magnitude accepted in a numeric input (`state`, boxes, `instruction.expand`). No
+/// robot's units come near it; a value beyond it is a unit or scaling mistake or a corrupt
+/// reading, and would drive the policy's activations to infinity.
+pub const MAX_ABS_INPUT: f32 = 1e6;
 
 /// What a server tells each client on connect.
 #[derive(Debug, Clone)]
@@ -255,9 +264,12 @@ fn image(value: &ValueRef, key: &str) -> Result<OwnedImage> {
         )));
     }
     match *array.shape() {
-        [h, w, 3] if h > 0 && w > 0 => {
+        [h, w, 3] if h > 0 && w > 0 && h.saturating_mul(w) <= MAX_IMAGE_PIXELS => {
             Ok(OwnedImage { rgb: array.data.to_vec(), width: w, height: h })
         }
+        [h, w, 3] if h > 0 && w > 0 => Err(bad(format!(
+            "`{key}` is {w} x {h} pixels, more than the {MAX_IMAGE_PIXELS} accepted; send the camera's frames (the server resizes them)"
+        ))),
         _ => Err(bad(format!(
             "`{key}` has shape {:?}, expected [height, width, 3] (HWC)",
             array.shape()
@@ -265,30 +277,39 @@ fn image(value: &ValueRef, key: &str) -> Result<OwnedImage> {
     }
 }
 
-fn finite(values: &[f32], key: &str) -> Result<()> {
-    match values.iter().all(|v| v.is_finite()) {
-        true => Ok(()),
-        false => Err(bad(format!("`{key}` holds NaN or infinite values"))),
+/// Refuses NaN, infinities and values beyond [`MAX_ABS_INPUT`].
+fn in_range(values: &[f32], key: &str) -> Result<()> {
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(bad(format!("`{key}` holds NaN or infinite values")));
+    }
+    match values.iter().position(|v| v.abs() > MAX_ABS_INPUT) {
+        None => Ok(()),
+        Some(i) => Err(bad(format!(
+            "`{key}` holds {:e} (value {i}), beyond +-{MAX_ABS_INPUT:e}: out of range for any robot's units; check the units and scaling of what you send",
+            values[i]
+        ))),
     }
 }
 
 /// One box `[4]`, or one per camera `[cameras, 4]` when `cameras > 0`.
 fn boxes(value: &ValueRef, key: &str, cameras: usize) -> Result<Vec<[f32; 4]>> {
-    let (values, shape) = numbers(value, key)?;
+    let (values, shape) = numbers_at_most(value, key, 4 * cameras.max(1))?;
     match shape.as_slice() {
         [4] => {}
         [n, 4] if *n == cameras && cameras > 0 => {}
         _ if cameras > 0 => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised) or [{cameras}, 4]"))),
         _ => return Err(bad(format!("`{key}` has shape {shape:?}, expected [4] (x1, y1, x2, y2 normalised)"))),
     }
-    finite(&values, key)?;
+    in_range(&values, key)?;
     Ok(values.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect())
 }
 
 /// Parses and checks an observation message against the policy's shapes. Every mistake is
-/// one line naming the key and what was expected.
+/// one line naming the key and what was expected. The message is decoded within
+/// [`DecodeLimits::observation`], so what it may cost in memory follows from the policy's
+/// shapes, not from what its headers claim.
 pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<OwnedRunnerInput> {
-    let value = msgpack::decode(bytes)?;
+    let value = msgpack::decode_with(bytes, &DecodeLimits::observation(io, spec))?;
     let ValueRef::Map(entries) = &value else {
         return Err(bad("the observation must be a map (a Python dict) of arrays".into()));
     };
@@ -304,7 +325,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
             continue;
         }
         match key {
-            STATE_KEY => state = Some(numbers(v, key)?),
+            STATE_KEY => state = Some(numbers_at_most(v, key, io.history * io.proprio_dim)?),
             BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY
                 if !allow_instruction =>
             {
@@ -323,10 +344,14 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
                 })?);
             }
             EXPAND_KEY => {
-                let (values, _) = numbers(v, key)?;
+                let (values, _) = numbers_at_most(v, key, 1)?;
                 match values.as_slice() {
-                    [e] if e.is_finite() && *e > 0.0 => expand = Some(*e),
-                    _ => return Err(bad(format!("`{key}` must be one positive number"))),
+                    [e] if e.is_finite() && *e > 0.0 && *e <= MAX_ABS_INPUT => expand = Some(*e),
+                    _ => {
+                        return Err(bad(format!(
+                            "`{key}` must be one positive number (at most {MAX_ABS_INPUT:e})"
+                        )))
+                    }
                 }
             }
             IMAGE_KEY => instr_image = Some(image(v, key)?),
@@ -368,7 +393,7 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
             )));
         }
     };
-    finite(&proprio, STATE_KEY)?;
+    in_range(&proprio, STATE_KEY)?;
     let given = [bbox.is_some(), instr_image.is_some(), blank].iter().filter(|&&b| b).count();
     if given > 1 {
         return Err(bad(format!(
