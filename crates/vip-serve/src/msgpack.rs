@@ -451,6 +451,8 @@ pub fn to_json(value: &ValueRef) -> Result<serde_json::Value> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vip_nn::checkpoint::DataSpec;
+    use vip_nn::policy::PolicyIo;
 
     #[test]
     fn arrays_round_trip_and_sizes_are_checked() {
