@@ -17,6 +17,7 @@ use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
+use parquet::file::metadata::ParquetMetaData;
 use parquet::file::properties::WriterProperties;
 
 use crate::error::{DataError, Result};
@@ -206,10 +207,55 @@ pub fn write_tasks_parquet(path: &Path, tasks: &[String]) -> Result<()> {
 }
 
 /// Reads every record batch of a parquet file.
+///
+/// The parquet reader asserts on some corrupt footers (a negative column offset panicked in
+/// `ColumnChunkMetaData::byte_range`, found by tests/fuzz.rs): the footer's column ranges are
+/// checked against the file first, and a panic still raised inside the reader becomes this
+/// file's error instead of ending the process.
 pub fn read_batches(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
+    let read =
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_batches_checked(path)));
+    read.unwrap_or_else(|panic| {
+        let why = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        Err(DataError::parquet(path, format!("corrupt data (the parquet reader failed: {why})")))
+    })
+}
+
+/// Refuses column chunks whose byte range is negative or beyond the file's end.
+fn check_footer(path: &Path, meta: &ParquetMetaData, file_len: u64) -> Result<()> {
+    for (g, rg) in meta.row_groups().iter().enumerate() {
+        for c in rg.columns() {
+            let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+            let len = c.compressed_size();
+            let end = start.checked_add(len);
+            let inside = c.data_page_offset() >= 0
+                && start >= 0
+                && len >= 0
+                && end.is_some_and(|e| e as u64 <= file_len);
+            if !inside {
+                return Err(DataError::parquet(
+                    path,
+                    format!(
+                        "corrupt footer: row group {g}, column '{}' claims bytes {start} + {len} of a {file_len}-byte file",
+                        c.column_path()
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn read_batches_checked(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| DataError::parquet(path, format!("not a readable parquet file ({e})")))?;
+    check_footer(path, builder.metadata(), file_len)?;
     let schema = builder.schema().clone();
     let reader = builder.with_batch_size(8192).build().map_err(|e| DataError::parquet(path, e))?;
     let mut batches = Vec::new();

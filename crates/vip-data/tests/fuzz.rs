@@ -613,3 +613,51 @@ fn fuzz_random_bytes_as_dataset_files() {
         result
     });
 }
+
+// ----- crashes the fuzzing found ------------------------------------------------------------
+
+/// parquet 60.2.0 asserts ("column start and length should not be negative", in
+/// `ColumnChunkMetaData::byte_range`) on a footer whose column offset is negative: found by
+/// `fuzz_mutated_parquet_files` with FUZZ_CASES=20000, shrunk to one byte of the data file
+/// set to 0xff. The input is replayed, then footer bytes of each parquet file (at most 400
+/// a file) are set to 0xff and 0x80: each read is a result, and none is a panic caught
+/// inside the reader.
+#[test]
+fn regression_a_corrupt_parquet_footer_is_an_error_not_a_panic() {
+    let seed = seed();
+    let (_dir, root) = workdir(&seed, "footer");
+    let path = root.join(PARQUETS[0]);
+    let original = std::fs::read(&path).unwrap();
+    let mut bytes = original.clone();
+    apply_bytes(&mut bytes, &ByteEdit::Set(6094564108215549725, 255));
+    std::fs::write(&path, &bytes).unwrap();
+    let e = vip_data::arrow_io::read_columns(&path).map(|_| ()).expect_err("refused").to_string();
+    assert!(e.contains("file-000.parquet") && e.contains("corrupt footer"), "{e}");
+    run_case(&root, PARQUETS[0], &bytes).unwrap();
+    std::fs::write(&path, &original).unwrap();
+    for file in PARQUETS {
+        let path = root.join(file);
+        let original = std::fs::read(&path).unwrap();
+        let n = original.len();
+        let footer = u32::from_le_bytes(original[n - 8..n - 4].try_into().unwrap()) as usize;
+        // At most 400 positions a file, spread over the footer (each read takes ~1 ms).
+        let stride = footer.div_ceil(400).max(1);
+        for pos in (n - 8 - footer..n - 8).step_by(stride) {
+            for v in [0xffu8, 0x80] {
+                let mut b = original.clone();
+                b[pos] = v;
+                std::fs::write(&path, &b).unwrap();
+                let read = std::panic::catch_unwind(|| vip_data::arrow_io::read_columns(&path));
+                let read = read.unwrap_or_else(|_| panic!("{file}: byte {pos} = {v:#x} panicked"));
+                if let Err(e) = read {
+                    let e = e.to_string();
+                    assert!(
+                        !e.contains("parquet reader failed"),
+                        "{file}: byte {pos} = {v:#x}: {e}"
+                    );
+                }
+            }
+        }
+        std::fs::write(&path, &original).unwrap();
+    }
+}

@@ -72,6 +72,14 @@ fn one_line(e: impl ToString) -> String {
     e
 }
 
+/// The error opening `root` (its dataset's Debug text is too long for a failure message).
+fn open_err(root: &Path) -> String {
+    match LeRobotDataset::open(root) {
+        Ok(_) => panic!("{} opened", root.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
 fn problems(root: &Path) -> String {
     check(root).iter().map(|p| format!("{}: {}", p.file, p.message)).collect::<Vec<_>>().join("\n")
 }
@@ -106,7 +114,7 @@ fn case1_a_huge_width_or_unknown_placeholder_in_a_path_template_is_refused() {
     edit_info(&root, |v| {
         v["video_path"] = "videos/{video_key}/{episode_index:03d}.mp4".into();
     });
-    let e = one_line(LeRobotDataset::open(&root).err().expect("refused"));
+    let e = one_line(open_err(&root));
     assert!(
         e.contains("video_path") && e.contains("unknown placeholder {episode_index:03d}"),
         "{e}"
@@ -132,7 +140,7 @@ fn case2_a_camera_shape_without_height_width_3_is_refused_by_every_reader() {
                 && e.contains("8192"),
             "{e}"
         );
-        let e = one_line(LeRobotDataset::open(&root).err().expect("refused"));
+        let e = one_line(open_err(&root));
         assert!(e.contains("[height, width, 3]"), "{e}");
         let p = problems(&root);
         assert!(p.contains("info.json") && p.contains(CAM), "check reports it: {p}");
@@ -144,7 +152,7 @@ fn case3_a_zero_size_video_camera_is_refused_and_the_decoder_never_loops() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "zero", Storage::Video(VideoCodec::H264));
     edit_info(&root, |v| v["features"][CAM]["shape"] = serde_json::json!([0, 0, 3]));
-    let e = one_line(LeRobotDataset::open(&root).err().expect("refused"));
+    let e = one_line(open_err(&root));
     assert!(e.contains(CAM) && e.contains("[0, 0, 3]") && e.contains("1..=8192"), "{e}");
     assert!(problems(&root).contains("[0, 0, 3]"));
     // The decoder itself refuses zero-size frames (it used to read 0 bytes forever).
@@ -181,7 +189,7 @@ fn case4_statistics_of_the_wrong_length_or_not_finite_are_refused_on_open() {
     for (name, key, value, want) in cases {
         let root = dataset(dir.path(), name, Storage::Image);
         edit_stats(&root, |v| v["action"][key] = value.clone());
-        let e = one_line(LeRobotDataset::open(&root).err().expect("refused"));
+        let e = one_line(open_err(&root));
         assert!(
             e.contains("meta/stats.json") && e.contains("feature 'action'") && e.contains(want),
             "{name}: {e}"
@@ -191,7 +199,7 @@ fn case4_statistics_of_the_wrong_length_or_not_finite_are_refused_on_open() {
     // A camera's statistics are per colour channel.
     let root = dataset(dir.path(), "camera", Storage::Image);
     edit_stats(&root, |v| v[CAM]["std"] = serde_json::json!([[[0.1]], [[0.1]]]));
-    let e = one_line(LeRobotDataset::open(&root).err().expect("refused"));
+    let e = one_line(open_err(&root));
     assert!(e.contains(CAM) && e.contains("'std' has 2 values, the feature has 3"), "{e}");
 }
 
