@@ -226,7 +226,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     let io = PolicyIo::new().with_cameras(cameras).with_image_width(w).with_image_height(h);
     drop(ds);
     let t = Instant::now();
-    let data = TrainData::open(&[a.dir.clone()], &train, &io, 0, a.cache.as_deref())?;
+    let data = TrainData::open(std::slice::from_ref(&a.dir), &train, &io, 0, a.cache.as_deref())?;
     let decode_seconds = t.elapsed().as_secs_f64();
     let frames_decoded = data.sets[0].frames.frames_decoded;
     let frames = data.sets[0].ds.num_frames();
