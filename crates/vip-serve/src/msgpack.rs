@@ -187,18 +187,18 @@ pub fn scan(bytes: &[u8], limits: &DecodeLimits) -> Result<usize> {
             }
             Item::Container(h, n) => {
                 let (items, kind) = match marker {
-                    0x80..=0x8f | 0xde | 0xdf => (n / 2, "map"),
-                    _ => (n, "array"),
+                    0x80..=0x8f | 0xde | 0xdf => (n / 2, "a map"),
+                    _ => (n, "an array"),
                 };
                 let rest = bytes.len().saturating_sub(pos + h);
                 if n > rest {
                     return Err(truncated(&format!(
-                        "a {kind} of {items} items in the {rest} bytes left"
+                        "{kind} of {items} items in the {rest} bytes left"
                     )));
                 }
                 if items > limits.max_items {
                     return Err(limit_error(format!(
-                        "a {kind} of {items} items (at most {})",
+                        "{kind} of {items} items (at most {})",
                         limits.max_items
                     )));
                 }
