@@ -17,9 +17,10 @@
 //!
 //! Why threads and not an async runtime (tokio + tokio-tungstenite): the bounds above make a
 //! thread per socket cheap where it matters. With 40 idle sockets (connected, never
-//! handshaking), 32 are held and 8 closed at once: 32 more threads and 0.6 MiB more RSS
-//! (a thread's stack is mapped, not resident; `tests/faults.rs` prints the figures), and a
-//! real client gets actions in about a second. The policy's forward pass is blocking CPU
+//! handshaking), 32 are held and 8 closed at once: `vip serve` of virt-tiny goes from 4 to 36
+//! threads and from 16.8 to 17.7 MiB RSS (a thread's stack is mapped, not resident), and
+//! stays at 36 threads with 140 idle sockets; all are closed at the deadline. A real client
+//! gets actions in about a second (`tests/faults.rs` measures it and prints the figures). The policy's forward pass is blocking CPU
 //! work on its own thread either way, blocking code keeps each connection a plain loop, and
 //! no runtime joins the build.
 

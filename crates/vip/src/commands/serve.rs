@@ -51,9 +51,18 @@ pub struct ServeArgs {
     /// connection closed (code 1009).
     #[arg(long, default_value_t = 64 << 20)]
     max_message_bytes: usize,
-    /// Connections served at once; more are refused with HTTP 503.
+    /// Authenticated connections served at once; more are refused with HTTP 503. Sockets still
+    /// in their handshake do not count (see --max-pending).
     #[arg(long, default_value_t = 64)]
     max_clients: usize,
+    /// Sockets accepted but not yet through their handshake (upgrade and token check); when
+    /// that many are, the oldest is closed to make room if it has waited a second, else the
+    /// new one is closed at once.
+    #[arg(long, default_value_t = 32)]
+    max_pending: usize,
+    /// Seconds a new socket has to send its upgrade request and be authenticated.
+    #[arg(long, default_value_t = 5.0)]
+    handshake_timeout_s: f64,
     /// Checked requests that may wait for the policy (back-pressure beyond that).
     #[arg(long, default_value_t = 32)]
     queue: usize,
@@ -103,6 +112,15 @@ pub fn run(args: ServeArgs) -> Result<()> {
         args.batch_wait_ms,
         token,
     )?;
+    if !(args.handshake_timeout_s.is_finite() && (0.1..=300.0).contains(&args.handshake_timeout_s))
+    {
+        bail!("--handshake-timeout-s must be between 0.1 and 300");
+    }
+    let config = ServerConfig {
+        max_pending: args.max_pending,
+        handshake_timeout: Duration::from_secs_f64(args.handshake_timeout_s),
+        ..config
+    };
     let loopback =
         args.host.parse::<IpAddr>().map(|ip| ip.is_loopback()).unwrap_or(args.host == "localhost");
     if !loopback && config.token.is_none() {
