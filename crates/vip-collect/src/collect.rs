@@ -17,7 +17,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use crossbeam_channel::bounded;
-use vip_data::info::SIM_TASK_KEY;
+use vip_core::thread::{catch, join_all};
+use vip_data::info::{DatasetInfo, COLLECT_KEY, SIM_TASK_KEY};
 use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
 use vip_sim::camera::{camera_model, validate_image_size, CameraRig, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
@@ -73,6 +74,41 @@ impl CollectConfig {
             tail_seconds: DEFAULT_TAIL_SECONDS,
         }
     }
+}
+
+impl CollectConfig {
+    /// What decides the dataset's content (not the number of workers), as recorded in
+    /// `meta/info.json` under [`COLLECT_KEY`].
+    fn settings(&self) -> serde_json::Value {
+        serde_json::json!({
+            "task": self.task.name(),
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "image_size": [self.image_size.0, self.image_size.1],
+            "storage": format!("{:?}", self.storage),
+            "tail_seconds": self.tail_seconds,
+        })
+    }
+}
+
+/// The summary of a dataset at `cfg.out` that this collection, with the same settings, has
+/// already written (run again after it finished, or killed after publishing); `None` if there is
+/// none (then the writer refuses an existing folder).
+fn already_collected(cfg: &CollectConfig, settings: &serde_json::Value) -> Option<CollectSummary> {
+    let text = std::fs::read(cfg.out.join("meta/info.json")).ok()?;
+    let info: DatasetInfo = serde_json::from_slice(&text).ok()?;
+    let done = info.extra.get(COLLECT_KEY)?;
+    if done.get("settings")? != settings {
+        return None;
+    }
+    Some(CollectSummary {
+        dataset: cfg.out.display().to_string(),
+        task: cfg.task.to_string(),
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        failed_seeds: serde_json::from_value(done.get("failed_seeds")?.clone()).ok()?,
+        seconds: 0.0,
+    })
 }
 
 /// What a collection produced.
@@ -211,6 +247,10 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
             cfg.tail_seconds
         )));
     }
+    let settings = cfg.settings();
+    if let Some(done) = already_collected(cfg, &settings) {
+        return Ok(done);
+    }
     let mut options =
         WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
     options.extra_info.insert(SIM_TASK_KEY.into(), cfg.task.name().into());
@@ -233,7 +273,13 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
                 )?;
                 Ok((env, rig))
             };
-            let (mut env, mut rig) = match setup() {
+            let panicked = |what: String, m: String| {
+                CollectError::Usage(format!(
+                    "{what}: the simulator panicked ({m}); nothing written"
+                ))
+            };
+            let set_up = catch(setup).unwrap_or_else(|m| Err(panicked("setting up".into(), m)));
+            let (mut env, mut rig) = match set_up {
                 Ok(x) => x,
                 Err(e) => {
                     let _ = tx.send(Err(e));
@@ -245,14 +291,20 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
                 if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
                     break;
                 }
-                let r = record_episode(
-                    &mut env,
-                    &mut rig,
-                    cfg.seed + k as u64,
-                    (cfg.tail_seconds * CONTROL_HZ).round() as usize,
-                )
+                let seed = cfg.seed + k as u64;
+                let tail = (cfg.tail_seconds * CONTROL_HZ).round() as usize;
+                let r = catch(|| {
+                    #[cfg(test)]
+                    if seed == tests::PANIC_AT_SEED.load(Ordering::Relaxed) {
+                        panic!("injected by the test");
+                    }
+                    record_episode(&mut env, &mut rig, seed, tail)
+                })
+                .unwrap_or_else(|m| Err(panicked(format!("episode seed {seed}"), m)))
                 .map(|(rec, ok)| (k, rec, ok));
-                if tx.send(r).is_err() {
+                let failed = r.is_err();
+                // After a panic the simulator may be half updated: this worker stops.
+                if tx.send(r).is_err() || failed {
                     break;
                 }
             }
@@ -289,16 +341,27 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         }
     }
     drop(rx);
-    for hd in handles {
-        let _ = hd.join();
-    }
+    let joined = join_all(handles);
     result?;
+    joined.map_err(|m| {
+        CollectError::Usage(format!("a collect worker panicked ({m}); nothing written"))
+    })?;
+    if next_to_write != cfg.episodes {
+        return Err(CollectError::Usage(format!(
+            "only {next_to_write} of {} episodes came back from the workers; nothing written",
+            cfg.episodes
+        )));
+    }
     let episodes = writer.num_episodes();
     if episodes == 0 {
         return Err(CollectError::Usage(format!(
             "every expert episode failed (seeds {failed:?}); nothing written"
         )));
     }
+    writer.set_info(
+        COLLECT_KEY,
+        serde_json::json!({ "settings": settings, "failed_seeds": failed.clone() }),
+    );
     let root = writer.finish()?;
     Ok(CollectSummary {
         dataset: root.display().to_string(),
@@ -308,4 +371,31 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         failed_seeds: failed,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    use super::*;
+
+    /// The seed whose episode panics inside its worker (test builds only).
+    pub(super) static PANIC_AT_SEED: AtomicU64 = AtomicU64::new(u64::MAX);
+
+    #[test]
+    fn a_panicking_worker_fails_the_collection_and_publishes_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("ds");
+        let mut cfg = CollectConfig::new(TaskKind::MoveBox, 3, out.clone());
+        cfg.image_size = (32, 24);
+        cfg.storage = Storage::Image;
+        cfg.workers = 2;
+        cfg.seed = 40;
+        PANIC_AT_SEED.store(41, Ordering::Relaxed);
+        let err = collect(&cfg, |_, _| {}).unwrap_err().to_string();
+        PANIC_AT_SEED.store(u64::MAX, Ordering::Relaxed);
+        assert!(err.contains("episode seed 41") && err.contains("panicked"), "{err}");
+        assert!(!err.contains('\n'), "one line: {err}");
+        assert!(!out.exists(), "a short dataset was published");
+    }
 }

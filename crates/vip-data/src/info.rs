@@ -234,6 +234,9 @@ pub struct DatasetInfo {
 
 /// Key of `meta/info.json` naming the simulator task a dataset was collected for.
 pub const SIM_TASK_KEY: &str = "vip_task";
+/// Key of `meta/info.json` holding the settings `vip collect` wrote the dataset with (and the
+/// seeds whose expert failed), so the same command run again finds its work done.
+pub const COLLECT_KEY: &str = "vip_collect";
 
 fn default_chunks() -> usize {
     DEFAULT_CHUNK_SIZE

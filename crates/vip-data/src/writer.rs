@@ -244,6 +244,11 @@ impl DatasetWriter {
         self.episodes.len()
     }
 
+    /// Sets a key of `meta/info.json` besides the format's own (written by [`Self::finish`]).
+    pub fn set_info(&mut self, key: &str, value: serde_json::Value) {
+        self.options.extra_info.insert(key.into(), value);
+    }
+
     /// Appends one episode.
     pub fn add_episode(&mut self, ep: &EpisodeRecord) -> Result<()> {
         let n = ep.length;

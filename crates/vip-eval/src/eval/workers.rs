@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
+use vip_core::thread::{catch, join_all};
 use vip_nn::runner::{OwnedRunnerInput, PolicyBackend, RunnerInput, RunnerOutput};
 use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::TabletopEnv;
@@ -133,11 +134,17 @@ pub fn evaluate(
             sample = batch.pop().map(|(_, r)| r);
         }
     }
-    for h in handles {
-        let _ = h.join();
-    }
+    let joined = join_all(handles);
     if let Some(e) = first_error {
         return Err(e);
+    }
+    joined.map_err(|m| EvalError::Usage(format!("an evaluation worker panicked ({m})")))?;
+    if results.len() != cfg.episodes {
+        return Err(EvalError::Usage(format!(
+            "only {} of {} episodes came back from the workers",
+            results.len(),
+            cfg.episodes
+        )));
     }
     let seconds = t0.elapsed().as_secs_f64();
     let inference_hz = match &sample {
@@ -169,7 +176,10 @@ fn worker(
     abort: &AtomicBool,
     link: PolicyLink,
 ) {
-    let (env, rig) = match simulator(cfg, p.size) {
+    let set_up = catch(|| simulator(cfg, p.size)).unwrap_or_else(|m| {
+        Err(EvalError::Usage(format!("setting up a simulator: it panicked ({m})")))
+    });
+    let (env, rig) = match set_up {
         Ok(x) => x,
         Err(e) => {
             let _ = link.to_policy.send(ToPolicy::Done(Err(e)));
@@ -182,7 +192,10 @@ fn worker(
         if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
             break;
         }
-        let r = runner.run(k);
+        let r = catch(|| runner.run(k)).unwrap_or_else(|m| {
+            Err(EvalError::Usage(format!("episode {k}: the simulator panicked ({m})")))
+        });
+        // After a panic the simulator may be half updated: this worker stops.
         let failed = r.is_err();
         if runner.policy.to_policy.send(ToPolicy::Done(r)).is_err() || failed {
             break;
