@@ -43,6 +43,27 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     result
 }
 
+/// Removes the [`temp_sibling`] files in `dir` (any process id) that a killed writer left;
+/// only for a folder this process is the one writer of. Best effort: a file that cannot be
+/// removed stays (every reader skips hidden names).
+pub fn remove_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let temporary = is_temporary(&e.file_name().to_string_lossy());
+        if temporary && e.file_type().is_ok_and(|t| t.is_file()) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+/// Whether a file name is a [`temp_sibling`] name (`.NAME.tmpPID`).
+pub fn is_temporary(name: &str) -> bool {
+    name.starts_with('.')
+        && name
+            .rsplit_once(".tmp")
+            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
 fn parent(path: &Path) -> &Path {
     path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."))
 }
@@ -61,6 +82,21 @@ mod tests {
         let names: Vec<_> =
             std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, vec![std::ffi::OsString::from("a.json")]);
+    }
+
+    #[test]
+    fn temporaries_of_killed_writers_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["a.parquet", ".a.parquet.tmp123", ".b.tmp", ".hidden", "c.tmp9"] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        remove_temporaries(dir.path());
+        let mut names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        names.sort();
+        assert_eq!(names, [".b.tmp", ".hidden", "a.parquet", "c.tmp9"]);
     }
 
     #[test]

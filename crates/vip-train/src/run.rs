@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 
 use burn::optim::ModuleOptimizer;
 use serde::{Deserialize, Serialize};
-use vip_core::fs::{publish, temp_sibling};
+use vip_core::fs::{is_temporary, publish, remove_temporaries, temp_sibling, write_atomic};
 use vip_nn::checkpoint::{self, DataSpec, NormStats};
 use vip_nn::policies::{AnyPolicy, PolicyConfig};
 
@@ -38,9 +38,6 @@ use crate::error::{Result, TrainError};
 pub const RUN_FORMAT: u32 = 1;
 /// Name of a checkpoint's weights file.
 pub const MODEL_FILE: &str = "model.safetensors";
-/// Environment variable (tests only): abort the process in the middle of writing the
-/// checkpoint of this step, as `kill -9` would.
-pub const ABORT_ENV: &str = "VIP_TRAIN_ABORT_IN_CHECKPOINT";
 
 /// `run.json`: what a run trains, so `--resume` can continue it without repeating flags.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -123,23 +120,45 @@ pub struct CheckpointContent<'a> {
 }
 
 impl RunDir {
-    /// Starts a new run: `root` must not exist or be empty (a finished or running run is
-    /// never overwritten; continue one with [`RunDir::open`]).
+    /// Starts a new run: `root` must not exist or be empty (a run with a checkpoint is never
+    /// overwritten; continue one with [`RunDir::open`]). A run folder that has no complete
+    /// checkpoint yet (killed in its first steps) and was started with the same settings is
+    /// started again; with other settings it is refused.
     pub fn create(root: &Path, meta: &RunMeta) -> Result<Self> {
         if root.join("run.json").exists() {
-            return Err(TrainError::Usage(format!(
-                "{} already holds a run; pass --resume to continue it, or choose another --out",
-                root.display()
-            )));
+            let (run, existing) = Self::open(root)?;
+            if run.last().is_some() {
+                return Err(TrainError::Usage(format!(
+                    "{} already holds a run; pass --resume to continue it, or choose another --out",
+                    root.display()
+                )));
+            }
+            if serde_json::to_value(&existing).ok() != serde_json::to_value(meta).ok() {
+                return Err(TrainError::Usage(format!(
+                    "{} holds a run with other settings and no checkpoint yet; pass --resume to \
+                     restart it with its own settings, or choose another --out",
+                    root.display()
+                )));
+            }
+            run.clean_partial();
+            return Ok(run);
         }
-        if root.exists() && fs::read_dir(root).map_err(io_err(root))?.next().is_some() {
-            return Err(TrainError::Usage(format!(
-                "{} exists and is not empty; choose another --out",
-                root.display()
-            )));
+        // What a run killed before writing run.json leaves: the folder, maybe run.json's
+        // temporary. Anything else is someone's data.
+        if root.exists() {
+            let entries = fs::read_dir(root).map_err(io_err(root))?;
+            if entries.flatten().any(|e| !is_temporary(&e.file_name().to_string_lossy())) {
+                return Err(TrainError::Usage(format!(
+                    "{} exists and is not empty; choose another --out",
+                    root.display()
+                )));
+            }
+            remove_temporaries(root);
         }
+        fs::create_dir_all(root).map_err(io_err(root))?;
+        let path = root.join("run.json");
+        write_atomic(&path, &json(meta)).map_err(io_err(&path))?;
         fs::create_dir_all(root.join("checkpoints")).map_err(io_err(root))?;
-        write_synced(&root.join("run.json"), &json(meta))?;
         Ok(Self { root: root.to_path_buf() })
     }
 
@@ -198,9 +217,6 @@ impl RunDir {
         }
         fs::create_dir_all(tmp.join("training_state")).map_err(io_err(&tmp))?;
         checkpoint::save_with_spec(&tmp.join(MODEL_FILE), policy, config, stats, Some(spec))?;
-        if std::env::var(ABORT_ENV).ok().and_then(|v| v.parse::<usize>().ok()) == Some(step) {
-            std::process::abort();
-        }
         write_synced(&tmp.join("config.json"), &json(config))?;
         write_synced(&tmp.join("train_config.json"), &json(train))?;
         write_synced(&tmp.join("stats.json"), &json(stats))?;

@@ -137,7 +137,7 @@ pub fn train(
     let mut policy_config = plan.policy.clone();
     *policy_config.io_mut() = data.io.clone();
     policy_config.validate()?;
-    let init_prefixes = if plan.init_prefixes.is_empty() {
+    let init_prefixes: Vec<String> = if plan.init_prefixes.is_empty() {
         policy_config.pretrained_prefixes().iter().map(|s| s.to_string()).collect()
     } else {
         plan.init_prefixes.clone()
@@ -147,17 +147,25 @@ pub fn train(
         format: RUN_FORMAT,
         stage: plan.train.stage,
         datasets: plan.datasets.clone(),
-        policy: policy_config.clone(),
+        policy: policy_config,
         train: plan.train.clone(),
-        init_from: init_from.clone(),
-        init_prefixes: if init_from.is_some() { init_prefixes.clone() } else { vec![] },
+        init_prefixes: if init_from.is_some() { init_prefixes } else { vec![] },
+        init_from,
     };
-    // Check the pre-trained checkpoint before creating anything.
+    // Build the model (and check the pre-trained checkpoint) before creating anything.
+    let from = fresh_start(&meta)?;
+    let run = RunDir::create(&plan.out, &meta)?;
+    run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
+}
+
+/// Step 0 of a run: the policy initialised from the run's seed (its pre-trained prefixes loaded
+/// from `init_from`) and a new optimiser.
+fn fresh_start(meta: &RunMeta) -> Result<LoopStart> {
     let device = Device::flex().autodiff();
-    device.seed(plan.train.seed);
-    let mut policy = policy_config.init(&device)?;
-    if let Some(path) = &init_from {
-        let prefixes: Vec<&str> = init_prefixes.iter().map(String::as_str).collect();
+    device.seed(meta.train.seed);
+    let mut policy = meta.policy.init(&device)?;
+    if let Some(path) = &meta.init_from {
+        let prefixes: Vec<&str> = meta.init_prefixes.iter().map(String::as_str).collect();
         policy = checkpoint::load_partial(policy, path, &prefixes).map_err(|e| {
             TrainError::Usage(format!(
                 "initialising from {}: {e} (was it trained with the same preset?)",
@@ -165,13 +173,12 @@ pub fn train(
             ))
         })?;
     }
-    let run = RunDir::create(&plan.out, &meta)?;
-    let optim = adamw(&plan.train);
-    let from = LoopStart { policy, optim, step: 0, elapsed_s: 0.0 };
-    run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
+    Ok(LoopStart { policy, optim: adamw(&meta.train), step: 0, elapsed_s: 0.0 })
 }
 
-/// Continues a run from its `last` checkpoint with the settings in its `run.json`.
+/// Continues a run from its `last` checkpoint with the settings in its `run.json`; a run killed
+/// before its first checkpoint starts again from step 0 (every step is a function of the seed,
+/// so the result is the uninterrupted run's).
 pub fn resume(
     root: &Path,
     cache_dir: Option<&Path>,
@@ -180,13 +187,12 @@ pub fn resume(
 ) -> Result<TrainSummary> {
     let (run, meta) = RunDir::open(root)?;
     run.clean_partial();
-    let last = run.last().ok_or_else(|| {
-        TrainError::Usage(format!(
-            "{} has no complete checkpoint to resume from; start it again without --resume",
-            root.display()
-        ))
-    })?;
-    let state = RunDir::training_state(&last)?;
+    if let Some(last) = run.last() {
+        if RunDir::training_state(&last)?.step >= meta.train.steps {
+            // Finished already (killed after its last checkpoint, or run twice): nothing to do.
+            return Ok(finished_summary(&run, &meta, &last));
+        }
+    }
     let in_run = |e: TrainError| TrainError::Usage(format!("{}: run.json: {e}", root.display()));
     meta.train.validate().map_err(in_run)?;
     meta.policy.validate().map_err(|e| in_run(e.into()))?;
@@ -203,15 +209,52 @@ pub fn resume(
             root.display()
         )));
     }
-    let device = Device::flex().autodiff();
-    let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
-    let policy = with_param_ids(loaded.policy, &state.param_ids)?;
-    let opt_path = last.join("training_state/optimizer.bpk");
-    let optim = adamw(&meta.train)
-        .load(&opt_path)
-        .map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
-    let from = LoopStart { policy, optim, step: state.step, elapsed_s: state.elapsed_s };
+    let from = match run.last() {
+        None => fresh_start(&meta)?,
+        Some(last) => {
+            let state = RunDir::training_state(&last)?;
+            let device = Device::flex().autodiff();
+            let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
+            let policy = with_param_ids(loaded.policy, &state.param_ids)?;
+            let opt_path = last.join("training_state/optimizer.bpk");
+            let optim = adamw(&meta.train)
+                .load(&opt_path)
+                .map_err(|e| TrainError::Usage(format!("{}: {e:?}", opt_path.display())))?;
+            LoopStart { policy, optim, step: state.step, elapsed_s: state.elapsed_s }
+        }
+    };
     run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
+}
+
+/// The summary of a run that has done all its steps, from its `metrics.jsonl`.
+fn finished_summary(run: &RunDir, meta: &RunMeta, last: &Path) -> TrainSummary {
+    let losses: Vec<f32> = std::fs::read_to_string(run.metrics_path())
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["loss"].as_f64())
+        .map(|x| x as f32)
+        .collect();
+    let (first, last_tenth) = tenths(&losses);
+    TrainSummary {
+        run: run.root.clone(),
+        stage: meta.train.stage,
+        steps: meta.train.steps,
+        steps_this_call: 0,
+        final_loss: losses.last().copied().unwrap_or(f32::NAN),
+        loss_first_tenth: first,
+        loss_last_tenth: last_tenth,
+        samples_per_s: 0.0,
+        data_wait_fraction: 0.0,
+        seconds: 0.0,
+        checkpoint: last.join(MODEL_FILE),
+    }
+}
+
+/// Mean loss of the first and of the last tenth of `losses` (NaN when empty).
+fn tenths(losses: &[f32]) -> (f32, f32) {
+    let tenth = (losses.len() / 10).max(1).min(losses.len());
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    (mean(&losses[..tenth]), mean(&losses[losses.len() - tenth..]))
 }
 
 fn step_seed(seed: u64, step: usize) -> u64 {
@@ -316,16 +359,15 @@ fn run_loop(
     }
     metrics.flush().map_err(|e| TrainError::io(run.metrics_path(), e))?;
     let seconds = t0.elapsed().as_secs_f64();
-    let tenth = (losses.len() / 10).max(1);
-    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    let (loss_first_tenth, loss_last_tenth) = tenths(&losses);
     Ok(TrainSummary {
         run: run.root.clone(),
         stage: cfg.stage,
         steps: end,
         steps_this_call: end - start,
         final_loss: *losses.last().unwrap_or(&f32::NAN),
-        loss_first_tenth: mean(&losses[..tenth.min(losses.len())]),
-        loss_last_tenth: mean(&losses[losses.len().saturating_sub(tenth)..]),
+        loss_first_tenth,
+        loss_last_tenth,
         samples_per_s: ((end - start) * cfg.batch_size) as f64 / seconds.max(1e-9),
         data_wait_fraction: loader.waited.as_secs_f64() / seconds.max(1e-9),
         seconds,

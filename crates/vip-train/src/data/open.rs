@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use vip_data::frames::FrameStore;
 use vip_data::window::{NormMode, Normalizer, WindowConfig, WindowSampler};
 use vip_data::LeRobotDataset;
-use vip_flow::store::FlowSidecar;
+use vip_flow::store::{missing_episodes, FlowSidecar};
 use vip_nn::checkpoint::{DataSpec, InstructionMode, NormStats};
 use vip_nn::policy::PolicyIo;
 
@@ -100,7 +100,7 @@ impl SourceDataset {
     ) -> Result<(Self, Vec<usize>)> {
         check_dims(plan, path, &ds)?;
         let box_camera = camera_indices(plan, path, &ds)?;
-        let (flows, flow_camera) = open_flows(plan, path, flow_frames)?;
+        let (flows, flow_camera) = open_flows(plan, path, &ds, flow_frames)?;
         let rows = training_rows(plan, path, &ds, flows.as_ref(), &flow_camera)?;
         let box_table = box_table(plan, i, path, &ds)?;
         let (w, h) = camera_size(&ds, &plan.cameras[0])?;
@@ -260,6 +260,7 @@ fn camera_indices(plan: &MixPlan, path: &Path, ds: &LeRobotDataset) -> Result<Ve
 fn open_flows(
     plan: &MixPlan,
     path: &Path,
+    ds: &LeRobotDataset,
     flow_frames: &mut Option<usize>,
 ) -> Result<(Option<FlowSidecar>, Vec<Option<usize>>)> {
     let config = plan.config;
@@ -269,6 +270,19 @@ fn open_flows(
     let f = FlowSidecar::open(path).map_err(|e| {
         TrainError::Usage(format!("{e} (pre-training needs point flows: run `vip flows --dataset {}` first, or pass --no-flows)", path.display()))
     })?;
+    // A half-done extraction (killed, or one shard of several) must not quietly pre-train on
+    // the episodes that happen to have flows.
+    let missing = missing_episodes(ds);
+    if !missing.is_empty() {
+        return Err(TrainError::Usage(format!(
+            "{}: {} of {} episodes have no flows yet (first: episode {}); finish them with `vip flows --dataset {}`",
+            path.display(),
+            missing.len(),
+            ds.episodes.len(),
+            missing[0],
+            path.display()
+        )));
+    }
     let s = f.meta.config.time_samples;
     if flow_frames.is_some_and(|k| k != s) {
         return Err(TrainError::Usage(format!(
