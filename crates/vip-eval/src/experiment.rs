@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde::{Deserialize, Serialize};
+use vip_core::fs::write_atomic;
 
 use crate::error::{EvalError, Result};
 use crate::plot::{bar_chart, BarChart, BarSeries};
@@ -276,9 +277,9 @@ pub fn run_experiment(
     if spec.pretrain.contains(&true) {
         // Pre-training corpus: its own seeds, far from the fine-tuning ones.
         let ds = collect(&mut r, &z.pretrain_task, z.pretrain_episodes, 500_000)?;
-        if !ds.join("flows/meta.json").exists()
-            || fs::read_dir(ds.join("flows/parts")).map(|d| d.count()).unwrap_or(0) == 0
-        {
+        // `vip flows` writes this marker last, once every episode has its flows (it skips the
+        // episodes done before it was interrupted).
+        if !ds.join("flows/complete.json").is_file() {
             r.run(&[
                 s("flows"),
                 s("--dataset"),
@@ -381,7 +382,11 @@ pub fn write_report(
     results: &[CellResult],
 ) -> Result<()> {
     let json = serde_json::to_string_pretty(results).expect("serialisable");
-    fs::write(out.join("results.json"), json).map_err(|e| EvalError::io(out, e))?;
+    let write = |name: &str, text: &str| {
+        let path = out.join(name);
+        write_atomic(&path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
+    };
+    write("results.json", &json)?;
     let mut md = format!(
         "# {}\n\nSpec `{}`, size `{size}`. Success rates over seeded episodes (95 % Wilson interval); the paper's numbers are over 100 trials on its own simulator (Isaac Gym) at full model size.\n\n",
         spec.title, spec.name
@@ -449,5 +454,5 @@ pub fn write_report(
             .map_err(|e| EvalError::Usage(format!("{name}: {e}")))?;
         md += &format!("\n![{ins} / {per}]({name})\n");
     }
-    fs::write(out.join("report.md"), md).map_err(|e| EvalError::io(out, e))
+    write("report.md", &md)
 }

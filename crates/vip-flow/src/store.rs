@@ -3,6 +3,7 @@
 //! ```text
 //! flows/meta.json                      tracker, configuration, cameras, image size
 //! flows/parts/episode-000042.parquet   one file per episode, written atomically
+//! flows/complete.json                  written last, once every episode has its part
 //! ```
 //! Each part has one row per (clip start, camera): `index` (dataset row of frame t),
 //! `episode_index`, `frame_index`, `camera`, `usable`, `moving`, `points`
@@ -19,7 +20,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use vip_core::fs::{publish, temp_sibling, write_atomic};
+use vip_core::fs::{publish, remove_temporaries, temp_sibling, write_atomic};
 use vip_data::arrow_io::{
     bool_array, f32_vector_array, i64_array, read_columns, write_columns, Column,
 };
@@ -65,6 +66,24 @@ pub fn flows_dir(dataset: &Path) -> PathBuf {
 
 fn part_path(dataset: &Path, episode_index: i64) -> PathBuf {
     flows_dir(dataset).join("parts").join(format!("episode-{episode_index:06}.parquet"))
+}
+
+/// `flows/complete.json`, written last by the extraction that leaves every episode of the
+/// dataset with its part: what `vip experiment` takes for "the flows stage is done".
+pub const COMPLETE_FILE: &str = "complete.json";
+
+/// The episode indices of `ds` that have no flows part yet (empty: the flows are complete).
+pub fn missing_episodes(ds: &LeRobotDataset) -> Vec<i64> {
+    ds.episodes
+        .iter()
+        .map(|e| e.episode_index)
+        .filter(|&i| !part_path(&ds.root, i).exists())
+        .collect()
+}
+
+/// Whether an extraction finished every episode of `dataset` (its [`COMPLETE_FILE`] exists).
+pub fn is_complete(dataset: &Path) -> bool {
+    flows_dir(dataset).join(COMPLETE_FILE).is_file()
 }
 
 /// Reads `flows/meta.json`.
@@ -173,6 +192,15 @@ pub fn extract_dataset(
         .filter(|&e| !part_path(&root, ds.episodes[e].episode_index).exists())
         .collect();
     let skipped = mine.len() - todo.len();
+    let marker = flows_dir(&root).join(COMPLETE_FILE);
+    if !todo.is_empty() {
+        remove_file_if_any(&marker)?;
+    }
+    if sn == 1 {
+        // One writer: what an earlier, killed run left half-written can go (with shards, another
+        // machine may be writing its own temporaries into the same folder).
+        remove_temporaries(&flows_dir(&root).join("parts"));
+    }
     let done = AtomicUsize::new(0);
     let clips = AtomicUsize::new(0);
     let usable = AtomicUsize::new(0);
@@ -194,8 +222,12 @@ pub fn extract_dataset(
             })
             .collect::<Result<Vec<()>>>()
     })?;
-    let complete =
-        ds.episodes.iter().filter(|e| part_path(&root, e.episode_index).exists()).count();
+    let complete = ds.episodes.len() - missing_episodes(&ds).len();
+    if complete == ds.episodes.len() {
+        let text = format!("{{\"episodes\": {complete}}}\n");
+        write_atomic(&marker, text.as_bytes())
+            .map_err(|e| FlowError::Usage(format!("{}: {e}", marker.display())))?;
+    }
     Ok(ExtractSummary {
         episodes_done: todo.len(),
         episodes_skipped: skipped,
@@ -364,5 +396,14 @@ impl FlowSidecar {
             self.clips.iter().filter(|(_, c)| c.usable).map(|((r, _), _)| *r).collect();
         rows.dedup();
         rows
+    }
+}
+
+fn remove_file_if_any(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(FlowError::Usage(format!("{}: {e}", path.display())))
+        }
+        _ => Ok(()),
     }
 }

@@ -1,12 +1,12 @@
 //! End to end through the binary: collect a few episodes, extract flows, pre-train and
-//! fine-tune a tiny VIRT, resume, survive a crash during a checkpoint write.
+//! fine-tune a tiny VIRT, resume, recover from what a crash during a checkpoint write leaves.
 
 mod common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::{collect_move_box, finetune_tiny, run_ok, vip};
+use common::{collect_move_box, finetune_tiny, losses, run_ok, vip};
 use vip_nn::checkpoint;
 
 /// A 3-episode move_box dataset at 64x48 with KLT flows of two cameras, made once per test binary.
@@ -24,17 +24,6 @@ fn dataset() -> &'static Path {
         (tmp, ds)
     })
     .1
-}
-
-fn losses(run: &Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
-        })
-        .collect()
 }
 
 fn mean(v: &[(u64, f64)]) -> f64 {
@@ -112,36 +101,41 @@ fn pretrain_resume_and_finetune_learn_and_resume_exactly() {
 
 #[test]
 fn a_crash_while_writing_a_checkpoint_leaves_the_previous_one_as_last() {
+    // What a kill in the middle of a checkpoint write leaves (tests/kill.rs kills real runs at
+    // random points): the step-20 checkpoint published but `last` not yet moved, and the step-30
+    // one half-written in its partial folder.
     let ds = dataset();
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    let out = vip()
-        .arg("pretrain")
-        .arg("--dataset")
-        .arg(ds)
-        .arg("--out")
-        .arg(&run)
-        .args(TINY)
-        .env(vip_train::run::ABORT_ENV, "20")
-        .output()
-        .unwrap();
-    assert!(!out.status.success(), "the process should have died");
-    assert!(
-        run.join("checkpoints/.000020.partial/model.safetensors").exists(),
-        "the crash happened mid-write"
-    );
-    let last = std::fs::read_link(run.join("checkpoints/last")).unwrap();
-    assert_eq!(last, PathBuf::from("000010"));
-    checkpoint::load(
-        &run.join("checkpoints/last/model.safetensors"),
-        &burn::prelude::Device::flex(),
-    )
-    .expect("previous last loads");
-    // Resuming cleans the partial write and finishes the run.
+    let (run, reference) = (tmp.path().join("run"), tmp.path().join("reference"));
+    let pretrain = |out: &Path| {
+        let mut cmd = vip();
+        cmd.arg("pretrain").arg("--dataset").arg(ds).arg("--out").arg(out).args(TINY);
+        cmd
+    };
+    run_ok(&mut pretrain(&reference));
+    run_ok(pretrain(&run).args(["--stop-after", "10"]));
+    let ckpts = run.join("checkpoints");
+    let copy = |from: &Path, to: &Path| {
+        std::fs::create_dir_all(to.join("training_state")).unwrap();
+        for f in ["model.safetensors", "training_state/state.json"] {
+            std::fs::copy(from.join(f), to.join(f)).unwrap();
+        }
+    };
+    copy(&ckpts.join("000010"), &ckpts.join("000020"));
+    copy(&ckpts.join("000010"), &ckpts.join(".000030.partial"));
+    let model = ckpts.join(".000030.partial/model.safetensors");
+    let half = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &half[..half.len() / 2]).unwrap();
+    assert_eq!(std::fs::read_link(ckpts.join("last")).unwrap(), PathBuf::from("000010"));
+    checkpoint::load(&ckpts.join("last/model.safetensors"), &burn::prelude::Device::flex())
+        .expect("previous last loads");
+    // Resuming cleans the partial write, continues from `last` and ends as the uninterrupted run.
     run_ok(vip().args(["pretrain", "--resume", "--out"]).arg(&run));
-    assert!(!run.join("checkpoints/.000020.partial").exists());
-    assert_eq!(std::fs::read_link(run.join("checkpoints/last")).unwrap(), PathBuf::from("000040"));
-    assert_eq!(losses(&run).len(), 40);
+    assert!(!ckpts.join(".000030.partial").exists());
+    assert_eq!(std::fs::read_link(ckpts.join("last")).unwrap(), PathBuf::from("000040"));
+    assert_eq!(losses(&run), losses(&reference));
+    let weights = |r: &Path| std::fs::read(r.join("checkpoints/last/model.safetensors")).unwrap();
+    assert!(weights(&run) == weights(&reference), "the resumed run's weights differ");
 }
 
 #[test]

@@ -111,7 +111,7 @@ impl EvalReport {
     }
 }
 
-/// Writes the report as JSON (`eval.json`) and Markdown (`eval.md`) into `dir`, each file
+/// Writes the report as Markdown (`eval.md`) and JSON (`eval.json`, last) into `dir`, each file
 /// whole ([`write_atomic`]).
 pub fn write_report(dir: &Path, report: &EvalReport, checkpoint: &str) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
@@ -120,8 +120,10 @@ pub fn write_report(dir: &Path, report: &EvalReport, checkpoint: &str) -> Result
         let path = dir.join(name);
         write_atomic(&path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
     };
-    write("eval.json", &json)?;
-    write("eval.md", &markdown(report, checkpoint))
+    // eval.json last: it is the evaluation's completion marker (`vip experiment` skips a cell
+    // whose eval.json exists).
+    write("eval.md", &markdown(report, checkpoint))?;
+    write("eval.json", &json)
 }
 
 /// The Markdown summary of an evaluation.

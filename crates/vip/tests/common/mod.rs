@@ -46,3 +46,15 @@ pub fn finetune_tiny(dataset: &Path, steps: usize, out: &Path, extra: &[&str]) -
         .arg(out);
     cmd
 }
+
+/// The `(step, loss)` lines of a run's metrics.
+pub fn losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
