@@ -12,19 +12,12 @@
 pub mod collect;
 pub mod observe;
 
-/// Everything that can go wrong collecting.
-#[derive(Debug, thiserror::Error)]
-pub enum CollectError {
-    /// A bad setting (no episodes, negative tail, every episode failed...).
-    #[error("{0}")]
-    Usage(String),
-    /// The simulator failed.
-    #[error(transparent)]
-    Sim(#[from] vip_sim::SimError),
-    /// Writing the dataset failed.
-    #[error(transparent)]
-    Data(#[from] vip_data::DataError),
+vip_core::stage_error! {
+    /// Everything that can go wrong collecting.
+    pub enum CollectError {
+        /// The simulator failed.
+        Sim(vip_sim::SimError),
+        /// Writing the dataset failed.
+        Data(vip_data::DataError),
+    }
 }
-
-/// Result alias of this crate.
-pub type Result<T, E = CollectError> = std::result::Result<T, E>;

@@ -29,29 +29,12 @@ pub mod store;
 pub mod tracker;
 pub mod viz;
 
-/// Errors of flow extraction.
-#[derive(Debug, thiserror::Error)]
-pub enum FlowError {
-    /// Dataset problems.
-    #[error(transparent)]
-    Data(#[from] vip_data::DataError),
-    /// Simulator problems.
-    #[error(transparent)]
-    Sim(#[from] vip_sim::SimError),
-    /// Bad arguments or unusable input.
-    #[error("{0}")]
-    Usage(String),
-    /// A file could not be read or written.
-    #[error(transparent)]
-    Io(#[from] vip_core::IoError),
-}
-
-impl FlowError {
-    /// Wraps an I/O error with the path it concerns.
-    pub fn io(path: impl Into<std::path::PathBuf>, error: std::io::Error) -> Self {
-        FlowError::Io(vip_core::IoError::new(path, error))
+vip_core::stage_error! {
+    /// Errors of flow extraction.
+    pub enum FlowError {
+        /// Dataset problems.
+        Data(vip_data::DataError),
+        /// Simulator problems.
+        Sim(vip_sim::SimError),
     }
 }
-
-/// Result alias of this crate.
-pub type Result<T, E = FlowError> = std::result::Result<T, E>;
