@@ -6,6 +6,8 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 use burn::tensor::Distribution;
 
+use crate::policy::{Instruction, Observation};
+
 /// Point-flow encoder: an MLP over each flattened `(x, y, visibility)` trajectory.
 #[derive(Config, Debug, PartialEq)]
 pub struct FlowEncoderConfig {
@@ -95,6 +97,34 @@ pub fn pooled_flows(
         Some((tokens, pad)) => masked_mean_tokens(tokens, pad),
         None => Tensor::zeros([batch, d], device),
     }
+}
+
+/// The flat feature vector of the two CNN baselines (ConvMLP, Diffusion Policy): `encode` of
+/// every camera image, then of the instruction image, the box features (`relu` of
+/// `box_embed`), the pooled flow feature and the proprio history, concatenated.
+///
+/// # Shapes
+/// - `encode`: `[n, channels, h, w]` → `[n, f]`; returns
+///   `[batch, (cameras + 1) * f + 2 * cond_dim + history * proprio_dim]`.
+pub fn baseline_features(
+    obs: &Observation,
+    ins: &Instruction,
+    encode: impl Fn(Tensor<4>) -> Tensor<2>,
+    box_embed: &Linear,
+    flow_encoder: &FlowEncoder,
+    cond_dim: usize,
+) -> Tensor<2> {
+    let [b, c, ch, h, w] = obs.images.dims();
+    let cams = encode(obs.images.clone().reshape([b * c, ch, h, w]));
+    let f = cams.dims()[1];
+    let cams = cams.reshape([b, c * f]);
+    let instr = encode(ins.image.clone());
+    let boxes = relu(box_embed.forward(ins.boxes.clone()));
+    let flows =
+        pooled_flows(flow_encoder, &ins.flows, &ins.flow_valid, b, cond_dim, &obs.images.device());
+    let [_, hist, pd] = obs.proprio.dims();
+    let proprio = obs.proprio.clone().reshape([b, hist * pd]);
+    Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1)
 }
 
 /// Sine/cosine frequencies of [`BoxEmbed`]: `2^k · π` for k = 0..6, so the finest one

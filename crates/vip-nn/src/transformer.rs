@@ -109,6 +109,38 @@ impl DecoderLayer {
     }
 }
 
+/// The DETR decoder over `layers`: learned `queries` (`[queries, d]`, also their positions)
+/// attend to the memory, starting from zeros; `each` sees every layer's output, and the last
+/// layer's is returned.
+///
+/// # Shapes
+/// - `memory`, `memory_pos`: `[batch, tokens, d]`; `memory_pad`: `[batch, tokens]`, true where
+///   a token is padding; returns `[batch, queries, d]`
+pub fn decode_queries(
+    layers: &[DecoderLayer],
+    queries: Tensor<2>,
+    memory: Tensor<3>,
+    memory_pos: Tensor<3>,
+    memory_pad: Tensor<2, Bool>,
+    mut each: impl FnMut(&Tensor<3>),
+) -> Tensor<3> {
+    let [b, _, d] = memory.dims();
+    let t = queries.dims()[0];
+    let query_pos = queries.unsqueeze_dim::<3>(0).expand([b, t, d]);
+    let mut tgt = Tensor::<3>::zeros([b, t, d], &memory.device());
+    for layer in layers {
+        tgt = layer.forward(
+            tgt,
+            query_pos.clone(),
+            memory.clone(),
+            memory_pos.clone(),
+            Some(memory_pad.clone()),
+        );
+        each(&tgt);
+    }
+    tgt
+}
+
 /// DETR encoder layer.
 #[derive(Module, Debug)]
 pub struct EncoderLayer {

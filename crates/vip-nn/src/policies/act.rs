@@ -16,7 +16,7 @@ use crate::loss::masked_l1;
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig};
 use crate::tokens::{BoxEmbed, FlowEncoder, FlowEncoderConfig};
-use crate::transformer::{DecoderLayer, EncoderLayer, TransformerLayerConfig};
+use crate::transformer::{decode_queries, DecoderLayer, EncoderLayer, TransformerLayerConfig};
 
 /// ACT configuration (defaults: docs/architecture.md, *Models*, 4 encoder / 1 decoder layers, latent 32).
 #[derive(Config, Debug, PartialEq)]
@@ -271,18 +271,8 @@ impl Act {
         for layer in &self.encoder {
             memory = layer.forward(memory, memory_pos.clone(), Some(pad.clone()));
         }
-        let t = self.query_embed.dims()[0];
-        let query_pos = self.query_embed.val().unsqueeze_dim::<3>(0).expand([b, t, d]);
-        let mut tgt = Tensor::<3>::zeros([b, t, d], &device);
-        for layer in &self.decoder {
-            tgt = layer.forward(
-                tgt,
-                query_pos.clone(),
-                memory.clone(),
-                memory_pos.clone(),
-                Some(pad.clone()),
-            );
-        }
+        let queries = self.query_embed.val();
+        let tgt = decode_queries(&self.decoder, queries, memory, memory_pos, pad, |_| {});
         self.action_head.forward(tgt)
     }
 }

@@ -9,7 +9,7 @@ use burn::tensor::activation::relu;
 use crate::loss::masked_l1;
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig};
-use crate::tokens::{pooled_flows, FlowEncoder, FlowEncoderConfig};
+use crate::tokens::{baseline_features, FlowEncoder, FlowEncoderConfig};
 
 /// ConvMLP configuration.
 #[derive(Config, Debug, PartialEq)]
@@ -107,26 +107,18 @@ impl ConvMlp {
     /// # Shapes
     /// - see [`Observation`], [`Instruction`]; returns `[batch, chunk, action_dim]`.
     pub fn forward(&self, obs: &Observation, ins: &Instruction) -> Tensor<3> {
-        let [b, c, ch, h, w] = obs.images.dims();
-        let device = obs.images.device();
-        let cams = self.backbone.pooled(obs.images.clone().reshape([b * c, ch, h, w]));
-        let cams = cams.clone().reshape([b, c * cams.dims()[1]]);
-        let instr = self.backbone.pooled(ins.image.clone());
-        let boxes = relu(self.box_embed.forward(ins.boxes.clone()));
-        let flows = pooled_flows(
+        let mut x = baseline_features(
+            obs,
+            ins,
+            |images| self.backbone.pooled(images),
+            &self.box_embed,
             &self.flow_encoder,
-            &ins.flows,
-            &ins.flow_valid,
-            b,
             self.cond_dim,
-            &device,
         );
-        let [_, hist, pd] = obs.proprio.dims();
-        let proprio = obs.proprio.clone().reshape([b, hist * pd]);
-        let mut x = Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1);
         for layer in &self.mlp {
             x = relu(layer.forward(x));
         }
+        let b = obs.images.dims()[0];
         self.head.forward(x).reshape([b, self.chunk, self.action_dim])
     }
 }

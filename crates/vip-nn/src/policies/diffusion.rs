@@ -11,13 +11,12 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 use burn::tensor::Distribution;
 
 use crate::loss::masked_mse;
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo};
 use crate::resnet::{NormKind, ResNet, ResNetConfig, SpatialSoftmax};
-use crate::tokens::{pooled_flows, FlowEncoder, FlowEncoderConfig};
+use crate::tokens::{baseline_features, FlowEncoder, FlowEncoderConfig};
 use crate::unet1d::{Unet1d, Unet1dConfig};
 
 /// Diffusion Policy configuration.
@@ -204,29 +203,14 @@ impl DiffusionNet {
     /// # Shapes
     /// - returns `[batch, (cameras + 1) * 2 * keypoints + 2 * cond_dim + history * proprio_dim]`.
     pub fn condition(&self, obs: &Observation, ins: &Instruction) -> Tensor<2> {
-        let [b, c, ch, h, w] = obs.images.dims();
-        let device = obs.images.device();
-        let cams = self.keypoints.forward(self.backbone.forward(obs.images.clone().reshape([
-            b * c,
-            ch,
-            h,
-            w,
-        ])));
-        let k2 = cams.dims()[1];
-        let cams = cams.reshape([b, c * k2]);
-        let instr = self.keypoints.forward(self.backbone.forward(ins.image.clone()));
-        let boxes = relu(self.box_embed.forward(ins.boxes.clone()));
-        let flows = pooled_flows(
+        baseline_features(
+            obs,
+            ins,
+            |images| self.keypoints.forward(self.backbone.forward(images)),
+            &self.box_embed,
             &self.flow_encoder,
-            &ins.flows,
-            &ins.flow_valid,
-            b,
             self.cond_dim,
-            &device,
-        );
-        let [_, hist, pd] = obs.proprio.dims();
-        let proprio = obs.proprio.clone().reshape([b, hist * pd]);
-        Tensor::cat(vec![cams, instr, boxes, flows, proprio], 1)
+        )
     }
 }
 

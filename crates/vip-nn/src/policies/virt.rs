@@ -15,7 +15,7 @@ use burn::prelude::*;
 use crate::loss::{laplace_nll, masked_l1, LOG_SIGMA_CLAMP};
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo, Prediction};
 use crate::tokens::{pixel_keep_mask, BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind};
-use crate::transformer::{DecoderLayer, TransformerLayerConfig};
+use crate::transformer::{decode_queries, DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
 
 /// VIRT configuration (defaults: the paper's model, docs/architecture.md, *Models*).
@@ -341,26 +341,16 @@ impl Virt {
         keep: Option<Tensor<4>>,
     ) -> VirtOutput {
         let (memory, memory_pos, pad) = self.memory(obs, ins, keep);
-        let [b, _, d] = memory.dims();
-        let t = self.query_embed.dims()[0];
-        let query_pos = self.query_embed.val().unsqueeze_dim::<3>(0).expand([b, t, d]);
-        let mut tgt = Tensor::<3>::zeros([b, t, d], &memory.device());
         let mut out = VirtOutput { actions: vec![], log_sigma: vec![], stage_logits: None };
         let mut last = None;
-        for layer in &self.decoder {
-            tgt = layer.forward(
-                tgt,
-                query_pos.clone(),
-                memory.clone(),
-                memory_pos.clone(),
-                Some(pad.clone()),
-            );
+        let queries = self.query_embed.val();
+        decode_queries(&self.decoder, queries, memory, memory_pos, pad, |tgt| {
             let h = self.decoder_norm.forward(tgt.clone());
             out.actions.push(self.action_head.forward(h.clone()));
             let ls = self.log_sigma_head.forward(h.clone()).squeeze_dim::<2>(2);
             out.log_sigma.push(ls.clamp(LOG_SIGMA_CLAMP.0, LOG_SIGMA_CLAMP.1));
             last = Some(h);
-        }
+        });
         if let (Some(head), Some(h)) = (&self.stage_head, last) {
             out.stage_logits = Some(head.forward(h.mean_dim(1).squeeze_dim::<2>(1)));
         }
