@@ -95,6 +95,26 @@ pub struct DataSpec {
 }
 
 impl DataSpec {
+    /// A crop-instructed policy over these cameras at `fps`, seeing `observation.state` and
+    /// acting on `action`, as `vip collect` lays datasets out: crops of the first camera
+    /// expanded by [`crate::preprocess::DEFAULT_CROP_EXPAND`], the future frame 30 frames on, no
+    /// task, source size or relative actions recorded.
+    pub fn crop(cameras: Vec<String>, fps: f64) -> Self {
+        Self {
+            cameras,
+            state_keys: vec!["observation.state".into()],
+            action_key: "action".into(),
+            fps,
+            task: None,
+            instruction: InstructionMode::Crop,
+            crop_camera: 0,
+            crop_expand: crate::preprocess::DEFAULT_CROP_EXPAND,
+            future_offset: 30,
+            source_size: None,
+            relative_position_offset: None,
+        }
+    }
+
     /// Checks the spec fits a policy of these shapes (`vip.data_spec` of a checkpoint):
     /// one camera per policy camera, the crop camera among them, finite numbers.
     pub fn validate(&self, io: &PolicyIo) -> Result<()> {

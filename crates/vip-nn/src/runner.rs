@@ -144,6 +144,54 @@ impl PolicyBackend for PolicyRunner {
     }
 }
 
+impl<T: PolicyBackend + ?Sized> PolicyBackend for std::sync::Arc<T> {
+    fn io(&self) -> &PolicyIo {
+        (**self).io()
+    }
+    fn spec(&self) -> &DataSpec {
+        (**self).spec()
+    }
+    fn kind(&self) -> &str {
+        (**self).kind()
+    }
+    fn stages(&self) -> usize {
+        (**self).stages()
+    }
+    fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>> {
+        (**self).infer(inputs)
+    }
+}
+
+/// A backend that answers through `inner` and hands every batch to `call` on the way, with
+/// `state` to keep what it watches (latencies, batch sizes): the one wrapper for whoever times,
+/// records or delays a backend's calls. Shapes, spec, kind and stages are `inner`'s.
+pub struct Intercept<B, S> {
+    /// The backend that answers.
+    pub inner: B,
+    /// What `call` keeps.
+    pub state: S,
+    /// Answers a batch, normally by passing it on to `inner`.
+    pub call: fn(&B, &S, &[RunnerInput]) -> Result<Vec<RunnerOutput>>,
+}
+
+impl<B: PolicyBackend, S: Send + Sync> PolicyBackend for Intercept<B, S> {
+    fn io(&self) -> &PolicyIo {
+        self.inner.io()
+    }
+    fn spec(&self) -> &DataSpec {
+        self.inner.spec()
+    }
+    fn kind(&self) -> &str {
+        self.inner.kind()
+    }
+    fn stages(&self) -> usize {
+        self.inner.stages()
+    }
+    fn infer(&self, inputs: &[RunnerInput]) -> Result<Vec<RunnerOutput>> {
+        (self.call)(&self.inner, &self.state, inputs)
+    }
+}
+
 /// A policy with its normalisation, ready for inference.
 #[derive(Debug)]
 pub struct PolicyRunner {

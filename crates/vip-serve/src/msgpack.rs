@@ -473,19 +473,8 @@ mod tests {
 
     #[test]
     fn the_scan_refuses_what_no_observation_holds_before_decoding() {
-        let spec = DataSpec {
-            cameras: vec!["observation.images.front".into(), "observation.images.hand".into()],
-            state_keys: vec!["observation.state".into()],
-            action_key: "action".into(),
-            fps: 30.0,
-            task: None,
-            instruction: vip_nn::checkpoint::InstructionMode::Crop,
-            crop_camera: 0,
-            crop_expand: 1.5,
-            future_offset: 30,
-            source_size: None,
-            relative_position_offset: None,
-        };
+        let cameras = vec!["observation.images.front".into(), "observation.images.hand".into()];
+        let spec = DataSpec::crop(cameras, 30.0);
         let io = PolicyIo::tiny();
         let limits = DecodeLimits::observation(&io, &spec);
         // An array of a million nils: each byte would become a ValueRef of tens of bytes.

@@ -11,9 +11,8 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use rmpv::Value;
-use vip_nn::checkpoint::DataSpec;
 use vip_nn::policy::PolicyIo;
-use vip_nn::runner::{PolicyBackend, PolicyRunner, RunnerInput, RunnerOutput};
+use vip_nn::runner::{Intercept, PolicyBackend, PolicyRunner};
 use vip_serve::msgpack::{self, f32_array, map, u8_array};
 use vip_serve::protocol::parse_reply;
 use vip_serve::{Connection, ServeError, ServerConfig, ServerHandle};
@@ -265,31 +264,21 @@ fn a_huge_state_gets_a_one_line_error_not_nan_actions() {
 
 /// A policy whose outputs break on a marked state: NaN actions when `state[0] > 1000`,
 /// infinite sigma when `state[0] < -1000` (both within the input bound).
-struct Breaking(Arc<PolicyRunner>);
-
-impl PolicyBackend for Breaking {
-    fn io(&self) -> &PolicyIo {
-        self.0.io()
-    }
-    fn spec(&self) -> &DataSpec {
-        self.0.spec()
-    }
-    fn kind(&self) -> &str {
-        self.0.kind()
-    }
-    fn stages(&self) -> usize {
-        self.0.stages()
-    }
-    fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
-        let mut out = PolicyBackend::infer(self.0.as_ref(), inputs)?;
-        for (o, input) in out.iter_mut().zip(inputs) {
-            if input.proprio[0] > 1000.0 {
-                o.actions[1] = f32::NAN;
-            } else if input.proprio[0] < -1000.0 {
-                o.sigma.as_mut().expect("virt-tiny has sigma")[0] = f32::INFINITY;
+fn breaking(runner: Arc<PolicyRunner>) -> Intercept<Arc<PolicyRunner>, ()> {
+    Intercept {
+        inner: runner,
+        state: (),
+        call: |inner, (), inputs| {
+            let mut out = PolicyBackend::infer(inner, inputs)?;
+            for (o, input) in out.iter_mut().zip(inputs) {
+                if input.proprio[0] > 1000.0 {
+                    o.actions[1] = f32::NAN;
+                } else if input.proprio[0] < -1000.0 {
+                    o.sigma.as_mut().expect("virt-tiny has sigma")[0] = f32::INFINITY;
+                }
             }
-        }
-        Ok(out)
+            Ok(out)
+        },
     }
 }
 
@@ -297,7 +286,7 @@ impl PolicyBackend for Breaking {
 fn non_finite_outputs_become_a_one_line_error_for_that_request_only() {
     let runner = runner();
     let io = runner.io().clone();
-    let server = serve(Arc::new(Breaking(runner)), ServerConfig::default());
+    let server = serve(Arc::new(breaking(runner)), ServerConfig::default());
     let mut client = Connection::open(&server.url(), None).unwrap();
     let mut state = proprio(&io, 0.0);
     state[0] = 5000.0;

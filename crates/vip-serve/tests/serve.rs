@@ -4,7 +4,7 @@ mod common;
 
 use std::io::Write;
 use std::net::TcpStream;
-use std::sync::{Arc, Barrier, Mutex};
+use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -114,21 +114,12 @@ fn metadata_tells_a_client_how_to_build_a_request() {
     let instruction = get(&meta, "instruction").unwrap();
     assert_eq!(text(get(instruction, "mode")).as_deref(), Some("crop"));
     assert_eq!(text(get(instruction, "crop_camera")).as_deref(), Some("observation.images.front"));
-    let forms: Vec<_> = get(instruction, "forms")
-        .unwrap()
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| msgpack::text_of(f).unwrap().to_string())
-        .collect();
-    assert_eq!(forms, ["box", "image", "blank"]);
-    let outputs: Vec<_> = get(&meta, "outputs")
-        .unwrap()
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| msgpack::text_of(f).unwrap().to_string())
-        .collect();
+    let texts = |v: &ValueRef, key: &str| -> Vec<String> {
+        let array = get(v, key).unwrap().as_array().unwrap();
+        array.iter().map(|f| msgpack::text_of(f).unwrap().to_string()).collect()
+    };
+    assert_eq!(texts(instruction, "forms"), ["box", "image", "blank"]);
+    let outputs = texts(&meta, "outputs");
     assert!(outputs.contains(&"sigma".to_string()) && outputs.contains(&"stage".to_string()));
     assert_eq!(
         get(&meta, "limits").and_then(|l| get(l, "max_batch")).and_then(|v| v.as_u64()),
@@ -158,20 +149,16 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
     assert_eq!(timing.batch_size, 1);
     let io = runner.io();
     let (front, hand) = (frame(64, 48, 9), frame(42, 28, 8));
-    let f = ImageRef::new(&front, 64, 48).unwrap();
+    let (f, h) = (ImageRef::new(&front, 64, 48).unwrap(), ImageRef::new(&hand, 42, 28).unwrap());
     let current: Vec<f32> = (0..io.proprio_dim).map(|i| 0.5 + i as f32).collect();
-    let local = runner
-        .infer(&[RunnerInput {
-            cameras: vec![f, ImageRef::new(&hand, 42, 28).unwrap()],
-            proprio: current.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
-            instruction: InstructionInput::Crop {
-                image: f,
-                bbox: [0.2, 0.2, 0.4, 0.5],
-                expand: 1.5,
-            },
-        }])
-        .unwrap();
-    assert_close(&got, &local[0]);
+    // The local answer for both cameras, the current state repeated over the history, and
+    // this crop of this camera.
+    let local = |image, bbox| {
+        let proprio = current.iter().copied().cycle().take(io.history * io.proprio_dim).collect();
+        let instruction = InstructionInput::Crop { image, bbox, expand: 1.5 };
+        runner.infer(&[RunnerInput { cameras: vec![f, h], proprio, instruction }]).unwrap()
+    };
+    assert_close(&got, &local(f, [0.2, 0.2, 0.4, 0.5])[0]);
     // The reply carries openpi's keys: numpy arrays with bin keys, server_timing.
     let value = msgpack::decode(&reply).unwrap();
     let actions = get(&value, "actions").unwrap();
@@ -194,19 +181,7 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
         io,
     )
     .unwrap();
-    let h = ImageRef::new(&hand, 42, 28).unwrap();
-    let local = runner
-        .infer(&[RunnerInput {
-            cameras: vec![f, h],
-            proprio: current.iter().copied().cycle().take(io.history * io.proprio_dim).collect(),
-            instruction: InstructionInput::Crop {
-                image: h,
-                bbox: [0.5, 0.4, 0.8, 0.9],
-                expand: 1.5,
-            },
-        }])
-        .unwrap();
-    assert_close(&got, &local[0]);
+    assert_close(&got, &local(h, [0.5, 0.4, 0.8, 0.9])[0]);
     entries[3] = ("instruction.box", f32_array(&[2, 4], &[-1.0; 8]));
     match connection.call_raw(msgpack::encode(&map(entries))) {
         Err(ServeError::Remote(text)) => assert!(text.contains("visible in no camera"), "{text}"),
@@ -217,11 +192,7 @@ fn hand_made_requests_match_the_runner_and_current_state_fills_the_history() {
 #[test]
 fn concurrent_clients_are_batched_and_each_gets_its_own_answer() {
     let runner = runner();
-    let recording = Arc::new(Recording {
-        inner: runner.clone(),
-        batches: Mutex::new(Vec::new()),
-        delay: Duration::from_millis(300),
-    });
+    let recording = Arc::new(recording(runner.clone(), Duration::from_millis(300)));
     let server = serve(recording.clone(), ServerConfig { max_batch: 8, ..ServerConfig::default() });
     let clients = 6;
     let barrier = Arc::new(Barrier::new(clients));
@@ -248,7 +219,7 @@ fn concurrent_clients_are_batched_and_each_gets_its_own_answer() {
         .0;
         assert_close(got, &alone);
     }
-    let batches = recording.batches.lock().unwrap().clone();
+    let batches = recording.state.0.lock().unwrap().clone();
     // batches[0] is the warm-up; then the 6 concurrent requests, then 6 answered alone.
     let concurrent: Vec<usize> = batches[1..batches.len() - clients].to_vec();
     assert_eq!(concurrent.iter().sum::<usize>(), clients);

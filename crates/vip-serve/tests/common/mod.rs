@@ -6,25 +6,18 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use burn::prelude::*;
-use vip_nn::checkpoint::{save_with_spec, DataSpec, InstructionMode, NormStats};
+use vip_nn::checkpoint::{save_with_spec, DataSpec, NormStats};
 use vip_nn::policies::preset;
 use vip_nn::policy::PolicyIo;
-use vip_nn::runner::{PolicyBackend, PolicyRunner, RunnerInput, RunnerOutput};
+use vip_nn::runner::{Intercept, PolicyBackend, PolicyRunner, RunnerOutput};
 use vip_serve::{Server, ServerConfig, ServerHandle};
 
 pub fn spec() -> DataSpec {
+    let cameras = vec!["observation.images.front".into(), "observation.images.hand".into()];
     DataSpec {
-        cameras: vec!["observation.images.front".into(), "observation.images.hand".into()],
-        state_keys: vec!["observation.state".into()],
-        action_key: "action".into(),
-        fps: 30.0,
         task: Some("move_box".into()),
-        instruction: InstructionMode::Crop,
-        crop_camera: 0,
-        crop_expand: 1.5,
-        future_offset: 30,
         source_size: Some((64, 48)),
-        relative_position_offset: None,
+        ..DataSpec::crop(cameras, 30.0)
     }
 }
 
@@ -60,30 +53,19 @@ pub fn proprio(io: &PolicyIo, offset: f32) -> Vec<f32> {
     (0..io.history * io.proprio_dim).map(|i| offset + 0.05 * i as f32).collect()
 }
 
-/// Wraps a backend, records every batch size and sleeps in each call (so requests pile up).
-pub struct Recording {
-    pub inner: Arc<PolicyRunner>,
-    pub batches: Mutex<Vec<usize>>,
-    pub delay: Duration,
-}
+/// A backend that records every batch size and sleeps in each call (so requests pile up).
+pub type Recording = Intercept<Arc<PolicyRunner>, (Mutex<Vec<usize>>, Duration)>;
 
-impl PolicyBackend for Recording {
-    fn io(&self) -> &PolicyIo {
-        self.inner.io()
-    }
-    fn spec(&self) -> &DataSpec {
-        self.inner.spec()
-    }
-    fn kind(&self) -> &str {
-        self.inner.kind()
-    }
-    fn stages(&self) -> usize {
-        self.inner.stages()
-    }
-    fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
-        std::thread::sleep(self.delay);
-        self.batches.lock().unwrap().push(inputs.len());
-        PolicyBackend::infer(self.inner.as_ref(), inputs)
+/// Wraps `inner` so that each call sleeps `delay` and records its batch size.
+pub fn recording(inner: Arc<PolicyRunner>, delay: Duration) -> Recording {
+    Intercept {
+        inner,
+        state: (Mutex::new(Vec::new()), delay),
+        call: |inner, (batches, delay), inputs| {
+            std::thread::sleep(*delay);
+            batches.lock().unwrap().push(inputs.len());
+            PolicyBackend::infer(inner, inputs)
+        },
     }
 }
 

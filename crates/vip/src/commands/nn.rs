@@ -7,10 +7,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand, ValueEnum};
-use vip_nn::checkpoint::{self, DataSpec, InstructionMode, NormStats};
+use vip_nn::checkpoint::{self, DataSpec, NormStats};
 use vip_nn::import::{self, RawTensor, TensorMap, VitFormat};
 use vip_nn::policy::{normalize_rgb, resize_bilinear_rgb};
-use vip_nn::preprocess::DEFAULT_CROP_EXPAND;
 
 /// Arguments of `vip nn`.
 #[derive(Args, Debug)]
@@ -145,22 +144,8 @@ fn init(a: InitArgs) -> Result<()> {
             SIM_CAMERAS.len()
         );
     }
-    let spec = DataSpec {
-        cameras: SIM_CAMERAS[..io.cameras]
-            .iter()
-            .map(|c| format!("observation.images.{c}"))
-            .collect(),
-        state_keys: vec!["observation.state".into()],
-        action_key: "action".into(),
-        fps: vip_sim::env::CONTROL_HZ,
-        task: None,
-        instruction: InstructionMode::Crop,
-        crop_camera: 0,
-        crop_expand: DEFAULT_CROP_EXPAND,
-        future_offset: 30,
-        source_size: None,
-        relative_position_offset: None,
-    };
+    let cameras = SIM_CAMERAS[..io.cameras].iter().map(|c| format!("observation.images.{c}"));
+    let spec = DataSpec::crop(cameras.collect(), vip_sim::env::CONTROL_HZ);
     let device = Device::flex();
     device.seed(a.seed);
     let policy = config.init(&device)?;

@@ -11,9 +11,7 @@ use clap::{ArgGroup, Args};
 use serde::Serialize;
 use vip_core::stats::quantile;
 use vip_eval::eval::{evaluate, markdown, write_report, EvalReport};
-use vip_nn::checkpoint::DataSpec;
-use vip_nn::policy::PolicyIo;
-use vip_nn::runner::{PolicyBackend, RunnerInput, RunnerOutput};
+use vip_nn::runner::{Intercept, PolicyBackend, RunnerInput, RunnerOutput};
 use vip_serve::client::RemoteBackend;
 
 use super::args::{EpisodeArgs, ServerTarget};
@@ -36,33 +34,21 @@ pub struct RolloutArgs {
 }
 
 /// A remote policy that times every request.
-struct Timed {
-    inner: RemoteBackend,
-    latencies_ms: Mutex<Vec<f64>>,
-}
+type Timed = Intercept<RemoteBackend, Mutex<Vec<f64>>>;
 
-impl PolicyBackend for Timed {
-    fn io(&self) -> &PolicyIo {
-        self.inner.io()
+/// Sends the batch one request at a time, keeping each round trip's latency (ms).
+fn timed(
+    inner: &RemoteBackend,
+    latencies_ms: &Mutex<Vec<f64>>,
+    inputs: &[RunnerInput],
+) -> vip_nn::Result<Vec<RunnerOutput>> {
+    let mut out = Vec::with_capacity(inputs.len());
+    for input in inputs {
+        let t = Instant::now();
+        out.extend(inner.infer(std::slice::from_ref(input))?);
+        latencies_ms.lock().expect("not poisoned").push(t.elapsed().as_secs_f64() * 1e3);
     }
-    fn spec(&self) -> &DataSpec {
-        self.inner.spec()
-    }
-    fn kind(&self) -> &str {
-        self.inner.kind()
-    }
-    fn stages(&self) -> usize {
-        self.inner.stages()
-    }
-    fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
-        let mut out = Vec::with_capacity(inputs.len());
-        for input in inputs {
-            let t = Instant::now();
-            out.extend(self.inner.infer(std::slice::from_ref(input))?);
-            self.latencies_ms.lock().expect("not poisoned").push(t.elapsed().as_secs_f64() * 1e3);
-        }
-        Ok(out)
-    }
+    Ok(out)
 }
 
 /// Round-trip latency of the requests (ms).
@@ -88,7 +74,7 @@ pub fn run(a: RolloutArgs) -> Result<()> {
     let server = a.target.server.clone().context("give --server ws://HOST:PORT")?;
     let remote = RemoteBackend::connect(&server, a.target.token().as_deref())
         .with_context(|| format!("connecting to {server}"))?;
-    let backend = Timed { inner: remote, latencies_ms: Mutex::new(Vec::new()) };
+    let backend: Timed = Intercept { inner: remote, state: Mutex::new(Vec::new()), call: timed };
     let task = a.episodes.task(&backend)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("rollout-{}", task.name())));
     let cfg = a.episodes.config(task, out.clone());
@@ -96,7 +82,7 @@ pub fn run(a: RolloutArgs) -> Result<()> {
     let report = evaluate(&backend, &cfg, &|done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     write_report(&out, &report, &server)?;
-    let lat = backend.latencies_ms.lock().expect("not poisoned").clone();
+    let lat = backend.state.lock().expect("not poisoned").clone();
     let latency = Latency {
         requests: lat.len(),
         // No requests: NaN, written as null.
