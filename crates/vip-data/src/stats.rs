@@ -56,14 +56,7 @@ impl VectorStats {
 
     /// The statistics so far.
     pub fn finish(&self) -> FeatureStats {
-        let mut s = FeatureStats {
-            min: vec![],
-            max: vec![],
-            mean: vec![],
-            std: vec![],
-            count: 0,
-            quantiles: vec![vec![]; QUANTILES.len()],
-        };
+        let mut s = FeatureStats::empty(0);
         for col in &self.values {
             let mut sorted: Vec<f64> =
                 col.iter().map(|&v| v as f64).filter(|v| v.is_finite()).collect();
@@ -71,13 +64,11 @@ impl VectorStats {
             let n = sorted.len().max(1) as f64;
             let mean = sorted.iter().sum::<f64>() / n;
             let var = sorted.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-            s.min.push(sorted.first().copied().unwrap_or(0.0));
-            s.max.push(sorted.last().copied().unwrap_or(0.0));
-            s.mean.push(mean);
-            s.std.push(var.sqrt());
-            for (qi, (_, q)) in QUANTILES.iter().enumerate() {
-                s.quantiles[qi].push(quantile_sorted(&sorted, *q).unwrap_or(0.0));
-            }
+            let (min, max) = (sorted.first(), sorted.last());
+            s.push_dim(
+                [min.copied().unwrap_or(0.0), max.copied().unwrap_or(0.0), mean, var.sqrt()],
+                QUANTILES.iter().map(|(_, q)| quantile_sorted(&sorted, *q).unwrap_or(0.0)),
+            );
             s.count = col.len() as u64;
         }
         s
@@ -110,14 +101,7 @@ impl ImageStats {
 
     /// The statistics, on pixel values scaled to 0..1.
     pub fn finish(&self) -> FeatureStats {
-        let mut s = FeatureStats {
-            min: vec![],
-            max: vec![],
-            mean: vec![],
-            std: vec![],
-            count: self.frames,
-            quantiles: vec![vec![]; QUANTILES.len()],
-        };
+        let mut s = FeatureStats::empty(self.frames);
         for h in &self.hist {
             let n: u64 = h.iter().sum();
             let nf = n.max(1) as f64;
@@ -130,11 +114,7 @@ impl ImageStats {
                 / nf;
             let first = h.iter().position(|&c| c > 0).unwrap_or(0);
             let last = h.iter().rposition(|&c| c > 0).unwrap_or(0);
-            s.min.push(first as f64 / 255.0);
-            s.max.push(last as f64 / 255.0);
-            s.mean.push(mean / 255.0);
-            s.std.push(var.sqrt() / 255.0);
-            for (qi, (_, q)) in QUANTILES.iter().enumerate() {
+            let quantile = |q: f64| {
                 let target = (q * (n.saturating_sub(1)) as f64).round() as u64;
                 let mut acc = 0u64;
                 let mut value = last;
@@ -145,14 +125,35 @@ impl ImageStats {
                         break;
                     }
                 }
-                s.quantiles[qi].push(value as f64 / 255.0);
-            }
+                value as f64 / 255.0
+            };
+            s.push_dim(
+                [first as f64 / 255.0, last as f64 / 255.0, mean / 255.0, var.sqrt() / 255.0],
+                QUANTILES.iter().map(|(_, q)| quantile(*q)),
+            );
         }
         s
     }
 }
 
 impl FeatureStats {
+    /// No dimensions yet, of `count` frames.
+    fn empty(count: u64) -> Self {
+        let quantiles = vec![vec![]; QUANTILES.len()];
+        Self { min: vec![], max: vec![], mean: vec![], std: vec![], count, quantiles }
+    }
+
+    /// Adds a dimension: its `[min, max, mean, std]` and its quantiles in [`QUANTILES`] order.
+    fn push_dim(&mut self, [min, max, mean, std]: [f64; 4], quantiles: impl Iterator<Item = f64>) {
+        self.min.push(min);
+        self.max.push(max);
+        self.mean.push(mean);
+        self.std.push(std);
+        for (column, q) in self.quantiles.iter_mut().zip(quantiles) {
+            column.push(q);
+        }
+    }
+
     /// JSON in LeRobot's layout; cameras (`image = true`) nest each value as `[[v]]`.
     pub fn to_json(&self, image: bool) -> Value {
         let wrap = |v: &[f64]| -> Value {

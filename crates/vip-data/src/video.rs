@@ -70,6 +70,18 @@ fn size_limit(path: &Path, base_s: u64, per_mb_s: u64) -> Duration {
     Duration::from_secs(base_s.saturating_add(mb.saturating_mul(per_mb_s)))
 }
 
+/// How long a tool may work on the video at `path`: `limit` if given, else 60 s + `per_mb_s`
+/// per MB (or [`TIMEOUT_ENV`]); an error if the file is missing.
+fn limit_for(path: &Path, limit: Option<Duration>, per_mb_s: u64) -> Result<Duration> {
+    if !path.exists() {
+        return Err(DataError::Video {
+            path: path.to_path_buf(),
+            msg: "video file is missing".into(),
+        });
+    }
+    Ok(limit.unwrap_or_else(|| time_limit(size_limit(path, 60, per_mb_s))))
+}
+
 /// Most bytes of a tool's stderr kept for the message.
 const STDERR_KEPT: usize = 8192;
 
@@ -279,13 +291,7 @@ pub fn probe(path: &Path) -> Result<VideoProbe> {
 }
 
 fn probe_with(program: &OsStr, path: &Path, limit: Option<Duration>) -> Result<VideoProbe> {
-    if !path.exists() {
-        return Err(DataError::Video {
-            path: path.to_path_buf(),
-            msg: "video file is missing".into(),
-        });
-    }
-    let limit = limit.unwrap_or_else(|| time_limit(size_limit(path, 60, 1)));
+    let limit = limit_for(path, limit, 1)?;
     let mut cmd = Command::new(program);
     cmd.args([
         "-v",
@@ -352,13 +358,7 @@ fn decode_with(
     mut on_frame: impl FnMut(&[u8]) -> Result<()>,
 ) -> Result<usize> {
     let frame_bytes = frame_size(path, width, height)?;
-    if !path.exists() {
-        return Err(DataError::Video {
-            path: path.to_path_buf(),
-            msg: "video file is missing".into(),
-        });
-    }
-    let limit = limit.unwrap_or_else(|| time_limit(size_limit(path, 60, 10)));
+    let limit = limit_for(path, limit, 10)?;
     let mut cmd = Command::new(program);
     cmd.args(["-v", "error", "-nostdin", "-threads", "1", "-i"])
         .arg(path)
