@@ -563,6 +563,18 @@ fn fuzz_stats_json() {
     });
 }
 
+/// [`run_case`], then `original` back in `file` for the next case.
+fn run_case_and_restore(
+    root: &Path,
+    file: &str,
+    bytes: &[u8],
+    original: &[u8],
+) -> Result<(), TestCaseError> {
+    let result = run_case(root, file, bytes);
+    std::fs::write(root.join(file), original).unwrap();
+    result
+}
+
 const PARQUETS: [&str; 3] = [
     "data/chunk-000/file-000.parquet",
     "meta/episodes/chunk-000/file-000.parquet",
@@ -581,9 +593,7 @@ fn fuzz_mutated_parquet_files() {
         for e in &edits {
             apply_bytes(&mut bytes, e);
         }
-        let result = run_case(&root, PARQUETS[which], &bytes);
-        std::fs::write(root.join(PARQUETS[which]), &originals[which]).unwrap();
-        result
+        run_case_and_restore(&root, PARQUETS[which], &bytes, &originals[which])
     });
 }
 
@@ -608,9 +618,7 @@ fn fuzz_random_bytes_as_dataset_files() {
         ],
     );
     fuzz("random bytes", 4, strategy, |(which, bytes)| {
-        let result = run_case(&root, files[which], &bytes);
-        std::fs::write(root.join(files[which]), &originals[which]).unwrap();
-        result
+        run_case_and_restore(&root, files[which], &bytes, &originals[which])
     });
 }
 
@@ -633,8 +641,7 @@ fn regression_a_corrupt_parquet_footer_is_an_error_not_a_panic() {
     std::fs::write(&path, &bytes).unwrap();
     let e = vip_data::arrow_io::read_columns(&path).map(|_| ()).expect_err("refused").to_string();
     assert!(e.contains("file-000.parquet") && e.contains("corrupt footer"), "{e}");
-    run_case(&root, PARQUETS[0], &bytes).unwrap();
-    std::fs::write(&path, &original).unwrap();
+    run_case_and_restore(&root, PARQUETS[0], &bytes, &original).unwrap();
     for file in PARQUETS {
         let path = root.join(file);
         let original = std::fs::read(&path).unwrap();

@@ -2,11 +2,15 @@
 //! and never a panic, a hang or a silently wrong result: each case of the issue "Faults and
 //! hostile input" (tests/fuzz.rs throws random ones at the same entry points).
 
+#[path = "support/meta.rs"]
+mod meta;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::Duration;
 
+use meta::{edit_meta, HUGE_WIDTH_DATA_PATH};
 use vip_data::check::check;
 use vip_data::info::{DatasetInfo, FeatureSpec, Features};
 use vip_data::media::VideoCodec;
@@ -48,24 +52,6 @@ fn dataset(dir: &Path, name: &str, storage: Storage) -> PathBuf {
     root
 }
 
-/// Rewrites `meta/info.json` of `root` with `edit` applied to its JSON.
-fn edit_info(root: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
-    let path = root.join("meta/info.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    edit(&mut v);
-    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-}
-
-/// Rewrites `meta/stats.json` of `root` with `edit` applied to its JSON.
-fn edit_stats(root: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
-    let path = root.join("meta/stats.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    edit(&mut v);
-    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-}
-
 fn one_line(e: impl ToString) -> String {
     let e = e.to_string();
     assert_eq!(e.lines().count(), 1, "one line: {e}");
@@ -98,9 +84,7 @@ fn within<T: Send + 'static>(secs: u64, f: impl FnOnce() -> T + Send + 'static) 
 fn case1_a_huge_width_or_unknown_placeholder_in_a_path_template_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "width", Storage::Image);
-    edit_info(&root, |v| {
-        v["data_path"] = "data/chunk-{chunk_index:0999999999d}/file-{file_index:03d}.parquet".into()
-    });
+    edit_meta(&root, "info.json", |v| v["data_path"] = HUGE_WIDTH_DATA_PATH.into());
     let e = one_line(DatasetInfo::load(&root).unwrap_err());
     assert!(
         e.contains("meta/info.json") && e.contains("data_path") && e.contains("above 32"),
@@ -111,7 +95,7 @@ fn case1_a_huge_width_or_unknown_placeholder_in_a_path_template_is_refused() {
     assert!(p.contains("info.json") && p.contains("data_path"), "{p}");
 
     let root = dataset(dir.path(), "unknown", Storage::Video(VideoCodec::H264));
-    edit_info(&root, |v| {
+    edit_meta(&root, "info.json", |v| {
         v["video_path"] = "videos/{video_key}/{episode_index:03d}.mp4".into();
     });
     let e = one_line(open_err(&root));
@@ -131,7 +115,7 @@ fn case2_a_camera_shape_without_height_width_3_is_refused_by_every_reader() {
         ("empty", serde_json::json!([])),
     ] {
         let root = dataset(dir.path(), name, Storage::Image);
-        edit_info(&root, |v| v["features"][CAM]["shape"] = shape.clone());
+        edit_meta(&root, "info.json", |v| v["features"][CAM]["shape"] = shape.clone());
         let e = one_line(DatasetInfo::load(&root).unwrap_err());
         assert!(
             e.contains("meta/info.json")
@@ -151,7 +135,7 @@ fn case2_a_camera_shape_without_height_width_3_is_refused_by_every_reader() {
 fn case3_a_zero_size_video_camera_is_refused_and_the_decoder_never_loops() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "zero", Storage::Video(VideoCodec::H264));
-    edit_info(&root, |v| v["features"][CAM]["shape"] = serde_json::json!([0, 0, 3]));
+    edit_meta(&root, "info.json", |v| v["features"][CAM]["shape"] = serde_json::json!([0, 0, 3]));
     let e = one_line(open_err(&root));
     assert!(e.contains(CAM) && e.contains("[0, 0, 3]") && e.contains("1..=8192"), "{e}");
     assert!(problems(&root).contains("[0, 0, 3]"));
@@ -188,7 +172,7 @@ fn case4_statistics_of_the_wrong_length_or_not_finite_are_refused_on_open() {
     ];
     for (name, key, value, want) in cases {
         let root = dataset(dir.path(), name, Storage::Image);
-        edit_stats(&root, |v| v["action"][key] = value.clone());
+        edit_meta(&root, "stats.json", |v| v["action"][key] = value.clone());
         let e = one_line(open_err(&root));
         assert!(
             e.contains("meta/stats.json") && e.contains("feature 'action'") && e.contains(want),
@@ -198,7 +182,7 @@ fn case4_statistics_of_the_wrong_length_or_not_finite_are_refused_on_open() {
     }
     // A camera's statistics are per colour channel.
     let root = dataset(dir.path(), "camera", Storage::Image);
-    edit_stats(&root, |v| v[CAM]["std"] = serde_json::json!([[[0.1]], [[0.1]]]));
+    edit_meta(&root, "stats.json", |v| v[CAM]["std"] = serde_json::json!([[[0.1]], [[0.1]]]));
     let e = one_line(open_err(&root));
     assert!(e.contains(CAM) && e.contains("'std' has 2 values, the feature has 3"), "{e}");
 }

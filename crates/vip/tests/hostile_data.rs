@@ -3,6 +3,8 @@
 //! panic (exit 101) or a hang.
 
 mod common;
+#[path = "../../vip-data/tests/support/meta.rs"]
+mod meta;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,6 +12,7 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 use common::{finetune_tiny, vip};
+use meta::{edit_meta, HUGE_WIDTH_DATA_PATH};
 use vip_data::info::{FeatureSpec, Features};
 use vip_data::media::VideoCodec;
 use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
@@ -45,14 +48,6 @@ fn dataset(dir: &Path, name: &str, storage: Storage) -> PathBuf {
     root
 }
 
-fn edit_info(root: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
-    let path = root.join("meta/info.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    edit(&mut v);
-    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-}
-
 /// Runs `cmd`, failing the test past `secs` instead of hanging.
 fn run_within(cmd: &mut Command, secs: u64) -> (Output, Duration) {
     let start = Instant::now();
@@ -85,9 +80,7 @@ fn fails_in_one_line(args: &[&str], dir: &Path) -> (String, String) {
 fn case1_a_huge_template_width_is_one_line_from_info_and_check() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "width", Storage::Image);
-    edit_info(&root, |v| {
-        v["data_path"] = "data/chunk-{chunk_index:0999999999d}/file-{file_index:03d}.parquet".into()
-    });
+    edit_meta(&root, "info.json", |v| v["data_path"] = HUGE_WIDTH_DATA_PATH.into());
     let (_, e) = fails_in_one_line(&["dataset", "info"], &root);
     assert!(
         e.contains("meta/info.json") && e.contains("data_path") && e.contains("above 32"),
@@ -101,7 +94,7 @@ fn case1_a_huge_template_width_is_one_line_from_info_and_check() {
 fn case2_a_camera_shape_of_one_entry_is_one_line_from_info_check_and_flows() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "shape", Storage::Image);
-    edit_info(&root, |v| v["features"][CAM]["shape"] = serde_json::json!([12]));
+    edit_meta(&root, "info.json", |v| v["features"][CAM]["shape"] = serde_json::json!([12]));
     let (_, e) = fails_in_one_line(&["dataset", "info"], &root);
     assert!(e.contains(CAM) && e.contains("[height, width, 3]"), "{e}");
     let (out, _) = fails_in_one_line(&["dataset", "check"], &root);
@@ -114,7 +107,7 @@ fn case2_a_camera_shape_of_one_entry_is_one_line_from_info_check_and_flows() {
 fn case3_a_zero_size_video_camera_is_one_line_not_a_hang() {
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(dir.path(), "zero", Storage::Video(VideoCodec::H264));
-    edit_info(&root, |v| v["features"][CAM]["shape"] = serde_json::json!([0, 0, 3]));
+    edit_meta(&root, "info.json", |v| v["features"][CAM]["shape"] = serde_json::json!([0, 0, 3]));
     for args in
         [&["dataset", "info"][..], &["dataset", "check"], &["dataset", "bench", "--batches", "1"]]
     {
