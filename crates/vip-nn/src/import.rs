@@ -528,23 +528,4 @@ mod tests {
         other.insert("fc.weight".into(), t(&[2, 2]));
         assert!(detect_vit_format(&other).is_err());
     }
-
-    #[test]
-    fn hf_missing_value_projection_is_named() {
-        let mut hf = TensorMap::new();
-        for k in [
-            "embeddings.cls_token",
-            "embeddings.position_embeddings",
-            "embeddings.patch_embeddings.projection.weight",
-            "embeddings.patch_embeddings.projection.bias",
-            "layernorm.weight",
-            "layernorm.bias",
-            "encoder.layer.0.attention.attention.query.weight",
-            "encoder.layer.0.attention.attention.key.weight",
-        ] {
-            hf.insert(k.into(), t(&[2]));
-        }
-        let err = canonical_vit_tensors(hf, VitFormat::HuggingFace).unwrap_err().to_string();
-        assert!(err.contains("encoder.layer.0.attention.attention.value.weight"), "{err}");
-    }
 }

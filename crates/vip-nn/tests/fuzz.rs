@@ -9,12 +9,15 @@
 //!   bytes behind each container's magic.
 //! - policy presets: the TOML files of `configs/`, mutated, through `PolicyConfig::from_toml`.
 
+#[path = "support/byte_edit.rs"]
+mod byte_edit;
 mod common;
 
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
 use burn::prelude::*;
+use byte_edit::ByteEdit;
 use common::{fixture, peak_during, split_safetensors, Counting};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
@@ -75,18 +78,16 @@ const EDGES: &[&str] = &[
 enum Edit {
     /// Replace the n-th run of digits (modulo how many there are) with an edge value.
     Number(usize, usize),
-    /// Overwrite, insert or delete one byte at a position (modulo the length).
-    Overwrite(usize, u8),
-    Insert(usize, u8),
-    Delete(usize),
+    /// One byte overwritten, inserted or deleted.
+    Byte(ByteEdit),
 }
 
 fn edits() -> impl Strategy<Value = Vec<Edit>> {
     let edit = prop_oneof![
         3 => (any::<usize>(), 0..EDGES.len()).prop_map(|(n, v)| Edit::Number(n, v)),
-        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Overwrite(p, b)),
-        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Insert(p, b)),
-        1 => any::<usize>().prop_map(Edit::Delete),
+        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Byte(ByteEdit::Overwrite(p, b))),
+        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Byte(ByteEdit::Insert(p, b))),
+        1 => any::<usize>().prop_map(|p| Edit::Byte(ByteEdit::Delete(p))),
     ];
     prop::collection::vec(edit, 1..6)
 }
@@ -102,19 +103,7 @@ fn mutate(text: &[u8], edits: &[Edit]) -> Vec<u8> {
                     out.splice(a..b, EDGES[v].bytes());
                 }
             }
-            Edit::Overwrite(p, b) if !out.is_empty() => {
-                let i = p % out.len();
-                out[i] = b;
-            }
-            Edit::Insert(p, b) => {
-                let i = p % (out.len() + 1);
-                out.insert(i, b);
-            }
-            Edit::Delete(p) if !out.is_empty() => {
-                let i = p % out.len();
-                out.remove(i);
-            }
-            _ => {}
+            Edit::Byte(ref b) => b.apply(&mut out),
         }
     }
     out
@@ -141,6 +130,21 @@ fn digit_runs(text: &[u8]) -> Vec<(usize, usize)> {
 /// room for the parsers' own tables.
 fn allowed(len: usize) -> usize {
     8 * len + (16 << 20)
+}
+
+/// `read` of a `len`-byte input gives Ok or a one-line error, allocating at most `times` the
+/// [`allowed`] bytes at its peak.
+fn ok_or_one_line_within<T, E: std::fmt::Display>(
+    read: impl FnOnce() -> Result<T, E>,
+    len: usize,
+    times: usize,
+) -> Result<(), TestCaseError> {
+    let (result, peak) = peak_during(read);
+    if let Err(e) = result {
+        prop_assert!(!e.to_string().contains('\n'), "multi-line error: {e}");
+    }
+    prop_assert!(peak <= times * allowed(len), "{peak} bytes for {len}");
+    Ok(())
 }
 
 /// The seed corpus of the safetensors target: tensors of several shapes (a scalar among
@@ -178,12 +182,7 @@ fn mutated_safetensors_headers_never_panic() {
             let mut bytes = n.to_le_bytes().to_vec();
             bytes.extend_from_slice(&h);
             bytes.extend_from_slice(&data);
-            let (result, peak) = peak_during(|| read_safetensors_bytes(&bytes));
-            if let Err(e) = result {
-                prop_assert!(!e.to_string().contains('\n'), "multi-line error: {e}");
-            }
-            prop_assert!(peak <= allowed(bytes.len()), "{peak} bytes for {}", bytes.len());
-            Ok(())
+            ok_or_one_line_within(|| read_safetensors_bytes(&bytes), bytes.len(), 1)
         })
         .unwrap();
 }
@@ -223,13 +222,8 @@ fn mutated_checkpoint_configs_never_panic() {
             meta.insert(key.into(), String::from_utf8_lossy(&mutate(text, &edits)).into());
             write_safetensors(&path, tensors, meta).unwrap();
             let len = std::fs::metadata(&path).unwrap().len() as usize;
-            let (result, peak) = peak_during(|| checkpoint::load(&path, &Device::flex()));
-            if let Err(e) = &result {
-                prop_assert!(!e.to_string().contains('\n'), "multi-line error: {e}");
-            }
             // A config the file's tensors fit is the seed's model: no more than it takes.
-            prop_assert!(peak <= 4 * allowed(len), "{peak} bytes for {len}");
-            Ok(())
+            ok_or_one_line_within(|| checkpoint::load(&path, &Device::flex()), len, 4)
         })
         .unwrap();
 }
@@ -278,12 +272,7 @@ fn mutated_and_random_pth_files_never_panic() {
                 bytes.truncate(c % (bytes.len() + 1));
             }
             std::fs::write(&path, &bytes).unwrap();
-            let (result, peak) = peak_during(|| read_tensors(&path));
-            if let Err(e) = result {
-                prop_assert!(!e.to_string().contains('\n'), "multi-line error: {e}");
-            }
-            prop_assert!(peak <= allowed(bytes.len()), "{peak} bytes for {}", bytes.len());
-            Ok(())
+            ok_or_one_line_within(|| read_tensors(&path), bytes.len(), 1)
         })
         .unwrap();
 }

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use burn::prelude::*;
 use common::{fixture, pad_header, peak_during, Counting};
-use vip_nn::checkpoint::{self, DataSpec, InstructionMode, NormStats};
+use vip_nn::checkpoint::{self, DataSpec, NormStats};
 use vip_nn::import::{
     canonical_vit_tensors, infer_vit_config, read_safetensors_metadata, read_tensors, sniff_format,
     write_safetensors, RawTensor, TensorMap, VitFormat, WeightFormat,
@@ -41,6 +41,20 @@ fn one_line_with(err: &NnError, needles: &[&str]) -> String {
         assert!(text.contains(n), "`{n}` not in: {text}");
     }
     text
+}
+
+/// `attempt` fails with one line naming `needles`, allocating less than `limit_mib` MiB on the
+/// way (`what` says what was refused).
+fn refused_within<T>(
+    what: &str,
+    attempt: impl FnOnce() -> vip_nn::Result<T>,
+    needles: &[&str],
+    limit_mib: usize,
+) {
+    let (result, peak) = peak_during(attempt);
+    let Err(err) = result else { panic!("expected an error, not a result ({what})") };
+    one_line_with(&err, needles);
+    assert!(peak < limit_mib * MIB, "{what} allocated {} MiB", peak / MIB);
 }
 
 // ---- Case 1: telling formats apart ------------------------------------------------------
@@ -110,20 +124,35 @@ fn scalar_tensors_are_one_element_in_both_formats() {
     assert_eq!(pth["s"], RawTensor { shape: vec![], data: vec![7.5] });
 }
 
-#[test]
-fn scalar_where_the_vit_import_needs_a_matrix_is_an_error_not_a_panic() {
-    // Hugging Face q/k/v fused into qkv: a scalar has no rows to concatenate.
-    let mut hf = TensorMap::new();
-    for k in [
+/// The embeddings and final norm of a Hugging Face DINOv2, every tensor `[2]`: no layers yet.
+fn hf_stem() -> TensorMap {
+    [
         "embeddings.cls_token",
         "embeddings.position_embeddings",
         "embeddings.patch_embeddings.projection.weight",
         "embeddings.patch_embeddings.projection.bias",
         "layernorm.weight",
         "layernorm.bias",
-    ] {
-        hf.insert(k.into(), t(&[2]));
+    ]
+    .into_iter()
+    .map(|k| (k.to_string(), t(&[2])))
+    .collect()
+}
+
+#[test]
+fn hf_missing_value_projection_is_named() {
+    let mut hf = hf_stem();
+    for kind in ["query", "key"] {
+        hf.insert(format!("encoder.layer.0.attention.attention.{kind}.weight"), t(&[2]));
     }
+    let err = canonical_vit_tensors(hf, VitFormat::HuggingFace).unwrap_err();
+    one_line_with(&err, &["encoder.layer.0.attention.attention.value.weight"]);
+}
+
+#[test]
+fn scalar_where_the_vit_import_needs_a_matrix_is_an_error_not_a_panic() {
+    // Hugging Face q/k/v fused into qkv: a scalar has no rows to concatenate.
+    let mut hf = hf_stem();
     for kind in ["query", "key", "value"] {
         hf.insert(format!("encoder.layer.0.attention.attention.{kind}.weight"), t(&[]));
     }
@@ -150,10 +179,12 @@ fn scalar_where_the_vit_import_needs_a_matrix_is_an_error_not_a_panic() {
 #[test]
 fn a_pytorch_view_larger_than_its_file_is_refused_before_it_is_read() {
     // `bomb`: one f32 of storage viewed as [65536, 1024] (strides 0): 256 MiB from 638 bytes.
-    let (result, peak) = peak_during(|| read_tensors(&fixture("expand_zip.pth")));
-    let err = result.unwrap_err();
-    one_line_with(&err, &["expand_zip.pth", "`bomb`", "[65536, 1024]", "does not fit"]);
-    assert!(peak < 16 * MIB, "reading the refused file allocated {} MiB", peak / MIB);
+    refused_within(
+        "reading the refused file",
+        || read_tensors(&fixture("expand_zip.pth")),
+        &["expand_zip.pth", "`bomb`", "[65536, 1024]", "does not fit"],
+        16,
+    );
 }
 
 #[test]
@@ -180,19 +211,8 @@ fn tiny_checkpoint(dir: &Path) -> std::path::PathBuf {
     let config = PolicyConfig::Virt(VirtConfig::tiny());
     let policy = config.init(&d).unwrap();
     let io = config.io().clone();
-    let spec = DataSpec {
-        cameras: vec!["observation.images.front".into(), "observation.images.left".into()],
-        state_keys: vec!["observation.state".into()],
-        action_key: "action".into(),
-        fps: 10.0,
-        task: None,
-        instruction: InstructionMode::Crop,
-        crop_camera: 0,
-        crop_expand: 1.5,
-        future_offset: 30,
-        source_size: None,
-        relative_position_offset: None,
-    };
+    let cameras = vec!["observation.images.front".into(), "observation.images.left".into()];
+    let spec = DataSpec::crop(cameras, 10.0);
     let path = dir.join("virt.safetensors");
     let stats = NormStats::identity(io.action_dim, io.proprio_dim);
     checkpoint::save_with_spec(&path, &policy, &config, &stats, Some(&spec)).unwrap();
@@ -218,10 +238,12 @@ fn a_checkpoint_whose_config_wants_a_bigger_model_fails_fast_naming_the_first_te
         c["model"]["d_ffn"] = 16384.into();
         c["model"]["decoder_layers"] = 64.into();
     });
-    let (result, peak) = peak_during(|| checkpoint::load(&path, &Device::flex()));
-    let err = result.unwrap_err();
-    one_line_with(&err, &["virt.safetensors", "decoder.0.linear1.bias", "[16384]", "[64]"]);
-    assert!(peak < 32 * MIB, "the refused checkpoint allocated {} MiB", peak / MIB);
+    refused_within(
+        "the refused checkpoint",
+        || checkpoint::load(&path, &Device::flex()),
+        &["virt.safetensors", "decoder.0.linear1.bias", "[16384]", "[64]"],
+        32,
+    );
 }
 
 #[test]
@@ -336,10 +358,12 @@ fn a_model_too_large_to_allocate_is_refused_before_allocation() {
         VirtConfig::tiny().with_d_model(65536).with_n_heads(1).with_d_ffn(65536),
     );
     config.validate().unwrap();
-    let (result, peak) = peak_during(|| config.init(&Device::flex()));
-    let err = result.unwrap_err();
-    one_line_with(&err, &["parameters", "at most 2147483648"]);
-    assert!(peak < 64 * MIB, "the refused model allocated {} MiB", peak / MIB);
+    refused_within(
+        "the refused model",
+        || config.init(&Device::flex()),
+        &["parameters", "at most 2147483648"],
+        64,
+    );
 }
 
 #[test]

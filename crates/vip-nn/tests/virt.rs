@@ -1,20 +1,26 @@
 //! VIRT behaviour beyond overfitting: masks, determinism, shapes.
 
 use burn::prelude::*;
-use vip_nn::policies::VirtConfig;
+use vip_nn::policies::{Virt, VirtConfig};
 use vip_nn::policy::{Batch, Policy};
 
 fn max_abs_diff(a: Tensor<3>, b: Tensor<3>) -> f32 {
     (a - b).abs().max().into_scalar::<f32>()
 }
 
+/// virt-tiny with fresh weights on `d`, and a random batch of `size` with `flows` point flows.
+fn tiny(d: &Device, size: usize, flows: usize) -> (VirtConfig, Virt, Batch) {
+    let c = VirtConfig::tiny();
+    let virt = c.init(d);
+    let batch = Batch::random(&c.io, size, flows, 0, d);
+    (c, virt, batch)
+}
+
 #[test]
 fn padded_flows_do_not_change_prediction() {
     let d = Device::flex();
     d.seed(11);
-    let c = VirtConfig::tiny();
-    let virt = c.init(&d);
-    let batch = Batch::random(&c.io, 2, 3, 0, &d);
+    let (c, virt, batch) = tiny(&d, 2, 3);
     let base = virt.predict_chunk(&batch.observation, &batch.instruction);
     // Scramble the last flow, which Batch::random marks as padding.
     let mut ins = batch.instruction.clone();
@@ -31,9 +37,7 @@ fn padded_flows_do_not_change_prediction() {
 #[test]
 fn prediction_is_deterministic_and_shaped() {
     let d = Device::flex();
-    let c = VirtConfig::tiny();
-    let virt = c.init(&d);
-    let batch = Batch::random(&c.io, 2, 0, 0, &d);
+    let (c, virt, batch) = tiny(&d, 2, 0);
     c.io.check_batch(&batch).unwrap();
     let a = virt.predict_chunk(&batch.observation, &batch.instruction);
     let b = virt.predict_chunk(&batch.observation, &batch.instruction);
@@ -49,9 +53,7 @@ fn prediction_is_deterministic_and_shaped() {
 #[test]
 fn training_mask_hides_pixels_only_in_training() {
     let d = Device::flex();
-    let c = VirtConfig::tiny();
-    let virt = c.init(&d);
-    let batch = Batch::random(&c.io, 1, 0, 0, &d);
+    let (c, virt, batch) = tiny(&d, 1, 0);
     let keep = virt.training_mask(&batch.observation).unwrap();
     assert_eq!(keep.dims(), [c.io.cameras, 1, c.io.image_height, c.io.image_width]);
     let hidden = 1.0 - keep.mean().into_scalar::<f32>();

@@ -4,6 +4,10 @@
 //! hands gives Ok or a one-line Err naming the setting, never a panic, and a config that
 //! validates is usable by the trainer's own arithmetic (learning rate, flow mask).
 
+#[path = "../../vip-nn/tests/support/byte_edit.rs"]
+mod byte_edit;
+
+use byte_edit::ByteEdit;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use vip_train::trainer::{train, TrainPlan};
@@ -64,9 +68,7 @@ enum Edit {
     /// Replace the value of the n-th `key = value` line (modulo the count).
     Value(usize, usize),
     /// Overwrite, insert or delete one byte.
-    Overwrite(usize, u8),
-    Insert(usize, u8),
-    Delete(usize),
+    Byte(ByteEdit),
 }
 
 fn mutate(text: &str, edits: &[Edit]) -> String {
@@ -83,20 +85,8 @@ fn mutate(text: &str, edits: &[Edit]) -> String {
     }
     let mut bytes = lines.join("\n").into_bytes();
     for e in edits {
-        match *e {
-            Edit::Overwrite(p, b) if !bytes.is_empty() => {
-                let i = p % bytes.len();
-                bytes[i] = b;
-            }
-            Edit::Insert(p, b) => {
-                let i = p % (bytes.len() + 1);
-                bytes.insert(i, b);
-            }
-            Edit::Delete(p) if !bytes.is_empty() => {
-                let i = p % bytes.len();
-                bytes.remove(i);
-            }
-            _ => {}
+        if let Edit::Byte(b) = e {
+            b.apply(&mut bytes);
         }
     }
     String::from_utf8_lossy(&bytes).into_owned()
@@ -112,9 +102,9 @@ fn mutated_train_config_tomls_never_panic() {
     let mut runner = TestRunner::new_with_rng(config, rng);
     let edit = prop_oneof![
         6 => (any::<usize>(), 0..EDGES.len()).prop_map(|(n, v)| Edit::Value(n, v)),
-        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Overwrite(p, b)),
-        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Insert(p, b)),
-        1 => any::<usize>().prop_map(Edit::Delete),
+        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Byte(ByteEdit::Overwrite(p, b))),
+        1 => (any::<usize>(), any::<u8>()).prop_map(|(p, b)| Edit::Byte(ByteEdit::Insert(p, b))),
+        1 => any::<usize>().prop_map(|p| Edit::Byte(ByteEdit::Delete(p))),
     ];
     runner
         .run(&prop::collection::vec(edit, 1..5), |edits| {
