@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use super::handshake::handshake;
-use super::stats::Counters;
+use super::stats::{Counters, Place};
 use super::Shared;
 use crate::error::Result;
 
@@ -79,23 +79,6 @@ impl Drop for Pending {
     }
 }
 
-/// A connection thread, counted while it runs.
-struct ThreadCount(Arc<Counters>);
-
-impl ThreadCount {
-    fn reserve(counters: &Arc<Counters>, max: usize) -> Option<Self> {
-        let update = |n: usize| (n < max).then_some(n + 1);
-        counters.threads.fetch_update(Ordering::SeqCst, Ordering::SeqCst, update).ok()?;
-        Some(Self(counters.clone()))
-    }
-}
-
-impl Drop for ThreadCount {
-    fn drop(&mut self) {
-        self.0.threads.fetch_sub(1, Ordering::SeqCst);
-    }
-}
-
 pub(super) fn accept_loop(listener: TcpListener, shared: Arc<Shared>) -> Result<()> {
     for stream in listener.incoming() {
         if shared.stop.load(Ordering::SeqCst) {
@@ -125,7 +108,8 @@ fn admit(stream: TcpStream, shared: &Arc<Shared>) {
     };
     let pending = Pending { shared: shared.clone(), id };
     let max_threads = config.max_pending + config.max_clients + THREAD_SLACK;
-    let Some(thread) = ThreadCount::reserve(counters, max_threads) else {
+    // A connection thread, counted while it runs.
+    let Some(thread) = Place::take(counters, |c| &c.threads, max_threads) else {
         return shed("too many connection threads");
     };
     let shared = shared.clone();

@@ -17,7 +17,7 @@ use tungstenite::{Error as WsError, HandshakeError};
 
 use super::accept::{peer, Pending};
 use super::connection::serve_connection;
-use super::stats::Counters;
+use super::stats::Place;
 use super::Shared;
 
 /// A client's socket. Until [`ClientStream::end_handshake`], every read and write must end by
@@ -102,21 +102,7 @@ fn refusal(status: StatusCode, text: &str) -> ErrorResponse {
 
 /// One of the `max_clients` connection slots, given back when the connection ends, however
 /// it ends.
-pub(super) struct Slot(Arc<Counters>);
-
-impl Slot {
-    fn take(counters: &Arc<Counters>, max: usize) -> Option<Self> {
-        let update = |n: usize| (n < max).then_some(n + 1);
-        counters.active.fetch_update(Ordering::SeqCst, Ordering::SeqCst, update).ok()?;
-        Some(Self(counters.clone()))
-    }
-}
-
-impl Drop for Slot {
-    fn drop(&mut self) {
-        self.0.active.fetch_sub(1, Ordering::SeqCst);
-    }
-}
+pub(super) type Slot = Place;
 
 /// Runs the handshake of `stream`, then serves the connection if the client is authenticated
 /// and a slot is free.
@@ -137,7 +123,7 @@ pub(super) fn handshake(stream: TcpStream, pending: Pending, shared: Arc<Shared>
                 return Err(refusal(StatusCode::UNAUTHORIZED, "missing or wrong token: send `Authorization: Bearer <token>` (openpi-client: api_key=<token>)"));
             }
         }
-        match Slot::take(counters, config.max_clients) {
+        match Slot::take(counters, |c| &c.active, config.max_clients) {
             Some(taken) => slot = Some(taken),
             None => {
                 counters.refused.fetch_add(1, Ordering::Relaxed);

@@ -1,6 +1,7 @@
 //! The server's counters, and the snapshot [`ServerStats`] a caller reads.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Arc;
 
 /// Counters of a running server.
 #[derive(Debug, Default)]
@@ -17,6 +18,32 @@ pub(super) struct Counters {
     pub(super) shed: AtomicU64,
     pub(super) evicted: AtomicU64,
     pub(super) handshake_failures: AtomicU64,
+}
+
+/// One of at most `max` places a gauge of [`Counters`] counts (a connection slot, a
+/// connection thread), given back when dropped, however its holder ends.
+pub(super) struct Place {
+    counters: Arc<Counters>,
+    gauge: fn(&Counters) -> &AtomicUsize,
+}
+
+impl Place {
+    /// Takes a place if fewer than `max` are taken.
+    pub(super) fn take(
+        counters: &Arc<Counters>,
+        gauge: fn(&Counters) -> &AtomicUsize,
+        max: usize,
+    ) -> Option<Self> {
+        let update = |n: usize| (n < max).then_some(n + 1);
+        gauge(counters).fetch_update(Ordering::SeqCst, Ordering::SeqCst, update).ok()?;
+        Some(Self { counters: counters.clone(), gauge })
+    }
+}
+
+impl Drop for Place {
+    fn drop(&mut self) {
+        (self.gauge)(&self.counters).fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 /// A snapshot of the server's counters.
