@@ -285,23 +285,23 @@ fn write_arm(xml: &mut String) {
 {indent}    <inertial pos="0 0 0.04" mass="0.7" diaginertia="0.003 0.003 0.002"/>
 {indent}    <geom class="link" type="box" size="0.025 0.1 0.03" pos="0 0 0.03"/>
 {indent}    <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0" group="4"/>
-{indent}    <camera name="hand" pos="0.065 0 0.035" xyaxes="0 1 0 0.94 0 0.342" fovy="75"/>
-{indent}    <body name="left_finger" pos="0 0 0.0584" gravcomp="1">
-{indent}      <inertial pos="0 0.01 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
-{indent}      <joint name="finger_left" class="finger" axis="0 1 0"/>
-{indent}      <geom type="box" pos="0 0.016 0.022" size="0.01 0.006 0.022" material="arm" contype="1" conaffinity="1" group="1"/>
-{indent}      <geom name="pad_left" type="box" pos="0 0.005 0.045" size="0.01 0.005 0.012" material="pad" friction="1.6 0.02 0.001" condim="4" contype="1" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
-{indent}    </body>
-{indent}    <body name="right_finger" pos="0 0 0.0584" gravcomp="1">
-{indent}      <inertial pos="0 -0.01 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
-{indent}      <joint name="finger_right" class="finger" axis="0 -1 0"/>
-{indent}      <geom type="box" pos="0 -0.016 0.022" size="0.01 0.006 0.022" material="arm" contype="1" conaffinity="1" group="1"/>
-{indent}      <geom name="pad_right" type="box" pos="0 -0.005 0.045" size="0.01 0.005 0.012" material="pad" friction="1.6 0.02 0.001" condim="4" contype="1" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
-{indent}    </body>
-{indent}  </body>"#,
+{indent}    <camera name="hand" pos="0.065 0 0.035" xyaxes="0 1 0 0.94 0 0.342" fovy="75"/>"#,
         half.cos(),
         half.sin(),
     );
+    // The two fingers, mirrored in y.
+    for (side, y) in [("left", ""), ("right", "-")] {
+        let _ = writeln!(
+            xml,
+            r#"{indent}    <body name="{side}_finger" pos="0 0 0.0584" gravcomp="1">
+{indent}      <inertial pos="0 {y}0.01 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
+{indent}      <joint name="finger_{side}" class="finger" axis="0 {y}1 0"/>
+{indent}      <geom type="box" pos="0 {y}0.016 0.022" size="0.01 0.006 0.022" material="arm" contype="1" conaffinity="1" group="1"/>
+{indent}      <geom name="pad_{side}" type="box" pos="0 {y}0.005 0.045" size="0.01 0.005 0.012" material="pad" friction="1.6 0.02 0.001" condim="4" contype="1" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
+{indent}    </body>"#
+        );
+    }
+    let _ = writeln!(xml, "{indent}  </body>");
     for _ in 0..=PANDA_DH.len() {
         let _ = writeln!(xml, "{indent}</body>");
         indent.truncate(indent.len().saturating_sub(2));
