@@ -164,6 +164,15 @@ pub struct CellResult {
     pub paper: Option<f64>,
 }
 
+impl CellResult {
+    /// Which cell this is, in the order reports list it: policy, pre-training (the word
+    /// `with` when pre-trained, else `without`), task, instruction, perturbation.
+    pub fn cell(&self, [with, without]: [&'static str; 2]) -> [&str; 5] {
+        let pretraining = if self.pretrained { with } else { without };
+        [&self.policy, pretraining, &self.task, &self.instruction, &self.perturbation]
+    }
+}
+
 struct Runner {
     exe: PathBuf,
     log: fs::File,
@@ -388,13 +397,9 @@ pub fn write_report(
     );
     md += "| policy | pre-training | task | instruction | perturbation | ours | 95 % CI | paper | inference Hz |\n|---|---|---|---|---|---|---|---|---|\n";
     for c in results {
+        let [policy, pretraining, task, instruction, perturbation] = c.cell(["VIP", "none"]);
         md += &format!(
-            "| {} | {} | {} | {} | {} | {:.2} | {:.2}–{:.2} | {} | {:.0} |\n",
-            c.policy,
-            if c.pretrained { "VIP" } else { "none" },
-            c.task,
-            c.instruction,
-            c.perturbation,
+            "| {policy} | {pretraining} | {task} | {instruction} | {perturbation} | {:.2} | {:.2}–{:.2} | {} | {:.0} |\n",
             c.success_rate,
             c.ci95.0,
             c.ci95.1,

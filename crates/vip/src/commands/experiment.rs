@@ -30,13 +30,9 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
     let workers = a.workers.unwrap_or_else(super::default_workers);
     let results = run_experiment(&exe, &spec, &a.size, &a.out, workers)?;
     for c in &results {
+        let [policy, pretraining, task, instruction, perturbation] = c.cell(["VIP", "scratch"]);
         println!(
-            "{:<10} {:<8} {:<14} {:<7} {:<11} success {:.2} [{:.2}, {:.2}]{}",
-            c.policy,
-            if c.pretrained { "VIP" } else { "scratch" },
-            c.task,
-            c.instruction,
-            c.perturbation,
+            "{policy:<10} {pretraining:<8} {task:<14} {instruction:<7} {perturbation:<11} success {:.2} [{:.2}, {:.2}]{}",
             c.success_rate,
             c.ci95.0,
             c.ci95.1,
