@@ -3,7 +3,7 @@
 //! of a policy preset on burn's flex CPU backend.
 
 use super::args::{parse_image_size, PresetArg};
-use super::load_preset;
+use super::{load_preset, print_result};
 use std::time::Instant;
 
 use anyhow::Result;
@@ -151,13 +151,11 @@ fn model(a: ModelArgs) -> Result<()> {
         forward_ms_batch1: forward_ms,
         train_step_ms_batch8: train_ms,
     };
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
+    print_result(a.json, &report, || {
         println!(
             "{} ({}, {} params, {} cameras {}): forward {:.1} ms (batch 1), train step {:.1} ms (batch 8), median of {}",
             report.preset, report.kind, report.parameters, report.cameras, report.image, forward_ms, train_ms, a.iters
         );
-    }
-    Ok(())
+        Ok(())
+    })
 }

@@ -10,7 +10,7 @@ use vip_data::Storage;
 use vip_sim::camera::parse_image_size;
 use vip_sim::task::TaskKind;
 
-use super::{default_workers, progress_bar};
+use super::{default_workers, print_result, progress_bar};
 
 /// How cameras are stored.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -72,9 +72,7 @@ pub fn run(a: CollectArgs) -> Result<()> {
     let bar = progress_bar(cfg.episodes as u64, &format!("collect {}", cfg.task));
     let summary = collect(&cfg, |done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
-    if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
+    print_result(a.json, &summary, || {
         println!(
             "{}: {} episodes, {} frames in {:.1} s{}",
             summary.dataset,
@@ -87,6 +85,6 @@ pub fn run(a: CollectArgs) -> Result<()> {
                 format!("; expert failed on seeds {:?} (skipped)", summary.failed_seeds)
             }
         );
-    }
-    Ok(())
+        Ok(())
+    })
 }

@@ -13,6 +13,8 @@ use vip_nn::policy::PolicyIo;
 use vip_train::data::{Loader, TrainData};
 use vip_train::TrainConfig;
 
+use super::print_result;
+
 /// Arguments of `vip dataset`.
 #[derive(Args, Debug)]
 pub struct DatasetArgs {
@@ -250,10 +252,8 @@ fn bench(a: BenchArgs) -> Result<()> {
         workers,
         samples_per_s: (a.batch_size * a.batches) as f64 / secs,
     };
-    if a.json {
-        println!("{}", serde_json::to_string(&r)?);
-    } else {
+    print_result(a.json, &r, || {
         println!("{}", serde_json::to_string_pretty(&r)?);
-    }
-    Ok(())
+        Ok(())
+    })
 }

@@ -8,7 +8,7 @@ use vip_eval::eval::{evaluate, markdown, write_report};
 use vip_nn::runner::PolicyRunner;
 
 use super::args::{resolve_checkpoint, EpisodeArgs};
-use super::progress_bar;
+use super::{print_result, progress_bar};
 
 /// Arguments of `vip eval`.
 #[derive(Args, Debug)]
@@ -50,11 +50,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let report = evaluate(&runner, &cfg, &|done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     write_report(&out, &report, &path.display().to_string())?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
+    print_result(a.json, &report, || {
         print!("{}", markdown(&report, &path.display().to_string()));
         println!("\nreport: {}", out.join("eval.md").display());
-    }
-    Ok(())
+        Ok(())
+    })
 }

@@ -18,7 +18,7 @@ use vip_flow::store::{extract_dataset, extract_episode, ExtractPlan, FlowSidecar
 use vip_flow::tracker::Tracker;
 use vip_flow::viz::draw_flows;
 
-use super::{default_workers, progress_bar};
+use super::{default_workers, print_result, progress_bar};
 
 /// Arguments of `vip flows`.
 #[derive(Args, Debug)]
@@ -224,9 +224,7 @@ fn extract(a: ExtractArgs) -> Result<()> {
         bar.set_position(done as u64);
     })?;
     bar.finish_and_clear();
-    if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
+    print_result(a.json, &summary, || {
         println!(
             "{}: {} episodes done ({} already there), {} clips x cameras, {} usable; {}/{} episodes of the dataset have flows; {:.1} s",
             dir.display(),
@@ -238,8 +236,8 @@ fn extract(a: ExtractArgs) -> Result<()> {
             summary.episodes_total,
             summary.seconds
         );
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 fn viz(a: VizArgs) -> Result<()> {

@@ -25,6 +25,21 @@ pub fn default_workers() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
+/// Prints a command's result: `result` as one line of JSON with `--json`, else what `text`
+/// prints for people.
+pub fn print_result<T: serde::Serialize>(
+    json: bool,
+    result: &T,
+    text: impl FnOnce() -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(result)?);
+        Ok(())
+    } else {
+        text()
+    }
+}
+
 /// A progress bar on stderr for `len` items of long work (hidden when stderr is not a terminal).
 pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);

@@ -17,7 +17,7 @@ use vip_sim::env::{TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::{run_expert_episode, EpisodeOutcome};
 use vip_sim::task::TaskKind;
 
-use super::progress_bar;
+use super::{print_result, progress_bar};
 
 /// Arguments of `vip sim`.
 #[derive(Args, Debug)]
@@ -162,9 +162,7 @@ fn expert(a: ExpertArgs) -> Result<()> {
         failed_seeds: outcomes.iter().filter(|o| !o.success).map(|o| o.seed).collect(),
         seconds: t.elapsed().as_secs_f64(),
     };
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
+    print_result(a.json, &report, || {
         println!(
             "{}: expert success {}/{} = {:.3}, mean {:.1} steps ({:.1} s at {} Hz); {:.1} s wall",
             report.task,
@@ -179,8 +177,8 @@ fn expert(a: ExpertArgs) -> Result<()> {
         if !report.failed_seeds.is_empty() {
             println!("failed seeds: {:?}", report.failed_seeds);
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 fn check_extension(path: &std::path::Path, ext: &str, flag: &str) -> Result<()> {
@@ -252,9 +250,7 @@ fn render(a: RenderArgs) -> Result<()> {
         report.video_frames = Some(frames);
         report.success = Some(outcome.success);
     }
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
+    print_result(a.json, &report, || {
         println!("{} seed {}: \"{}\"", report.task, report.seed, report.instruction);
         if let Some(p) = &report.contact_sheet {
             println!("contact sheet: {p}");
@@ -262,8 +258,8 @@ fn render(a: RenderArgs) -> Result<()> {
         if let (Some(p), Some(n), Some(s)) = (&report.video, report.video_frames, report.success) {
             println!("video: {p} ({n} frames, expert {})", if s { "succeeded" } else { "failed" });
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
@@ -272,12 +268,10 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     let (w, h) = a.image_size;
     let report = vip_sim::bench::run(a.task, w, h, a.steps)?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
+    print_result(a.json, &report, || {
         println!("{}", serde_json::to_string_pretty(&report)?);
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 /// The cameras of one observation on a grid `columns` wide.
