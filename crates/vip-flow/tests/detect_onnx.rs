@@ -5,25 +5,19 @@
 //! ORT_DYLIB_PATH); built only with `--features onnx`.
 #![cfg(feature = "onnx")]
 
-use std::path::{Path, PathBuf};
+mod common;
 
+use std::path::Path;
+
+use common::{fixture, ort_library};
 use vip_collect::collect::{collect, CollectConfig, DEFAULT_TAIL_SECONDS};
 use vip_data::LeRobotDataset;
 use vip_flow::boxes::{read_box_file, write_box_file, BoxTable};
 use vip_flow::detect::{detect_dataset, iou, DetectorConfig, OnnxDetector};
 
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
-}
-
 #[test]
 fn detector_boxes_match_the_simulator_boxes() {
-    let lib = vip_flow::onnx::default_library();
-    assert!(
-        lib.is_file(),
-        "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH",
-        lib.display()
-    );
+    let lib = ort_library();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("ds");
     // move_box's target is the red cube, the only red thing on the table.

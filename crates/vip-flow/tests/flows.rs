@@ -231,24 +231,15 @@ fn sim_flows_sidecar_resume_and_settings() {
     let make = || -> vip_flow::Result<Box<dyn Tracker>> {
         Ok(Box::new(SimTracker::new(ds.clone(), &cams, 64, 48)?))
     };
+    // One extraction into the sidecar of `ds` with the sim tracker.
+    let extract = |config: &FlowConfig, shard, workers| {
+        let plan = ExtractPlan { config, tracker: "sim", shard, workers };
+        extract_dataset(ds.clone(), frames.clone(), &plan, &make, &|_, _| {})
+    };
     // Shard 0 of 2 first: episode 0 only.
-    let s = extract_dataset(
-        ds.clone(),
-        frames.clone(),
-        &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (0, 2), workers: 1 },
-        &make,
-        &|_, _| {},
-    )
-    .unwrap();
+    let s = extract(&flow_cfg, (0, 2), 1).unwrap();
     assert_eq!((s.episodes_done, s.episodes_complete, s.episodes_total), (1, 1, 2));
-    let s = extract_dataset(
-        ds.clone(),
-        frames.clone(),
-        &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (0, 1), workers: 2 },
-        &make,
-        &|_, _| {},
-    )
-    .unwrap();
+    let s = extract(&flow_cfg, (0, 1), 2).unwrap();
     assert_eq!(
         (s.episodes_done, s.episodes_skipped, s.episodes_complete),
         (1, 1, 2),
@@ -271,28 +262,9 @@ fn sim_flows_sidecar_resume_and_settings() {
     assert_eq!(first.points.len(), flow_cfg.budget * flow_cfg.time_samples * 3);
     // Other settings for the same sidecar are refused.
     let other = FlowConfig { grid: 5, ..flow_cfg.clone() };
-    let e = extract_dataset(
-        ds.clone(),
-        frames.clone(),
-        &ExtractPlan { config: &other, tracker: "sim", shard: (0, 1), workers: 1 },
-        &make,
-        &|_, _| {},
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let e = extract(&other, (0, 1), 1).err().unwrap().to_string();
     assert!(e.contains("other settings"), "{e}");
-    assert!(
-        extract_dataset(
-            ds.clone(),
-            frames,
-            &ExtractPlan { config: &flow_cfg, tracker: "sim", shard: (2, 2), workers: 1 },
-            &make,
-            &|_, _| {}
-        )
-        .is_err(),
-        "bad shard"
-    );
+    assert!(extract(&flow_cfg, (2, 2), 1).is_err(), "bad shard");
 }
 
 #[test]

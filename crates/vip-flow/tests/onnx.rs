@@ -3,23 +3,15 @@
 //! ORT_DYLIB_PATH pointing at libonnxruntime.so. Built only with `--features onnx`.
 #![cfg(feature = "onnx")]
 
-use std::path::{Path, PathBuf};
+mod common;
 
+use common::{fixture, ort_library};
 use vip_flow::onnx::OnnxTracker;
 use vip_flow::tracker::{Clip, Query, Tracker};
 
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
-}
-
 #[test]
 fn onnx_tracker_follows_the_export_contract() {
-    let lib = vip_flow::onnx::default_library();
-    assert!(
-        lib.is_file(),
-        "ONNX Runtime missing at {}: run `make setup-onnx` or set ORT_DYLIB_PATH",
-        lib.display()
-    );
+    let lib = ort_library();
     let mut tracker = OnnxTracker::load(&lib, &fixture("tiny_tracker.onnx")).unwrap();
     let (w, h) = (48, 32);
     let frames: Vec<Vec<u8>> = (0..5).map(|t| vec![(t * 10) as u8; w * h * 3]).collect();
