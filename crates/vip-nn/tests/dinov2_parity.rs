@@ -46,22 +46,25 @@ fn check(weights: &str, format: Option<VitFormat>, offset: f64, prefix: &str) {
     }
 }
 
+/// [`check`] with the layout detected from the file, then named as `format`.
+fn check_detected_and_named(weights: &str, format: VitFormat, offset: f64, prefix: &str) {
+    check(weights, None, offset, prefix);
+    check(weights, Some(format), offset, prefix);
+}
+
 #[test]
 fn hf_dinov2_matches_transformers() {
-    check("dinov2_tiny_hf.safetensors", None, 0.0, "hf");
-    check("dinov2_tiny_hf.safetensors", Some(VitFormat::HuggingFace), 0.0, "hf");
+    check_detected_and_named("dinov2_tiny_hf.safetensors", VitFormat::HuggingFace, 0.0, "hf");
 }
 
 #[test]
 fn timm_layout_matches_torch_hub_forward() {
-    check("dinov2_tiny_timm.safetensors", None, 0.1, "hub");
-    check("dinov2_tiny_timm.safetensors", Some(VitFormat::Timm), 0.1, "hub");
+    check_detected_and_named("dinov2_tiny_timm.safetensors", VitFormat::Timm, 0.1, "hub");
 }
 
 #[test]
 fn chunked_hub_pth_matches_torch_hub_forward() {
-    check("dinov2_tiny_hub.pth", None, 0.1, "hub");
-    check("dinov2_tiny_hub.pth", Some(VitFormat::TorchHub), 0.1, "hub");
+    check_detected_and_named("dinov2_tiny_hub.pth", VitFormat::TorchHub, 0.1, "hub");
 }
 
 #[test]
@@ -101,21 +104,13 @@ fn wrong_format_flag_is_refused() {
 fn wrong_model_size_names_the_key_and_shapes() {
     // ViT with 3 blocks and width 24 against a 2-block checkpoint: the first missing block.
     let d = Device::flex();
-    let err = import::load_vit(
-        VitConfig::new(24, 3, 2).with_pretrain_image_size(56).init(&d),
-        &fixture("dinov2_tiny_timm.safetensors"),
-        None,
-    )
-    .unwrap_err()
-    .to_string();
+    let refused = |width, blocks, weights| {
+        let vit = VitConfig::new(width, blocks, 2).with_pretrain_image_size(56).init(&d);
+        import::load_vit(vit, &fixture(weights), None).unwrap_err().to_string()
+    };
+    let err = refused(24, 3, "dinov2_tiny_timm.safetensors");
     assert!(err.contains("blocks.2."), "{err}");
-    let err = import::load_vit(
-        VitConfig::new(48, 2, 2).with_pretrain_image_size(56).init(&d),
-        &fixture("dinov2_tiny_hf.safetensors"),
-        None,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = refused(48, 2, "dinov2_tiny_hf.safetensors");
     assert!(
         err.contains("blocks.0.attn.proj.bias") && err.contains("[24]") && err.contains("[48]"),
         "{err}"
