@@ -63,29 +63,8 @@ impl<'a> DrawingBackend for Canvas<'a> {
     ) -> Result<(), Error<'a>> {
         self.0.draw_rect(ul, br, style, fill)
     }
-    fn draw_path<S: BackendStyle, I: IntoIterator<Item = BackendCoord>>(
-        &mut self,
-        path: I,
-        style: &S,
-    ) -> Result<(), Error<'a>> {
-        self.0.draw_path(path, style)
-    }
-    fn draw_circle<S: BackendStyle>(
-        &mut self,
-        center: BackendCoord,
-        radius: u32,
-        style: &S,
-        fill: bool,
-    ) -> Result<(), Error<'a>> {
-        self.0.draw_circle(center, radius, style, fill)
-    }
-    fn fill_polygon<S: BackendStyle, I: IntoIterator<Item = BackendCoord>>(
-        &mut self,
-        vert: I,
-        style: &S,
-    ) -> Result<(), Error<'a>> {
-        self.0.fill_polygon(vert, style)
-    }
+    // Paths, circles and polygons: the trait's own rasterizers, which the bitmap backend
+    // uses too, drawing through the pixel, line and rectangle calls above.
     fn blit_bitmap(
         &mut self,
         pos: BackendCoord,
