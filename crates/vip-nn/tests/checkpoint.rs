@@ -8,7 +8,11 @@ use vip_nn::import::{read_safetensors_bytes, read_safetensors_metadata, write_sa
 use vip_nn::policies::{PolicyConfig, VirtConfig};
 use vip_nn::policy::{Batch, Policy};
 
-fn setup(dir: &std::path::Path) -> (PolicyConfig, std::path::PathBuf, Batch, Tensor<3>) {
+/// A virt-tiny checkpoint in a fresh folder (kept while the first value lives), its config, a
+/// batch and the prediction of the saved policy on it.
+fn setup(name: &str) -> (tempfile::TempDir, PolicyConfig, std::path::PathBuf, Batch, Tensor<3>) {
+    let tmp = tmpdir(name);
+    let dir = tmp.path();
     let d = Device::flex();
     d.seed(21);
     let config = PolicyConfig::Virt(VirtConfig::tiny());
@@ -18,7 +22,12 @@ fn setup(dir: &std::path::Path) -> (PolicyConfig, std::path::PathBuf, Batch, Ten
     let path = dir.join("virt.safetensors");
     let stats = NormStats::identity(4, 6);
     checkpoint::save(&path, &policy, &config, &stats).unwrap();
-    (config, path, batch, pred)
+    (tmp, config, path, batch, pred)
+}
+
+/// Why loading `path` fails.
+fn refusal(path: &std::path::Path) -> String {
+    checkpoint::load(path, &Device::flex()).unwrap_err().to_string()
 }
 
 /// A fresh folder for one test, removed when the test ends.
@@ -28,9 +37,7 @@ fn tmpdir(name: &str) -> tempfile::TempDir {
 
 #[test]
 fn round_trip_gives_identical_predictions() {
-    let tmp = tmpdir("roundtrip");
-    let dir = tmp.path();
-    let (config, path, batch, pred) = setup(dir);
+    let (_tmp, config, path, batch, pred) = setup("roundtrip");
     let ck = checkpoint::load(&path, &Device::flex()).unwrap();
     assert_eq!(ck.config, config);
     assert_eq!(ck.stats, NormStats::identity(4, 6));
@@ -52,27 +59,23 @@ fn tamper(path: &std::path::Path, edit: impl FnOnce(&mut vip_nn::import::TensorM
 
 #[test]
 fn missing_tensor_is_refused_with_its_name() {
-    let tmp = tmpdir("missing");
-    let dir = tmp.path();
-    let (_, path, _, _) = setup(dir);
+    let (_tmp, _, path, _, _) = setup("missing");
     tamper(&path, |t| {
         t.remove("decoder.1.cross_attn.value.weight");
     });
-    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    let err = refusal(&path);
     assert!(err.contains("decoder.1.cross_attn.value.weight"), "{err}");
 }
 
 #[test]
 fn wrong_shape_is_refused_with_its_name_and_shapes() {
-    let tmp = tmpdir("shape");
-    let dir = tmp.path();
-    let (_, path, _, _) = setup(dir);
+    let (_tmp, _, path, _, _) = setup("shape");
     tamper(&path, |t| {
         let x = t.get_mut("action_head.weight").unwrap();
         x.shape = vec![5, 32];
         x.data = vec![0.0; 160];
     });
-    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    let err = refusal(&path);
     assert!(
         err.contains("action_head.weight") && err.contains("[5, 32]") && err.contains("[4, 32]"),
         "{err}"
@@ -81,9 +84,7 @@ fn wrong_shape_is_refused_with_its_name_and_shapes() {
 
 #[test]
 fn partial_load_takes_only_the_selected_prefixes() {
-    let tmp = tmpdir("partial");
-    let dir = tmp.path();
-    let (config, path, batch, _) = setup(dir);
+    let (_tmp, config, path, batch, _) = setup("partial");
     let d = Device::flex();
     d.seed(99);
     let fresh = config.init(&d).unwrap();
@@ -101,7 +102,7 @@ fn partial_load_takes_only_the_selected_prefixes() {
 fn non_checkpoint_file_is_refused() {
     let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/dinov2_tiny_timm.safetensors");
-    let err = checkpoint::load(&path, &Device::flex()).unwrap_err().to_string();
+    let err = refusal(&path);
     assert!(err.contains("not a vip-nn policy checkpoint"), "{err}");
 }
 
