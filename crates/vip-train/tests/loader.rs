@@ -1,6 +1,7 @@
 //! The training loader: the batch of step `n` depends only on the seed and `n`, whatever the
 //! number of worker threads; a loader started at step `s` gives the batches an uninterrupted
 //! one gives from `s` (what `--resume` relies on); an epoch visits every training row once.
+//! Opening the data refuses statistics that are missing or do not fit their feature.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -56,15 +57,18 @@ fn dataset(dir: &Path) -> PathBuf {
     root
 }
 
-fn open(root: &Path) -> Arc<TrainData> {
+fn try_open(root: &Path) -> vip_train::Result<TrainData> {
     let config = TrainConfig {
         instruction: InstructionMode::Future,
         future_offset: 5,
         batch_size: BATCH,
         ..TrainConfig::default()
     };
-    let io = PolicyIo::tiny();
-    Arc::new(TrainData::open(&[root.to_path_buf()], &config, &io, 0, None).unwrap())
+    TrainData::open(&[root.to_path_buf()], &config, &PolicyIo::tiny(), 0, None)
+}
+
+fn open(root: &Path) -> Arc<TrainData> {
+    Arc::new(try_open(root).unwrap())
 }
 
 /// `n` batches of a loader over `data` from step `start`.
@@ -111,4 +115,47 @@ fn loader_batches_depend_only_on_the_seed() {
     assert_eq!(b.actions.len(), BATCH * 4 * 2);
     assert_eq!(b.action_valid.len(), BATCH * 4);
     assert!(b.stage.is_none());
+}
+
+#[test]
+fn statistics_shorter_or_longer_than_the_feature_are_refused_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path());
+    assert!(try_open(&root).is_ok());
+    let path = root.join("meta/stats.json");
+    let original = std::fs::read_to_string(&path).unwrap();
+    for (key, feature, value) in [
+        ("std", "action", serde_json::json!([1.0])),
+        ("std", "observation.state", serde_json::json!([1.0, 1.0, 1.0, 1.0])),
+        ("mean", "action", serde_json::json!([0.0, 1e39])),
+    ] {
+        let mut v: serde_json::Value = serde_json::from_str(&original).unwrap();
+        v[feature][key] = value;
+        std::fs::write(&path, v.to_string()).unwrap();
+        // It used to open, and the loader thread panicked indexing the short std.
+        let e = try_open(&root).err().expect("refused").to_string();
+        assert!(e.contains("meta/stats.json") && e.contains(feature) && e.contains(key), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+    }
+}
+
+#[test]
+fn a_dataset_without_stats_json_is_refused_with_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(dir.path());
+    std::fs::remove_file(root.join("meta/stats.json")).unwrap();
+    let e = try_open(&root).err().expect("no training on raw values").to_string();
+    assert!(
+        e.contains("meta/stats.json")
+            && e.contains(
+                "this dataset has no meta/stats.json; LeRobot writes one with every dataset"
+            ),
+        "{e}"
+    );
+    // Statistics present but without the action feature: also refused, naming it.
+    let root2 = dir.path().join("partial");
+    std::fs::rename(&root, &root2).unwrap();
+    std::fs::write(root2.join("meta/stats.json"), "{}").unwrap();
+    let e = try_open(&root2).err().expect("refused").to_string();
+    assert!(e.contains("no statistics for feature 'action'"), "{e}");
 }
