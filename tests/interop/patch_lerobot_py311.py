@@ -70,24 +70,19 @@ def patch_pipeline(text: str) -> tuple[str, list[str], bool]:
     return text, [], _already(text, "class DataProcessorPipeline(HubMixin, Generic[TInput, TOutput]):")
 
 
-def patch_motors_bus(text: str) -> tuple[str, list[str], bool]:
-    changes: list[str] = []
-    ok = True
-    for name in ("NameOrID", "Value"):
-        text, ch = _sub_type_alias(text, name)
-        changes += ch
-        ok = ok and (bool(ch) or re.search(rf"^{name} = .*{MARK}", text, re.M) is not None)
-    return text, changes, ok
+def _type_aliases(*names: str):
+    """The patch of a module whose PEP 695 `type` aliases `names` become plain assignments."""
 
+    def patch(text: str) -> tuple[str, list[str], bool]:
+        changes: list[str] = []
+        ok = True
+        for name in names:
+            text, ch = _sub_type_alias(text, name)
+            changes += ch
+            ok = ok and (bool(ch) or re.search(rf"^{name} = .*{MARK}", text, re.M) is not None)
+        return text, changes, ok
 
-def patch_aggregate(text: str) -> tuple[str, list[str], bool]:
-    changes: list[str] = []
-    ok = True
-    for name in ("FeatureDict", "ChunkFile", "VideoIndexState"):
-        text, ch = _sub_type_alias(text, name)
-        changes += ch
-        ok = ok and (bool(ch) or re.search(rf"^{name} = .*{MARK}", text, re.M) is not None)
-    return text, changes, ok
+    return patch
 
 
 def _generic_class_or_def(
@@ -101,34 +96,29 @@ def _generic_class_or_def(
     return text, [], _already(text, done)
 
 
-def patch_streaming(text: str) -> tuple[str, list[str], bool]:
-    done = "class Backtrackable(Generic[T]):"
-    return _generic_class_or_def(
-        text,
-        "class Backtrackable[T]:",
-        'T = TypeVar("T")',
-        f"{done}  {MARK}: was PEP 695 [T]",
-        done,
-    )
-
-
-def patch_io_utils(text: str) -> tuple[str, list[str], bool]:
-    done = "def deserialize_json_into_object(fpath: Path, obj: T) -> T:"
-    return _generic_class_or_def(
-        text,
-        "def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:",
-        'T = TypeVar("T", bound=JsonLike)',
-        f"{done}  {MARK}: was PEP 695 [T: JsonLike]",
-        done,
-    )
+def _generic(old: str, typevar: str, done: str, params: str):
+    """The patch of a module whose PEP 695 generic header `old` (type parameters `params`)
+    becomes the `typevar` definition and the 3.11 header `done`."""
+    new = f"{done}  {MARK}: was PEP 695 {params}"
+    return lambda text: _generic_class_or_def(text, old, typevar, new, done)
 
 
 PATCHES = {
     "processor/pipeline.py": patch_pipeline,
-    "motors/motors_bus.py": patch_motors_bus,
-    "datasets/streaming_dataset.py": patch_streaming,
-    "datasets/aggregate.py": patch_aggregate,
-    "utils/io_utils.py": patch_io_utils,
+    "motors/motors_bus.py": _type_aliases("NameOrID", "Value"),
+    "datasets/streaming_dataset.py": _generic(
+        "class Backtrackable[T]:",
+        'T = TypeVar("T")',
+        "class Backtrackable(Generic[T]):",
+        "[T]",
+    ),
+    "datasets/aggregate.py": _type_aliases("FeatureDict", "ChunkFile", "VideoIndexState"),
+    "utils/io_utils.py": _generic(
+        "def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:",
+        'T = TypeVar("T", bound=JsonLike)',
+        "def deserialize_json_into_object(fpath: Path, obj: T) -> T:",
+        "[T: JsonLike]",
+    ),
 }
 
 
