@@ -70,14 +70,15 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
     })
 }
 
-/// Runs `$body` with `$c` bound to the inner config of any [`PolicyConfig`].
-macro_rules! with_config {
-    ($config:expr, $c:ident => $body:expr) => {
-        match $config {
-            PolicyConfig::Virt($c) => $body,
-            PolicyConfig::Act($c) => $body,
-            PolicyConfig::Diffusion($c) => $body,
-            PolicyConfig::Convmlp($c) => $body,
+/// Runs `$body` with `$x` bound to the inner value of `$value`, whatever its policy kind:
+/// `$kind` is [`PolicyConfig`] or [`AnyPolicy`], which have a variant for each kind.
+macro_rules! each_kind {
+    ($kind:ident, $value:expr, $x:ident => $body:expr) => {
+        match $value {
+            $kind::Virt($x) => $body,
+            $kind::Act($x) => $body,
+            $kind::Diffusion($x) => $body,
+            $kind::Convmlp($x) => $body,
         }
     };
 }
@@ -117,18 +118,18 @@ impl PolicyConfig {
 
     /// Inputs and outputs of the policy.
     pub fn io(&self) -> &PolicyIo {
-        with_config!(self, c => &c.io)
+        each_kind!(PolicyConfig, self, c => &c.io)
     }
 
     /// Mutable access to the inputs and outputs (e.g. to change cameras or image size).
     pub fn io_mut(&mut self) -> &mut PolicyIo {
-        with_config!(self, c => &mut c.io)
+        each_kind!(PolicyConfig, self, c => &mut c.io)
     }
 
     /// Checks the configuration: every field in range ([`crate::limits`]), one error naming
     /// the field. Everything that builds a policy calls it first.
     pub fn validate(&self) -> Result<()> {
-        with_config!(self, c => c.validate())
+        each_kind!(PolicyConfig, self, c => c.validate())
     }
 
     /// Number of sub-task stages the policy predicts (0: no stage head).
@@ -142,7 +143,7 @@ impl PolicyConfig {
     /// Parameter-name prefixes fine-tuning takes from a pre-trained checkpoint of this policy
     /// (its encoder and decoder, docs/architecture.md, *Models*); the rest starts fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
-        with_config!(self, c => c.pretrained_prefixes())
+        each_kind!(PolicyConfig, self, c => c.pretrained_prefixes())
     }
 
     /// Builds the policy with fresh weights.
@@ -185,29 +186,17 @@ pub enum AnyPolicy {
     Convmlp(ConvMlp),
 }
 
-/// Runs `$body` with `$p` bound to the inner policy of any [`AnyPolicy`].
-macro_rules! with_policy {
-    ($policy:expr, $p:ident => $body:expr) => {
-        match $policy {
-            AnyPolicy::Virt($p) => $body,
-            AnyPolicy::Act($p) => $body,
-            AnyPolicy::Diffusion($p) => $body,
-            AnyPolicy::Convmlp($p) => $body,
-        }
-    };
-}
-
 impl Policy for AnyPolicy {
     fn loss(&self, batch: &Batch) -> LossOutput {
-        with_policy!(self, p => p.loss(batch))
+        each_kind!(AnyPolicy, self, p => p.loss(batch))
     }
 
     fn predict_chunk(&self, observation: &Observation, instruction: &Instruction) -> Tensor<3> {
-        with_policy!(self, p => p.predict_chunk(observation, instruction))
+        each_kind!(AnyPolicy, self, p => p.predict_chunk(observation, instruction))
     }
 
     fn predict(&self, observation: &Observation, instruction: &Instruction) -> Prediction {
-        with_policy!(self, p => p.predict(observation, instruction))
+        each_kind!(AnyPolicy, self, p => p.predict(observation, instruction))
     }
 
     fn predict_sigma(
@@ -215,7 +204,7 @@ impl Policy for AnyPolicy {
         observation: &Observation,
         instruction: &Instruction,
     ) -> Option<Tensor<2>> {
-        with_policy!(self, p => p.predict_sigma(observation, instruction))
+        each_kind!(AnyPolicy, self, p => p.predict_sigma(observation, instruction))
     }
 
     fn after_step(self) -> Self {
