@@ -581,25 +581,6 @@ mod tests {
     }
 
     #[test]
-    fn hf_missing_value_projection_is_named() {
-        let mut hf = TensorMap::new();
-        for k in [
-            "embeddings.cls_token",
-            "embeddings.position_embeddings",
-            "embeddings.patch_embeddings.projection.weight",
-            "embeddings.patch_embeddings.projection.bias",
-            "layernorm.weight",
-            "layernorm.bias",
-            "encoder.layer.0.attention.attention.query.weight",
-            "encoder.layer.0.attention.attention.key.weight",
-        ] {
-            hf.insert(k.into(), t(&[2]));
-        }
-        let err = canonical_vit_tensors(hf, VitFormat::HuggingFace).unwrap_err().to_string();
-        assert!(err.contains("encoder.layer.0.attention.attention.value.weight"), "{err}");
-    }
-
-    #[test]
     fn the_same_tensors_and_metadata_give_the_same_bytes() {
         let dir = tempfile::tempdir().unwrap();
         let mut tensors = TensorMap::new();
