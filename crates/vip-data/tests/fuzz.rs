@@ -4,7 +4,7 @@
 //! `check`, windows and frames. The property: each returns `Ok` or `Err`, never panics, and
 //! finishes (a case running past [`CASE_LIMIT`] fails).
 //!
-//! Deterministic: a fixed seed, no failure files. `FUZZ_CASES=N` changes the number of cases
+//! Deterministic: a fixed seed, no failure files. `VIP_FUZZ_CASES=N` changes the number of cases
 //! of each target (default [`CASES`]) for a longer local run. Crashes found became the named
 //! tests at the end of this file.
 
@@ -457,7 +457,7 @@ fn apply_bytes(b: &mut Vec<u8>, edit: &ByteEdit) {
 // ----- the runs -----------------------------------------------------------------------------
 
 fn cases() -> u32 {
-    std::env::var("FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(CASES)
+    std::env::var("VIP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(CASES)
 }
 
 fn runner(salt: u8) -> TestRunner {
@@ -626,7 +626,7 @@ fn fuzz_random_bytes_as_dataset_files() {
 
 /// parquet 60.2.0 asserts ("column start and length should not be negative", in
 /// `ColumnChunkMetaData::byte_range`) on a footer whose column offset is negative: found by
-/// `fuzz_mutated_parquet_files` with FUZZ_CASES=20000, shrunk to one byte of the data file
+/// `fuzz_mutated_parquet_files` with VIP_FUZZ_CASES=20000, shrunk to one byte of the data file
 /// set to 0xff. The input is replayed, then footer bytes of each parquet file (at most 400
 /// a file) are set to 0xff and 0x80: each read is a result, and none is a panic caught
 /// inside the reader.

@@ -7,7 +7,7 @@ use vip_data::frames::FrameStore;
 use vip_data::LeRobotDataset;
 
 use crate::extract::{grid_queries, is_moving, sample_frames, FlowConfig};
-use crate::tracker::{Clip, Tracker};
+use crate::tracker::{clip_images, Clip, Tracker};
 use crate::Result;
 
 /// Agreement figures.
@@ -48,14 +48,8 @@ pub fn compare(
             let all: Vec<usize> = (start..=end).collect();
             let sampled = sample_frames(all.len(), cfg.time_samples);
             for cam in 0..frames.cameras.len() {
-                let imgs: Vec<&[u8]> = all.iter().map(|&r| frames.frame(cam, r)).collect();
-                let clip = Clip {
-                    frames: &imgs,
-                    width: frames.width,
-                    height: frames.height,
-                    rows: &all,
-                    camera: cam,
-                };
+                let imgs = clip_images(frames, cam, &all);
+                let clip = Clip::of(frames, &imgs, &all, cam);
                 let a = tracker.track(&clip, &grid)?;
                 let b = truth.track(&clip, &grid)?;
                 clips += 1;

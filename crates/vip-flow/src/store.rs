@@ -28,7 +28,7 @@ use vip_data::frames::FrameStore;
 use vip_data::LeRobotDataset;
 
 use crate::extract::{extract_clip, sample_frames, ClipFlows, FlowConfig};
-use crate::tracker::{Clip, Tracker};
+use crate::tracker::{clip_images, Clip, Tracker};
 use crate::{FlowError, Result};
 
 /// Contents of `flows/meta.json`.
@@ -260,14 +260,8 @@ pub fn extract_episode(
             (sampled_rel.iter().map(|&k| all[k]).collect(), (0..sampled_rel.len()).collect())
         };
         for cam in 0..frames.cameras.len() {
-            let imgs: Vec<&[u8]> = rows.iter().map(|&r| frames.frame(cam, r)).collect();
-            let clip = Clip {
-                frames: &imgs,
-                width: frames.width,
-                height: frames.height,
-                rows: &rows,
-                camera: cam,
-            };
+            let imgs = clip_images(frames, cam, &rows);
+            let clip = Clip::of(frames, &imgs, &rows, cam);
             let flows = if rows.len() < 2 {
                 ClipFlows {
                     usable: false,

@@ -71,6 +71,28 @@ pub struct Clip<'a> {
     pub camera: usize,
 }
 
+impl<'a> Clip<'a> {
+    /// Camera `camera`'s clip over dataset `rows` of `store`, whose images `images` the caller
+    /// holds (from [`clip_images`]).
+    pub fn of(
+        store: &vip_data::frames::FrameStore,
+        images: &'a [&'a [u8]],
+        rows: &'a [usize],
+        camera: usize,
+    ) -> Self {
+        Self { frames: images, width: store.width, height: store.height, rows, camera }
+    }
+}
+
+/// The images of camera `camera` at dataset `rows` of `store`, for [`Clip::of`].
+pub fn clip_images<'s>(
+    store: &'s vip_data::frames::FrameStore,
+    camera: usize,
+    rows: &[usize],
+) -> Vec<&'s [u8]> {
+    rows.iter().map(|&r| store.frame(camera, r)).collect()
+}
+
 /// Something that tracks points through a clip.
 pub trait Tracker {
     /// Short name, recorded in the flows metadata.

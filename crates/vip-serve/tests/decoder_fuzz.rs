@@ -366,10 +366,10 @@ fn value() -> impl Strategy<Value = Value> {
     })
 }
 
-/// 4096 cases per property (well under a second in all); `PROPTEST_CASES=N` for a longer
+/// 4096 cases per property (well under a second in all); `VIP_FUZZ_CASES=N` for a longer
 /// campaign. No failure file: CI starts clean, a failure is kept as a named regression test.
 fn config() -> ProptestConfig {
-    let cases = std::env::var("PROPTEST_CASES").ok().and_then(|n| n.parse().ok());
+    let cases = std::env::var("VIP_FUZZ_CASES").ok().and_then(|n| n.parse().ok());
     ProptestConfig {
         cases: cases.unwrap_or(4096),
         failure_persistence: None,
