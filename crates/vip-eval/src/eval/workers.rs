@@ -192,7 +192,14 @@ fn worker(
         if k >= cfg.episodes || abort.load(Ordering::Relaxed) {
             break;
         }
-        let r = catch(|| runner.run(k)).unwrap_or_else(|m| {
+        let r = catch(|| {
+            #[cfg(test)]
+            if k == tests::PANIC_IN_EPISODE.load(Ordering::Relaxed) {
+                panic!("injected by the test");
+            }
+            runner.run(k)
+        })
+        .unwrap_or_else(|m| {
             Err(EvalError::Usage(format!("episode {k}: the simulator panicked ({m})")))
         });
         // After a panic the simulator may be half updated: this worker stops.
@@ -200,5 +207,75 @@ fn worker(
         if runner.policy.to_policy.send(ToPolicy::Done(r)).is_err() || failed {
             break;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use vip_nn::checkpoint::DataSpec;
+    use vip_nn::policy::PolicyIo;
+    use vip_sim::task::TaskKind;
+
+    use super::*;
+
+    /// The episode whose worker panics (test builds only).
+    pub(super) static PANIC_IN_EPISODE: AtomicUsize = AtomicUsize::new(usize::MAX);
+
+    /// A policy that always asks for the same end-effector pose, gripper open: enough to
+    /// drive episodes.
+    struct Still {
+        io: PolicyIo,
+        spec: DataSpec,
+    }
+
+    impl PolicyBackend for Still {
+        fn io(&self) -> &PolicyIo {
+            &self.io
+        }
+        fn spec(&self) -> &DataSpec {
+            &self.spec
+        }
+        fn kind(&self) -> &str {
+            "virt"
+        }
+        fn stages(&self) -> usize {
+            0
+        }
+        fn infer(&self, inputs: &[RunnerInput]) -> vip_nn::Result<Vec<RunnerOutput>> {
+            let pose = [0.45, 0.0, 0.35, 1.0, 0.0, 0.0, 0.0, 1.0];
+            let out = RunnerOutput {
+                actions: pose.repeat(self.io.chunk),
+                sigma: None,
+                stage: None,
+                instruction_box: [0.0; 4],
+            };
+            Ok(vec![out; inputs.len()])
+        }
+    }
+
+    #[test]
+    fn a_panicking_episode_fails_the_evaluation_with_one_line() {
+        let io = PolicyIo {
+            cameras: 1,
+            image_height: 24,
+            image_width: 32,
+            instruction_height: 24,
+            instruction_width: 24,
+            chunk: 4,
+            action_dim: 8,
+            proprio_dim: 8,
+            history: 1,
+            flow_frames: 4,
+        };
+        let spec = DataSpec::crop(vec!["observation.images.front".into()], 30.0);
+        let backend = Still { io, spec };
+        let mut cfg = EvalConfig::new(TaskKind::MoveBox, 2);
+        cfg.workers = 2;
+        PANIC_IN_EPISODE.store(1, Ordering::Relaxed);
+        let result = evaluate(&backend, &cfg, &|_, _| {});
+        PANIC_IN_EPISODE.store(usize::MAX, Ordering::Relaxed);
+        let err = result.expect_err("the evaluation must fail").to_string();
+        assert!(err.contains("episode 1") && err.contains("panicked"), "{err}");
+        assert!(!err.contains('\n'), "one line: {err}");
     }
 }
