@@ -12,10 +12,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde::{Deserialize, Serialize};
-use vip_core::fs::write_atomic;
 
 use crate::error::{EvalError, Result};
 use crate::plot::{bar_chart, BarChart, BarSeries};
+use crate::write_whole;
 
 /// Sizes of one preset of a spec.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -391,11 +391,7 @@ pub fn write_report(
     results: &[CellResult],
 ) -> Result<()> {
     let json = serde_json::to_string_pretty(results).expect("serialisable");
-    let write = |name: &str, text: &str| {
-        let path = out.join(name);
-        write_atomic(&path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
-    };
-    write("results.json", &json)?;
+    write_whole(out, "results.json", &json)?;
     let mut md = format!(
         "# {}\n\nSpec `{}`, size `{size}`. Success rates over seeded episodes (95 % Wilson interval); the paper's numbers are over 100 trials on its own simulator (Isaac Gym) at full model size.\n\n",
         spec.title, spec.name
@@ -459,5 +455,5 @@ pub fn write_report(
             .map_err(|e| EvalError::Usage(format!("{name}: {e}")))?;
         md += &format!("\n![{ins} / {per}]({name})\n");
     }
-    write("report.md", &md)
+    write_whole(out, "report.md", &md)
 }

@@ -16,3 +16,10 @@ pub mod plot;
 pub mod stats;
 
 pub use error::{EvalError, Result};
+
+/// Writes `text` to `dir/name` whole ([`vip_core::fs::write_atomic`]): a reader sees the old
+/// file or the new one, never a part (the experiment's completion markers rely on it).
+pub(crate) fn write_whole(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
+    let path = dir.join(name);
+    vip_core::fs::write_atomic(&path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
+}

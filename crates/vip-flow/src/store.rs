@@ -81,11 +81,6 @@ pub fn missing_episodes(ds: &LeRobotDataset) -> Vec<i64> {
         .collect()
 }
 
-/// Whether an extraction finished every episode of `dataset` (its [`COMPLETE_FILE`] exists).
-pub fn is_complete(dataset: &Path) -> bool {
-    flows_dir(dataset).join(COMPLETE_FILE).is_file()
-}
-
 /// Reads `flows/meta.json`.
 pub fn load_meta(dataset: &Path) -> Result<FlowMeta> {
     let path = flows_dir(dataset).join("meta.json");

@@ -187,10 +187,14 @@ pub fn resume(
 ) -> Result<TrainSummary> {
     let (run, meta) = RunDir::open(root)?;
     run.clean_partial();
-    if let Some(last) = run.last() {
-        if RunDir::training_state(&last)?.step >= meta.train.steps {
+    let last = match run.last() {
+        Some(dir) => Some((RunDir::training_state(&dir)?, dir)),
+        None => None,
+    };
+    if let Some((state, dir)) = &last {
+        if state.step >= meta.train.steps {
             // Finished already (killed after its last checkpoint, or run twice): nothing to do.
-            return Ok(finished_summary(&run, &meta, &last));
+            return Ok(finished_summary(&run, &meta, dir));
         }
     }
     let in_run = |e: TrainError| TrainError::Usage(format!("{}: run.json: {e}", root.display()));
@@ -209,10 +213,9 @@ pub fn resume(
             root.display()
         )));
     }
-    let from = match run.last() {
+    let from = match last {
         None => fresh_start(&meta)?,
-        Some(last) => {
-            let state = RunDir::training_state(&last)?;
+        Some((state, last)) => {
             let device = Device::flex().autodiff();
             let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
             let policy = with_param_ids(loaded.policy, &state.param_ids)?;

@@ -185,11 +185,6 @@ fn killed_collections_finish_byte_identical() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"));
 }
 
-/// A 3-episode move_box dataset (PNG frames) at `out`.
-fn small_dataset(out: &Path) {
-    collect_move_box(3, out);
-}
-
 fn copy_tree(from: &Path, to: &Path) {
     for (rel, bytes) in tree(from) {
         let p = to.join(rel);
@@ -202,7 +197,7 @@ fn copy_tree(from: &Path, to: &Path) {
 fn killed_flow_extractions_finish_byte_identical() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    small_dataset(&a);
+    collect_move_box(3, &a);
     copy_tree(&a, &b);
     let flows = |ds: &Path| {
         with_path(os(&["flows", "--tracker", "klt", "--workers", "1"]), "--dataset", ds)
@@ -227,7 +222,7 @@ fn pretrain_args(ds: &Path, run: &Path, checkpoint_every: &str) -> Vec<OsString>
 fn killed_pretraining_finishes_with_the_uninterrupted_losses_and_weights() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = tmp.path().join("ds");
-    small_dataset(&ds);
+    collect_move_box(3, &ds);
     let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
     let total = timed(&pretrain_args(&ds, &a, "5"));
     let reference = losses(&a);

@@ -4,7 +4,6 @@
 use std::path::Path;
 
 use serde::Serialize;
-use vip_core::fs::write_atomic;
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::PolicyBackend;
 use vip_sim::perturb::Perturbation;
@@ -13,6 +12,7 @@ use super::config::EvalConfig;
 use super::plumbing::Plumbing;
 use crate::error::{EvalError, Result};
 use crate::stats::wilson_interval;
+use crate::write_whole;
 
 /// One episode's outcome.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -112,18 +112,14 @@ impl EvalReport {
 }
 
 /// Writes the report as Markdown (`eval.md`) and JSON (`eval.json`, last) into `dir`, each file
-/// whole ([`write_atomic`]).
+/// whole (written under a temporary name and renamed).
 pub fn write_report(dir: &Path, report: &EvalReport, checkpoint: &str) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
     let json = serde_json::to_string_pretty(report).expect("serialisable");
-    let write = |name: &str, text: &str| {
-        let path = dir.join(name);
-        write_atomic(&path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
-    };
     // eval.json last: it is the evaluation's completion marker (`vip experiment` skips a cell
     // whose eval.json exists).
-    write("eval.md", &markdown(report, checkpoint))?;
-    write("eval.json", &json)
+    write_whole(dir, "eval.md", &markdown(report, checkpoint))?;
+    write_whole(dir, "eval.json", &json)
 }
 
 /// The Markdown summary of an evaluation.
