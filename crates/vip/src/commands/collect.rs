@@ -30,7 +30,8 @@ pub struct CollectArgs {
     /// Episodes to run; episode k uses seed S + k (failed expert episodes are skipped).
     #[arg(long)]
     episodes: usize,
-    /// Output dataset folder; must not exist. Written as .NAME.partial and renamed at the end.
+    /// Output dataset folder; must not exist. Written as .NAME.partial and renamed at the end; the
+    /// same command again on the finished folder has nothing to do (other settings are refused).
     #[arg(long)]
     out: PathBuf,
     /// First seed.

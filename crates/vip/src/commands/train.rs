@@ -22,9 +22,11 @@ pub struct CommonArgs {
     #[arg(long = "dataset", required_unless_present = "resume")]
     datasets: Vec<PathBuf>,
     /// Run folder to create (checkpoints/, metrics.jsonl, run.json); with --resume, the run to continue.
+    /// A folder whose run was stopped before its first checkpoint is started again by the same command.
     #[arg(long)]
     out: PathBuf,
-    /// Continue the run in --out from its last checkpoint, with the settings saved in its run.json.
+    /// Continue the run in --out from its last checkpoint, with the settings saved in its run.json
+    /// (from step 0 if it was stopped before its first checkpoint; nothing to do if it finished).
     #[arg(long)]
     resume: bool,
     /// Policy kind, trained with its paper-size preset (virt: virt-s14; the others: the preset
