@@ -15,20 +15,19 @@
 //!   {query,key,value}` (transformers 5: `attention.{q,k,v}_proj`), `layer_scale1.lambda1`,
 //!   `layernorm`, optionally under `dinov2.`; q/k/v are concatenated into `qkv`.
 
-use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
 
-use burn::module::Module;
 use burn::prelude::*;
-use burn::store::{bridge, BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter};
 
 use crate::error::{NnError, Result};
 use crate::vit::{Vit, VitConfig};
 
 mod files;
+mod module;
 pub use files::*;
+pub use module::*;
 
 /// Layout of a DINOv2 checkpoint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -273,13 +272,68 @@ pub fn infer_vit_config(map: &TensorMap, num_heads: Option<usize>) -> Result<Vit
     Ok(config)
 }
 
-/// Loads DINOv2 weights into `vit`. `format = None` detects the layout from the keys; a
-/// given format that disagrees with the keys is an error.
-pub fn load_vit(vit: Vit, path: &Path, format: Option<VitFormat>) -> Result<Vit> {
+/// Loads DINOv2 weights into `vit` and returns the file's layout. `format = None` detects the
+/// layout from the keys; a given format that disagrees with the keys is an error. A position
+/// embedding stored at another grid than `vit`'s is resized to it once, here, as the file's
+/// reference code would resize it ([`resize_pos_embed`]); every other tensor must match.
+pub fn load_vit(vit: Vit, path: &Path, format: Option<VitFormat>) -> Result<(Vit, VitFormat)> {
     let map = strip_common_prefix(read_tensors(path)?);
     let format = resolve_format(detect_vit_format(&map)?, format, path)?;
-    let map = canonical_vit_tensors(map, format)?;
-    apply_tensors(vit, &map, &format.to_string(), true)
+    let mut map = canonical_vit_tensors(map, format)?;
+    if let Some(pos) = map.get_mut("pos_embed") {
+        let offset = if format == VitFormat::HuggingFace { 0.0 } else { 0.1 };
+        *pos = resize_pos_embed(pos, vit.pos_grid, offset)?;
+    }
+    Ok((apply_tensors(vit, &map, &format.to_string(), true)?, format))
+}
+
+/// A `[1, 1 + M*M, dim]` position embedding resized to a `grid` x `grid` patch grid: the class
+/// token's row kept, the patch rows by PyTorch's bicubic resize (`offset > 0`: torch-hub's scale
+/// factor `(grid + offset) / M`; `0`: Hugging Face's target size). The same shape is returned as
+/// is; a non-square or malformed embedding is an error naming its shape.
+pub fn resize_pos_embed(pos: &RawTensor, grid: usize, offset: f64) -> Result<RawTensor> {
+    let bad =
+        || NnError::Format(format!("pos_embed of shape {:?} is not [1, 1 + M*M, dim]", pos.shape));
+    let [1, tokens, dim] = pos.shape[..] else { return Err(bad()) };
+    let m = (tokens.saturating_sub(1) as f64).sqrt().round() as usize;
+    if m == 0 || m * m + 1 != tokens || pos.data.len() != tokens * dim {
+        return Err(bad());
+    }
+    if m == grid {
+        return Ok(pos.clone());
+    }
+    let scale = (offset > 0.0).then(|| (grid as f64 + offset) / m as f64);
+    let w = crate::vit::bicubic_weights(m, grid, scale);
+    // Separable: along rows, then along columns, each output row a weighted sum of input rows.
+    let patch = &pos.data[dim..];
+    let mut rows = vec![0f32; grid * m * dim];
+    for r in 0..grid {
+        for i in 0..m {
+            let a = w[r * m + i];
+            for (out, x) in rows[(r * m) * dim..(r * m + m) * dim]
+                .iter_mut()
+                .zip(&patch[(i * m) * dim..(i * m + m) * dim])
+            {
+                *out += a * x;
+            }
+        }
+    }
+    let mut data = Vec::with_capacity((1 + grid * grid) * dim);
+    data.extend_from_slice(&pos.data[..dim]);
+    for r in 0..grid {
+        for c in 0..grid {
+            let mut cell = vec![0f32; dim];
+            for j in 0..m {
+                let a = w[c * m + j];
+                for (out, x) in cell.iter_mut().zip(&rows[(r * m + j) * dim..(r * m + j + 1) * dim])
+                {
+                    *out += a * x;
+                }
+            }
+            data.extend_from_slice(&cell);
+        }
+    }
+    Ok(RawTensor { shape: vec![1, 1 + grid * grid, dim], data })
 }
 
 /// The detected layout, or the given one if the keys agree with it (timm and torch-hub
@@ -318,240 +372,6 @@ pub fn vit_from_file(
     Ok((config, vit, format))
 }
 
-/// Expected tensors of a module, PyTorch names and `[out, in]` shapes, read from the
-/// parameters' declared shapes: the weights of a freshly built module (burn initialises them
-/// lazily) are not allocated by this, so a file can be checked against a model before the
-/// model exists in memory.
-pub fn module_tensor_shapes<M: Module>(module: &M) -> BTreeMap<String, Vec<usize>> {
-    let mut visitor = ShapeVisitor::default();
-    module.visit(&mut visitor);
-    visitor.shapes
-}
-
-/// Walks a module like burn-store's collector (enum variants left out of the path, the
-/// PyTorch adapter applied), but takes each parameter's lazy shape instead of its value.
-#[derive(Default)]
-struct ShapeVisitor {
-    path: Vec<String>,
-    containers: Vec<String>,
-    shapes: BTreeMap<String, Vec<usize>>,
-}
-
-impl ShapeVisitor {
-    fn record(&mut self, path: String, shape: burn::tensor::Shape) {
-        use burn::store::{burn_pack, ModuleAdapter, ModuleContext};
-        let never = || Err(burn_pack::Error::ValidationError("shape only".into()));
-        let t = bridge::deferred(path, burn::tensor::DType::F32, shape, None, never);
-        let t = BurnToPyTorchAdapter.adapt(t, ModuleContext::new(&self.containers));
-        self.shapes.insert(t.name.clone(), t.shape.iter().copied().collect());
-    }
-}
-
-impl burn::module::ModuleVisitor for ShapeVisitor {
-    fn enter_module(&mut self, name: &str, container_type: &str) {
-        self.containers.push(container_type.to_string());
-        if !container_type.starts_with("Enum:") {
-            self.path.push(name.to_string());
-        }
-    }
-
-    fn exit_module(&mut self, _name: &str, container_type: &str) {
-        self.containers.pop();
-        if !container_type.starts_with("Enum:") {
-            self.path.pop();
-        }
-    }
-
-    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-        self.record(self.path.join("."), param.lazy_shape());
-    }
-
-    fn visit_int<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D, Int>>) {
-        self.record(self.path.join("."), param.lazy_shape());
-    }
-
-    fn visit_bool<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D, Bool>>) {
-        self.record(self.path.join("."), param.lazy_shape());
-    }
-
-    fn visit_float_with_path<const D: usize>(
-        &mut self,
-        path: &[String],
-        _id: burn::module::ParamId,
-        tensor: &Tensor<D>,
-    ) {
-        self.record(path.join("."), tensor.shape());
-    }
-}
-
-/// Checks tensor names and shapes against what a module expects (sorted by name, so the
-/// first mismatch named is always the same): every expected tensor present with its exact
-/// shape and, with `strict`, nothing else.
-pub fn check_tensor_shapes(
-    expected: &BTreeMap<String, Vec<usize>>,
-    found: &BTreeMap<String, Vec<usize>>,
-    format: &str,
-    strict: bool,
-) -> Result<()> {
-    for (key, shape) in expected {
-        match found.get(key) {
-            None => {
-                return Err(NnError::MissingKey { key: key.clone(), format: format.to_string() })
-            }
-            Some(s) if s != shape => {
-                return Err(NnError::ShapeMismatch {
-                    key: key.clone(),
-                    expected: shape.clone(),
-                    found: s.clone(),
-                });
-            }
-            Some(_) => {}
-        }
-    }
-    if strict {
-        if let Some(extra) = found.keys().find(|k| !expected.contains_key(*k)) {
-            return Err(NnError::Format(format!(
-                "checkpoint tensor `{extra}` ({format}) has no place in the model; wrong model size or format?"
-            )));
-        }
-    }
-    Ok(())
-}
-
-/// Copies `map` (PyTorch names and layouts) into `module`'s parameters. Every parameter must
-/// be present with its exact shape; a missing one or a wrong shape is an error naming the key.
-/// With `strict`, a tensor in `map` that the module lacks is an error too.
-pub fn apply_tensors<M: Module>(
-    mut module: M,
-    map: &TensorMap,
-    format: &str,
-    strict: bool,
-) -> Result<M> {
-    let expected = module_tensor_shapes(&module);
-    let found = map.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
-    check_tensor_shapes(&expected, &found, format, strict)?;
-    if let Some((key, t)) =
-        map.iter().find(|(_, t)| t.data.len() != t.shape.iter().product::<usize>())
-    {
-        return Err(NnError::Format(format!(
-            "tensor `{key}` holds {} values, its shape {:?} needs {}",
-            t.data.len(),
-            t.shape,
-            t.shape.iter().product::<usize>()
-        )));
-    }
-    let tensors = expected
-        .keys()
-        .map(|key| {
-            let t = &map[key];
-            bridge::from_data(TensorData::new(t.data.clone(), t.shape.clone()), key.clone(), None)
-        })
-        .collect();
-    let result = module.apply(tensors, None, Some(Box::new(PyTorchToBurnAdapter)), true);
-    if let Some(err) = result.errors.first() {
-        return Err(NnError::Format(format!("loading weights: {err}")));
-    }
-    if let Some((missing, _)) = result.missing.first() {
-        return Err(NnError::MissingKey { key: missing.clone(), format: format.to_string() });
-    }
-    Ok(module)
-}
-
-/// The module's parameters as PyTorch-named, PyTorch-laid-out f32 tensors.
-pub fn module_tensors<M: Module>(module: &M) -> Result<TensorMap> {
-    let mut out = TensorMap::new();
-    for t in module.collect(None, Some(Box::new(BurnToPyTorchAdapter)), true) {
-        let name = t.name.clone();
-        let data =
-            bridge::into_data(t).map_err(|e| NnError::Format(format!("reading `{name}`: {e}")))?;
-        let shape = data.shape().to_vec();
-        let data = data
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|e| NnError::Format(format!("reading `{name}`: {e:?}")))?;
-        out.insert(name, RawTensor { shape, data });
-    }
-    Ok(out)
-}
-
-/// Writes tensors (and string metadata) as a safetensors file, atomically: temp file, fsync,
-/// rename — an interrupted write never leaves a half-written file under `path`.
-pub fn write_safetensors(
-    path: &Path,
-    tensors: &TensorMap,
-    metadata: HashMap<String, String>,
-) -> Result<()> {
-    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
-        .iter()
-        .map(|(k, t)| {
-            (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())
-        })
-        .collect();
-    let views = bytes
-        .iter()
-        .map(|(k, b, s)| {
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                .map(|v| (k.clone(), v))
-                .map_err(|e| NnError::Format(format!("tensor `{k}`: {e}")))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let meta = (!metadata.is_empty()).then_some(metadata);
-    let buffer = safetensors::serialize(views, &meta)
-        .map_err(|e| NnError::Format(format!("serialising {}: {e}", path.display())))?;
-    let buffer = sorted_header(&buffer)
-        .ok_or_else(|| NnError::Format(format!("serialising {}: bad header", path.display())))?;
-    vip_core::fs::write_atomic(path, &buffer).map_err(|e| NnError::io(path, e))
-}
-
-/// `buffer` (a safetensors file) with its header's JSON keys in sorted order. The crate writes
-/// the metadata map in hash order, which changes from one process to the next, so the same
-/// weights would give different bytes (a resumed run's checkpoint must equal the
-/// uninterrupted run's). The header stays padded with spaces to a multiple of 8 bytes.
-fn sorted_header(buffer: &[u8]) -> Option<Vec<u8>> {
-    fn write(v: &serde_json::Value, out: &mut String) {
-        match v {
-            serde_json::Value::Object(m) => {
-                let mut keys: Vec<&String> = m.keys().collect();
-                keys.sort();
-                out.push('{');
-                for (i, k) in keys.into_iter().enumerate() {
-                    if i > 0 {
-                        out.push(',');
-                    }
-                    out.push_str(&serde_json::Value::from(k.as_str()).to_string());
-                    out.push(':');
-                    write(&m[k], out);
-                }
-                out.push('}');
-            }
-            serde_json::Value::Array(a) => {
-                out.push('[');
-                for (i, x) in a.iter().enumerate() {
-                    if i > 0 {
-                        out.push(',');
-                    }
-                    write(x, out);
-                }
-                out.push(']');
-            }
-            other => out.push_str(&other.to_string()),
-        }
-    }
-    let n = usize::try_from(u64::from_le_bytes(buffer.get(..8)?.try_into().ok()?)).ok()?;
-    let header: serde_json::Value =
-        serde_json::from_slice(buffer.get(8..8usize.checked_add(n)?)?).ok()?;
-    let mut text = String::with_capacity(n);
-    write(&header, &mut text);
-    while text.len() % 8 != 0 {
-        text.push(' ');
-    }
-    let mut out = Vec::with_capacity(buffer.len() + 8);
-    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
-    out.extend_from_slice(text.as_bytes());
-    out.extend_from_slice(&buffer[8 + n..]);
-    Some(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -578,37 +398,5 @@ mod tests {
         let mut other = TensorMap::new();
         other.insert("fc.weight".into(), t(&[2, 2]));
         assert!(detect_vit_format(&other).is_err());
-    }
-
-    #[test]
-    fn the_same_tensors_and_metadata_give_the_same_bytes() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut tensors = TensorMap::new();
-        tensors.insert("b.weight".into(), RawTensor { shape: vec![2], data: vec![1.0, -2.0] });
-        tensors.insert("a.bias".into(), t(&[3]));
-        let keys = ["vip.z", "vip.format", "vip.config", "vip.a", "vip.stats", "vip.m"];
-        let mut files = Vec::new();
-        // Maps filled in other orders (and each with its own hash seed) write the same file.
-        for order in [keys.to_vec(), keys.iter().rev().copied().collect()] {
-            let meta: HashMap<String, String> =
-                order.iter().map(|k| (k.to_string(), format!("{{\"v\": \"{k}\"}}"))).collect();
-            let path = dir.path().join(format!("{}.safetensors", files.len()));
-            write_safetensors(&path, &tensors, meta).unwrap();
-            files.push(std::fs::read(&path).unwrap());
-        }
-        assert_eq!(files[0], files[1]);
-        let n = u64::from_le_bytes(files[0][..8].try_into().unwrap()) as usize;
-        assert_eq!(n % 8, 0, "header padded to 8 bytes");
-        let header = std::str::from_utf8(&files[0][8..8 + n]).unwrap();
-        let at = |k: &str| header.find(k).unwrap();
-        assert!(at("vip.a") < at("vip.config") && at("vip.config") < at("vip.z"), "{header}");
-        // Still a safetensors file, with the metadata and the tensors intact.
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&files[0]).unwrap();
-        assert_eq!(meta.metadata().as_ref().unwrap()["vip.m"], "{\"v\": \"vip.m\"}");
-        let st = safetensors::SafeTensors::deserialize(&files[0]).unwrap();
-        assert_eq!(
-            st.tensor("b.weight").unwrap().data(),
-            [1.0f32, -2.0].map(f32::to_le_bytes).concat()
-        );
     }
 }

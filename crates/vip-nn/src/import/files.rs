@@ -239,3 +239,118 @@ fn read_pytorch(path: &Path) -> Result<TensorMap> {
     }
     Ok(out)
 }
+
+/// Writes tensors (and string metadata) as a safetensors file, atomically: temp file, fsync,
+/// rename — an interrupted write never leaves a half-written file under `path`.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &TensorMap,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            (k.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect(), t.shape.clone())
+        })
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(k, b, s)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (k.clone(), v))
+                .map_err(|e| NnError::Format(format!("tensor `{k}`: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let meta = (!metadata.is_empty()).then_some(metadata);
+    let buffer = safetensors::serialize(views, &meta)
+        .map_err(|e| NnError::Format(format!("serialising {}: {e}", path.display())))?;
+    let buffer = sorted_header(&buffer)
+        .ok_or_else(|| NnError::Format(format!("serialising {}: bad header", path.display())))?;
+    vip_core::fs::write_atomic(path, &buffer).map_err(|e| NnError::io(path, e))
+}
+
+/// `buffer` (a safetensors file) with its header's JSON keys in sorted order. The crate writes
+/// the metadata map in hash order, which changes from one process to the next, so the same
+/// weights would give different bytes (a resumed run's checkpoint must equal the
+/// uninterrupted run's). The header stays padded with spaces to a multiple of 8 bytes.
+fn sorted_header(buffer: &[u8]) -> Option<Vec<u8>> {
+    fn write(v: &serde_json::Value, out: &mut String) {
+        match v {
+            serde_json::Value::Object(m) => {
+                let mut keys: Vec<&String> = m.keys().collect();
+                keys.sort();
+                out.push('{');
+                for (i, k) in keys.into_iter().enumerate() {
+                    if i > 0 {
+                        out.push(',');
+                    }
+                    out.push_str(&serde_json::Value::from(k.as_str()).to_string());
+                    out.push(':');
+                    write(&m[k], out);
+                }
+                out.push('}');
+            }
+            serde_json::Value::Array(a) => {
+                out.push('[');
+                for (i, x) in a.iter().enumerate() {
+                    if i > 0 {
+                        out.push(',');
+                    }
+                    write(x, out);
+                }
+                out.push(']');
+            }
+            other => out.push_str(&other.to_string()),
+        }
+    }
+    let n = usize::try_from(u64::from_le_bytes(buffer.get(..8)?.try_into().ok()?)).ok()?;
+    let header: serde_json::Value =
+        serde_json::from_slice(buffer.get(8..8usize.checked_add(n)?)?).ok()?;
+    let mut text = String::with_capacity(n);
+    write(&header, &mut text);
+    while text.len() % 8 != 0 {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(buffer.len() + 8);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&buffer[8 + n..]);
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_tensors_and_metadata_give_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut tensors = TensorMap::new();
+        tensors.insert("b.weight".into(), RawTensor { shape: vec![2], data: vec![1.0, -2.0] });
+        tensors.insert("a.bias".into(), RawTensor { shape: vec![3], data: vec![0.0; 3] });
+        let keys = ["vip.z", "vip.format", "vip.config", "vip.a", "vip.stats", "vip.m"];
+        let mut files = Vec::new();
+        // Maps filled in other orders (and each with its own hash seed) write the same file.
+        for order in [keys.to_vec(), keys.iter().rev().copied().collect()] {
+            let meta: HashMap<String, String> =
+                order.iter().map(|k| (k.to_string(), format!("{{\"v\": \"{k}\"}}"))).collect();
+            let path = dir.path().join(format!("{}.safetensors", files.len()));
+            write_safetensors(&path, &tensors, meta).unwrap();
+            files.push(std::fs::read(&path).unwrap());
+        }
+        assert_eq!(files[0], files[1]);
+        let n = u64::from_le_bytes(files[0][..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0, "header padded to 8 bytes");
+        let header = std::str::from_utf8(&files[0][8..8 + n]).unwrap();
+        let at = |k: &str| header.find(k).unwrap();
+        assert!(at("vip.a") < at("vip.config") && at("vip.config") < at("vip.z"), "{header}");
+        // Still a safetensors file, with the metadata and the tensors intact.
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&files[0]).unwrap();
+        assert_eq!(meta.metadata().as_ref().unwrap()["vip.m"], "{\"v\": \"vip.m\"}");
+        let st = safetensors::SafeTensors::deserialize(&files[0]).unwrap();
+        assert_eq!(
+            st.tensor("b.weight").unwrap().data(),
+            [1.0f32, -2.0].map(f32::to_le_bytes).concat()
+        );
+    }
+}
