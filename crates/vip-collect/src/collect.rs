@@ -264,14 +264,8 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
         let (tx, next, abort, cfg) = (tx.clone(), next.clone(), abort.clone(), cfg.clone());
         handles.push(std::thread::spawn(move || {
             let setup = || -> Result<(TabletopEnv, CameraRig)> {
-                let mut env = TabletopEnv::with_offscreen(cfg.task, (w.max(640), h.max(480)))?;
-                let rig = CameraRig::new(
-                    &mut env,
-                    w,
-                    h,
-                    RenderOptions { depth: false, segmentation: true },
-                )?;
-                Ok((env, rig))
+                let options = RenderOptions { depth: false, segmentation: true };
+                Ok(CameraRig::with_scene(cfg.task, w, h, options)?)
             };
             let panicked = |what: String, m: String| {
                 CollectError::Usage(format!(

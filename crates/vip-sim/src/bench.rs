@@ -37,7 +37,7 @@ pub fn run(
     height: usize,
     steps: usize,
 ) -> Result<SimBench, SimError> {
-    let mut env = TabletopEnv::with_offscreen(task, (width.max(640), height.max(480)))?;
+    let mut env = TabletopEnv::for_images(task, width, height)?;
     env.reset(0);
     let t = Instant::now();
     let n_physics = steps * SUBSTEPS;

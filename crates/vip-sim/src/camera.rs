@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::TabletopEnv;
 use crate::scene::CAMERA_NAMES;
+use crate::task::TaskKind;
 use crate::SimError;
 
 /// Largest accepted image side (pixels).
@@ -171,6 +172,19 @@ pub struct CameraRig {
 }
 
 impl CameraRig {
+    /// A scene for `task` ([`TabletopEnv::for_images`]) and a rig rendering its cameras at
+    /// `width` x `height`.
+    pub fn with_scene(
+        task: TaskKind,
+        width: usize,
+        height: usize,
+        options: RenderOptions,
+    ) -> Result<(TabletopEnv, Self), SimError> {
+        let mut env = TabletopEnv::for_images(task, width, height)?;
+        let rig = Self::new(&mut env, width, height, options)?;
+        Ok((env, rig))
+    }
+
     /// A rig rendering `width` x `height` images of `env`'s scene on this thread.
     pub fn new(
         env: &mut TabletopEnv,

@@ -180,6 +180,12 @@ impl TabletopEnv {
         Self::with_offscreen(task, (640, 480))
     }
 
+    /// Builds the scene for `task` with an offscreen buffer that holds `width` x `height`
+    /// camera images (and at least 640x480, what the viewer and contact sheets use).
+    pub fn for_images(task: TaskKind, width: usize, height: usize) -> Result<Self, SimError> {
+        Self::with_offscreen(task, (width.max(640), height.max(480)))
+    }
+
     /// Builds the scene for `task`; `offscreen` bounds the render size of any camera rig.
     pub fn with_offscreen(task: TaskKind, offscreen: (usize, usize)) -> Result<Self, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -355,7 +361,12 @@ impl TabletopEnv {
     fn placed_cubes_released(&self) -> bool {
         let ins = self.layout.instruction;
         let targets: Vec<BoxColor> = std::iter::once(ins.target).chain(ins.on_top).collect();
-        targets.iter().all(|c| !self.cube_touches_fingers(*c) && self.cube_speed(*c) < REST_SPEED)
+        targets.iter().all(|c| self.released(*c))
+    }
+
+    /// Is cube `color` out of the fingers and at rest (what "put down" means to an onlooker)?
+    pub fn released(&self, color: BoxColor) -> bool {
+        !self.cube_touches_fingers(color) && self.cube_speed(color) < REST_SPEED
     }
 
     /// Is any finger geom in contact with cube `color`?

@@ -50,14 +50,8 @@ pub(super) fn simulator(
     size: (usize, usize),
 ) -> Result<(TabletopEnv, CameraRig)> {
     let (width, height) = size;
-    let mut env = TabletopEnv::with_offscreen(cfg.task, (width.max(640), height.max(480)))?;
-    let rig = CameraRig::new(
-        &mut env,
-        width,
-        height,
-        RenderOptions { depth: false, segmentation: true },
-    )?;
-    Ok((env, rig))
+    let options = RenderOptions { depth: false, segmentation: true };
+    Ok(CameraRig::with_scene(cfg.task, width, height, options)?)
 }
 
 /// Runs the episodes; `progress(done, total)` after each.

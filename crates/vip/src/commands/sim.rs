@@ -212,7 +212,7 @@ fn render(a: RenderArgs) -> Result<()> {
         check_extension(p, "mp4", "--video")?;
     }
     let (w, h) = a.image_size;
-    let mut env = TabletopEnv::with_offscreen(a.task, (w.max(640), h.max(480)))?;
+    let mut env = TabletopEnv::for_images(a.task, w, h)?;
     let layout = env.reset(a.seed);
     let mut rig = CameraRig::new(&mut env, w, h, RenderOptions::default())?;
     let mut report = RenderReport {
