@@ -31,14 +31,16 @@ pub struct Detection {
 }
 
 /// How the model's output is laid out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum YoloLayout {
     /// Decide from the output shape: `[1, N, 6]` with more rows than columns is YOLOv10,
     /// anything else of rank 3 YOLOv8.
     Auto,
     /// `[1, 4 + classes, anchors]`, needs NMS.
+    #[value(name = "yolov8", alias = "v8")]
     V8,
     /// `[1, detections, 6]`, NMS-free.
+    #[value(name = "yolov10", alias = "v10")]
     V10,
 }
 
@@ -49,20 +51,6 @@ impl YoloLayout {
             (Self::Auto, [1, a, 6] | [a, 6]) if *a > 6 => Self::V10,
             (Self::Auto, _) => Self::V8,
             (other, _) => other,
-        }
-    }
-}
-
-impl std::str::FromStr for YoloLayout {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "auto" => Ok(Self::Auto),
-            "yolov8" | "v8" => Ok(Self::V8),
-            "yolov10" | "v10" => Ok(Self::V10),
-            other => {
-                Err(format!("unknown detector layout `{other}`: expected auto, yolov8 or yolov10"))
-            }
         }
     }
 }

@@ -144,9 +144,9 @@ impl Tracker for OnnxTracker {
         }
         let mut out = Tracks::new(t, n);
         for f in 0..t {
-            for p in 0..n {
+            for (p, q) in queries.iter().enumerate().take(n) {
                 let k = f * n + p;
-                out.set(f, p, (tracks[2 * k], tracks[2 * k + 1]), vis[k] && f >= queries[p].t);
+                out.set(f, p, (tracks[2 * k], tracks[2 * k + 1]), vis[k] && f >= q.t);
             }
         }
         Ok(out)

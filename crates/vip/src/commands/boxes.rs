@@ -31,7 +31,7 @@ pub struct BoxesArgs {
     cameras: Vec<String>,
     /// Output layout: auto, yolov8 ([1, 4 + classes, anchors], NMS applied) or yolov10
     /// ([1, detections, 6], NMS-free).
-    #[arg(long, default_value = "auto")]
+    #[arg(long, value_enum, default_value_t = YoloLayout::Auto)]
     layout: YoloLayout,
     /// Boxes under this confidence are dropped.
     #[arg(long, default_value_t = 0.25)]
