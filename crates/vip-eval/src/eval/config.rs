@@ -7,6 +7,7 @@ use vip_sim::perturb::Perturbation;
 use vip_sim::task::TaskKind;
 
 use super::gripper::GripperMode;
+use super::stage::StageSource;
 
 /// Default first evaluation seed (training data from `vip collect` starts at 0).
 pub const DEFAULT_EVAL_SEED: u64 = 100_000;
@@ -36,8 +37,9 @@ pub struct EvalConfig {
     pub execute_steps: Option<usize>,
     /// Evaluate a checkpoint on a task it was not trained for.
     pub allow_task_mismatch: bool,
-    /// Switch crops by the simulator's ground-truth stage even when the policy predicts one.
-    pub oracle_stage: bool,
+    /// Where the next object of a multi-stage task comes from (default: the rule standing for
+    /// a source outside the policy).
+    pub stage_source: StageSource,
     /// How predicted gripper openings become commands.
     pub gripper: GripperMode,
 }
@@ -57,7 +59,7 @@ impl EvalConfig {
             ensemble: false,
             execute_steps: None,
             allow_task_mismatch: false,
-            oracle_stage: false,
+            stage_source: StageSource::Rule,
             gripper: GripperMode::default(),
         }
     }

@@ -13,12 +13,12 @@ use vip_nn::runner::{OwnedInstruction, PolicyBackend};
 use vip_sim::camera::CameraRig;
 use vip_sim::env::{Action, TabletopEnv};
 use vip_sim::expert::Expert;
-use vip_sim::task::in_container;
 
 use super::config::EvalConfig;
 use super::gripper::{safe_end_effector, GripperLatch};
 use super::plumbing::{plumbing, Plumbing};
 use super::report::EpisodeResult;
+use super::stage::StageTracker;
 use super::video::{draw_tiles, EpisodeVideo};
 use super::workers::{simulator, PolicyLink};
 use crate::error::Result;
@@ -50,8 +50,8 @@ impl EpisodeRunner<'_> {
         let mut video = EpisodeVideo::new(cfg, k, seed);
         let first = p.state_vector(env);
         let mut history: Vec<Vec<f32>> = vec![first; p.history];
-        let mut stage = 0usize;
-        let mut switches = 0;
+        let stages = if layout.instruction.on_top.is_some() { 2 } else { 1 };
+        let mut stage = StageTracker::new(p.stage_source, stages);
         let mut inferences = 0;
         let execute =
             if cfg.ensemble { 1 } else { cfg.execute_steps.unwrap_or(p.chunk).clamp(1, p.chunk) };
@@ -59,7 +59,6 @@ impl EpisodeRunner<'_> {
         let mut ensemble: Vec<(usize, Vec<f32>)> = Vec::new();
         let mut latch = GripperLatch::default();
         let mut last_box = [0.0f32; 4];
-        let stages = if layout.instruction.on_top.is_some() { 2 } else { 1 };
         while !env.done() {
             let t = env.steps();
             let need = queue.is_empty();
@@ -71,15 +70,9 @@ impl EpisodeRunner<'_> {
                     frames.push(img);
                 }
                 if need {
-                    if !p.has_stage_head
-                        && stages > 1
-                        && stage == 0
-                        && in_container(env.cube_pos(layout.instruction.target))
-                    {
-                        stage = 1;
-                        switches += 1;
-                    }
-                    let target = layout.instruction.object_at_stage(stage);
+                    let first = layout.instruction.target;
+                    stage.before_call(env.at_place_goal(first) && env.released(first));
+                    let target = layout.instruction.object_at_stage(stage.stage());
                     let instruction = match p.instruction {
                         InstructionMode::Crop => p.crop_instruction(env, &frames, target),
                         InstructionMode::Future => {
@@ -93,15 +86,7 @@ impl EpisodeRunner<'_> {
                     }
                     let out = self.policy.infer(p.request(&frames, &history, instruction))?;
                     inferences += 1;
-                    if p.has_stage_head {
-                        if let Some(s) = out.stage {
-                            let s = s.min(stages - 1);
-                            if s != stage {
-                                stage = s;
-                                switches += 1;
-                            }
-                        }
-                    }
+                    stage.after_call(out.stage);
                     if cfg.ensemble {
                         ensemble.push((t, out.actions.clone()));
                         ensemble.retain(|(t0, _)| t < t0 + p.chunk);
@@ -137,7 +122,7 @@ impl EpisodeRunner<'_> {
             reward: env.reward(),
             length: env.steps(),
             inferences,
-            stage_switches: switches,
+            stage_switches: stage.switches(),
             final_target_pos: env.cube_pos(layout.instruction.target),
             video: video.finish()?,
         })

@@ -5,15 +5,16 @@
 //! `vip collect` uses for training data). A worker renders the policy cameras, builds the
 //! instruction (the target's crop from the segmentation, the expert's future frame, or
 //! nothing), asks for an action chunk, executes it (whole, or part with `execute_steps`, or
-//! ACT-style temporal ensembling), and re-plans. For multi-stage tasks the crop follows the
-//! stage the policy predicts (VIRT's stage head), or the simulator's ground truth for
-//! policies without one.
+//! ACT-style temporal ensembling), and re-plans. For multi-stage tasks the next object comes
+//! from outside the policy, as in the paper: by default a rule (A placed ⇒ B), or the policy's
+//! stage head when asked for (`stage`).
 //!
 //! - `config`: what to evaluate ([`EvalConfig`]) and the defaults;
 //! - `gripper`: predicted gripper openings to commands ([`GripperMode`]), workspace limits;
 //! - `plumbing`: how the simulator is fed to the policy (cameras, state, instruction);
 //! - `workers`: the threads and the batching of their requests ([`evaluate`]);
 //! - `episode`: the episode loop and ensembling, and the open-loop check;
+//! - `stage`: which object the instruction shows ([`StageSource`]);
 //! - `video`: the camera tiles written to MP4;
 //! - `report`: [`EvalReport`], its Markdown and the files.
 //!
@@ -24,6 +25,7 @@ mod episode;
 mod gripper;
 mod plumbing;
 mod report;
+mod stage;
 mod video;
 mod workers;
 
@@ -34,4 +36,5 @@ pub use gripper::{
     MIN_TCP_Z,
 };
 pub use report::{markdown, perturbation_name, write_report, EpisodeResult, EvalReport};
+pub use stage::StageSource;
 pub use workers::evaluate;

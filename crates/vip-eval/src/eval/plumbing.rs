@@ -12,6 +12,7 @@ use vip_sim::env::TabletopEnv;
 use vip_sim::scene::{BoxColor, CAMERA_NAMES};
 
 use super::config::EvalConfig;
+use super::stage::StageSource;
 use crate::error::{EvalError, Result};
 
 /// How the simulator is fed to this policy: cameras, state, actions, instruction.
@@ -28,7 +29,7 @@ pub(super) struct Plumbing {
     pub history: usize,
     pub chunk: usize,
     pub action_dim: usize,
-    pub has_stage_head: bool,
+    pub stage_source: StageSource,
 }
 
 /// The plumbing of `backend`'s policy in `cfg`'s task, or why the policy cannot run there.
@@ -84,6 +85,11 @@ pub(super) fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<
             io.action_dim
         )));
     }
+    if cfg.stage_source == StageSource::Head && backend.stages() == 0 {
+        return Err(EvalError::Usage(
+            "--stage-source head: this policy has no stage head (its config has stages = 0); use --stage-source rule".into(),
+        ));
+    }
     Ok(Plumbing {
         cameras,
         size: spec.source_size.unwrap_or((io.image_width, io.image_height)),
@@ -96,7 +102,7 @@ pub(super) fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<
         history: io.history,
         chunk: io.chunk,
         action_dim: io.action_dim,
-        has_stage_head: backend.stages() > 0 && !cfg.oracle_stage,
+        stage_source: cfg.stage_source,
     })
 }
 

@@ -10,6 +10,7 @@ use vip_sim::perturb::Perturbation;
 
 use super::config::EvalConfig;
 use super::plumbing::Plumbing;
+use super::stage::StageSource;
 use crate::error::{EvalError, Result};
 use crate::stats::wilson_interval;
 use crate::write_whole;
@@ -58,8 +59,13 @@ pub struct EvalReport {
     pub success_rate: f64,
     /// 95 % Wilson interval of the success rate.
     pub success_ci95: (f64, f64),
+    /// Where the next object of a multi-stage task came from.
+    pub stage_source: StageSource,
     /// Mean final staged reward divided by the task's maximum.
     pub mean_reward: f64,
+    /// Episodes by final staged reward, `[reward 0, 1, …, the task's maximum]`: how many got
+    /// how far (stacking: A in the container, B in the container, B on A).
+    pub reached: Vec<usize>,
     /// Mean episode length (control steps).
     pub mean_length: f64,
     /// Policy calls per second at batch 1 (one request, on this machine).
@@ -99,6 +105,10 @@ impl EvalReport {
             successes,
             success_rate: successes as f64 / n as f64,
             success_ci95: wilson_interval(successes, n),
+            stage_source: cfg.stage_source,
+            reached: (0..=cfg.task.max_reward())
+                .map(|k| results.iter().filter(|r| r.reward == k).count())
+                .collect(),
             mean_reward: results.iter().map(|r| r.reward as f64).sum::<f64>()
                 / (n as f64 * cfg.task.max_reward() as f64),
             mean_length: steps as f64 / n as f64,
@@ -147,6 +157,16 @@ pub fn markdown(r: &EvalReport, checkpoint: &str) -> String {
         r.inference_hz,
         r.control_hz
     );
+    if r.reached.len() > 2 {
+        let counts: Vec<String> =
+            r.reached.iter().enumerate().map(|(k, n)| format!("reward {k}: {n}")).collect();
+        s += &format!(
+            "Episodes by final staged reward ({}; next object from the {}): {}\n\n",
+            STAGE_REWARDS,
+            r.stage_source.name(),
+            counts.join(", ")
+        );
+    }
     let videos: Vec<&String> = r.results.iter().filter_map(|e| e.video.as_ref()).collect();
     if !videos.is_empty() {
         s += "Videos (the instruction crop box drawn in yellow):\n\n";
@@ -156,6 +176,9 @@ pub fn markdown(r: &EvalReport, checkpoint: &str) -> String {
     }
     s
 }
+
+/// What each staged reward of the stacking task means.
+const STAGE_REWARDS: &str = "1: A in the container, 2: B in too, 3: B on A";
 
 /// Short name of a perturbation (`none`, `brightness:0.6`, `noise:10`, `blur`).
 pub fn perturbation_name(p: &Perturbation) -> String {

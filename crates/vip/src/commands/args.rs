@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use vip_eval::eval::{EvalConfig, GripperMode, DEFAULT_EVAL_SEED};
+use vip_eval::eval::{EvalConfig, GripperMode, StageSource, DEFAULT_EVAL_SEED};
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::PolicyBackend;
 use vip_sim::perturb::Perturbation;
@@ -99,9 +99,11 @@ pub struct EpisodeArgs {
     /// Evaluate on a task the checkpoint was not trained on.
     #[arg(long)]
     pub allow_task_mismatch: bool,
-    /// Switch crops by the simulator's ground-truth stage instead of the predicted one.
-    #[arg(long)]
-    pub oracle_stage: bool,
+    /// Where the next object of a multi-stage task (stacking: A, then B) comes from: `rule`
+    /// stands for a source outside the policy, as in the paper (once A lies released at its
+    /// goal the instruction shows B); `head` reads the policy's stage head (VIRT with stages > 0).
+    #[arg(long, value_enum, default_value_t = StageSource::Rule)]
+    pub stage_source: StageSource,
     /// How predicted gripper openings become commands: latch (close when the prediction falls
     /// 8 mm below the measured opening, open when it rises 8 mm above), binary (open/closed at
     /// 2.5 cm) or continuous (as predicted).
@@ -135,7 +137,7 @@ impl EpisodeArgs {
         cfg.ensemble = self.ensemble;
         cfg.execute_steps = self.execute_steps;
         cfg.allow_task_mismatch = self.allow_task_mismatch;
-        cfg.oracle_stage = self.oracle_stage;
+        cfg.stage_source = self.stage_source;
         cfg.gripper = self.gripper;
         cfg
     }
