@@ -360,10 +360,21 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
     Ok(Checkpoint { config, stats, spec, policy })
 }
 
-/// Loads only the tensors whose names start with one of `prefixes` from a checkpoint into
-/// `policy` (fine-tuning loads the encoder and decoder of a pre-trained model). Each selected
-/// parameter of `policy` must be in the file with the same shape.
-pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result<AnyPolicy> {
+/// Whether parameter `key` is loaded by [`load_partial`] with these prefixes.
+pub fn is_transferred(key: &str, prefixes: &[&str], keep_fresh: &[&str]) -> bool {
+    prefixes.iter().any(|p| key.starts_with(p)) && !keep_fresh.iter().any(|p| key.starts_with(p))
+}
+
+/// Loads only the tensors whose names start with one of `prefixes`, and with none of
+/// `keep_fresh`, from a checkpoint into `policy` (fine-tuning loads the encoder and decoder of
+/// a pre-trained model, or all but its heads). Each selected parameter of `policy` must be in
+/// the file with the same shape.
+pub fn load_partial(
+    policy: AnyPolicy,
+    path: &Path,
+    prefixes: &[&str],
+    keep_fresh: &[&str],
+) -> Result<AnyPolicy> {
     let bytes = read_weight_file(path)?;
     read_header(path, &bytes)?;
     let file = read_safetensors_bytes(&bytes)
@@ -371,7 +382,7 @@ pub fn load_partial(policy: AnyPolicy, path: &Path, prefixes: &[&str]) -> Result
     drop(bytes);
     let mut current = module_tensors(&policy)?;
     for (key, value) in current.iter_mut() {
-        if !prefixes.iter().any(|p| key.starts_with(p)) {
+        if !is_transferred(key, prefixes, keep_fresh) {
             continue;
         }
         match file.get(key) {

@@ -89,13 +89,23 @@ fn partial_load_takes_only_the_selected_prefixes() {
     d.seed(99);
     let fresh = config.init(&d).unwrap();
     let before = vip_nn::import::module_tensors(&fresh).unwrap();
-    let loaded = checkpoint::load_partial(fresh, &path, &["encoder.", "decoder."]).unwrap();
+    let loaded = checkpoint::load_partial(fresh, &path, &["encoder.", "decoder."], &[]).unwrap();
     let after = vip_nn::import::module_tensors(&loaded).unwrap();
     let file = read_safetensors_bytes(&std::fs::read(&path).unwrap()).unwrap();
     assert_eq!(after["encoder.pos_embed"], file["encoder.pos_embed"]);
     assert_eq!(after["action_head.weight"], before["action_head.weight"]);
     assert_ne!(after["action_head.weight"], file["action_head.weight"]);
     let _ = loaded.predict_chunk(&batch.observation, &batch.instruction);
+
+    // All but the heads: every tensor from the file except the heads', which stay fresh.
+    let (load, fresh_heads) = config.transfer_prefixes(vip_nn::policies::Transfer::AllButHeads);
+    let loaded =
+        checkpoint::load_partial(config.init(&d).unwrap(), &path, load, fresh_heads).unwrap();
+    let after = vip_nn::import::module_tensors(&loaded).unwrap();
+    for (key, t) in &after {
+        let head = fresh_heads.iter().any(|p| key.starts_with(p));
+        assert_eq!(t == &file[key], !head, "{key}");
+    }
 }
 
 #[test]

@@ -33,7 +33,7 @@ fn rel_err(got: &[f32], want: &[f32]) -> f32 {
 
 fn check(weights: &str, format: Option<VitFormat>, offset: f64, prefix: &str) {
     let d = Device::flex();
-    let vit = import::load_vit(tiny(offset).init(&d), &fixture(weights), format).unwrap();
+    let (vit, _) = import::load_vit(tiny(offset).init(&d), &fixture(weights), format).unwrap();
     let io = io();
     for case in ["a", "b"] {
         let x = to_tensor4(&io[&format!("input_{case}")], &d);
@@ -115,4 +115,62 @@ fn wrong_model_size_names_the_key_and_shapes() {
         err.contains("blocks.0.attn.proj.bias") && err.contains("[24]") && err.contains("[48]"),
         "{err}"
     );
+}
+
+/// A `[1, 3, side, side]` image of deterministic values in [-1, 1].
+fn square_image(side: usize, d: &Device) -> Tensor<4> {
+    let mut x = 0x2545_f491_u32;
+    let data: Vec<f32> = (0..3 * side * side)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_data(TensorData::new(data, [1, 3, side, side]), d)
+}
+
+#[test]
+fn weights_load_into_an_encoder_of_another_grid_with_the_position_embedding_resized_once() {
+    // The 4x4-grid model is checked against PyTorch above; the same weights loaded into an
+    // encoder trained at a 3x3 or 5x5 grid hold the embedding resized at load, and give the
+    // same tokens on an image of that grid (where the 4x4 model resizes at every forward).
+    let d = Device::flex();
+    for (weights, offset) in
+        [("dinov2_tiny_hf.safetensors", 0.0), ("dinov2_tiny_timm.safetensors", 0.1)]
+    {
+        let (reference, _) =
+            import::load_vit(tiny(offset).init(&d), &fixture(weights), None).unwrap();
+        for grid in [3, 5] {
+            let config = tiny(offset).with_pretrain_image_size(14 * grid);
+            let (vit, _) = import::load_vit(config.init(&d), &fixture(weights), None).unwrap();
+            assert_eq!(vit.pos_embed.dims(), [1, 1 + grid * grid, 24]);
+            let x = square_image(14 * grid, &d);
+            let want = reference.forward(x.clone()).into_data().try_into_vec::<f32>().unwrap();
+            let got = vit.forward(x).into_data().try_into_vec::<f32>().unwrap();
+            let err = rel_err(&got, &want);
+            assert!(err < 1e-5, "{weights} at grid {grid}: relative error {err}");
+        }
+    }
+}
+
+#[test]
+fn a_virt_policy_loads_encoder_weights_and_its_encoder_gives_the_fixtures_tokens() {
+    use vip_nn::policies::{PolicyConfig, VirtConfig};
+    let d = Device::flex();
+    let config = PolicyConfig::Virt(VirtConfig { encoder: tiny(0.0), ..VirtConfig::tiny() });
+    let policy = config.init(&d).unwrap();
+    let (policy, format) =
+        policy.load_encoder(&fixture("dinov2_tiny_hf.safetensors"), None).unwrap();
+    assert_eq!(format, VitFormat::HuggingFace);
+    let vip_nn::policies::AnyPolicy::Virt(virt) = policy else { unreachable!() };
+    let io = io();
+    let got = virt.encoder.forward(to_tensor4(&io["input_a"], &d));
+    let err = rel_err(&got.into_data().try_into_vec::<f32>().unwrap(), &io["hf_a"].data);
+    assert!(err < 1e-4, "relative error {err}");
+    // The baselines have ResNets: refused with one line.
+    let act = PolicyConfig::Act(vip_nn::policies::ActConfig::tiny()).init(&d).unwrap();
+    let err = act.load_encoder(&fixture("dinov2_tiny_hf.safetensors"), None).unwrap_err();
+    assert!(err.to_string().contains("only virt"), "{err}");
 }

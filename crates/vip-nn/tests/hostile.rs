@@ -257,6 +257,7 @@ fn a_checkpoint_with_an_invalid_config_is_refused_naming_the_field() {
         PolicyConfig::Virt(VirtConfig::tiny()).init(&Device::flex()).unwrap(),
         &path,
         &["encoder."],
+        &[],
     )
     .unwrap_err();
     one_line_with(&err, &["model.n_heads = 0"]);

@@ -21,6 +21,7 @@
 //! only then does `last` move (a new symlink published over the old one), so a run killed at
 //! any moment leaves the previous `last` whole.
 
+use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -56,6 +57,75 @@ pub struct RunMeta {
     pub init_from: Option<PathBuf>,
     /// Parameter-name prefixes loaded from `init_from`.
     pub init_prefixes: Vec<String>,
+    /// Prefixes among those that start fresh all the same (the heads, with
+    /// `--transfer all-but-heads`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub init_fresh: Vec<String>,
+    /// ViT weights the encoder started from (`--encoder-weights`), loaded before `init_from`
+    /// (which replaces what it loads).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder_weights: Option<EncoderWeights>,
+    /// Where each top-level module of the policy started: [`FROM_CHECKPOINT`] (`init_from`),
+    /// [`FROM_ENCODER_WEIGHTS`] or [`FRESH`] (random, from the seed).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub started_from: BTreeMap<String, String>,
+}
+
+/// [`RunMeta::started_from`]: loaded from the pre-trained checkpoint.
+pub const FROM_CHECKPOINT: &str = "checkpoint";
+/// [`RunMeta::started_from`]: loaded from the encoder weights.
+pub const FROM_ENCODER_WEIGHTS: &str = "encoder-weights";
+/// [`RunMeta::started_from`]: random weights from the run's seed.
+pub const FRESH: &str = "fresh";
+
+/// A weight file a run started from, named by content.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EncoderWeights {
+    /// The file, as given (made absolute).
+    pub path: PathBuf,
+    /// sha256 of its bytes, lower-case hex.
+    pub sha256: String,
+    /// Its layout (`hf`, `timm`, `torchhub`), as detected or given.
+    pub format: String,
+}
+
+impl EncoderWeights {
+    /// The file at `path` with its checksum (the format is filled in once it is loaded).
+    pub fn hash(path: &Path) -> Result<Self> {
+        let path = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        Ok(Self { sha256: sha256_file(&path)?, path, format: String::new() })
+    }
+
+    /// An error unless the file still has the checksum recorded (a run started again from
+    /// step 0 must start from the same weights).
+    pub fn check_unchanged(&self) -> Result<()> {
+        let now = sha256_file(&self.path)?;
+        if now != self.sha256 {
+            return Err(TrainError::Usage(format!(
+                "{}: the encoder weights changed since the run started (sha256 {now}, run.json has {})",
+                self.path.display(),
+                self.sha256
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// sha256 of a file's bytes, lower-case hex, read in blocks.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let mut hasher = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf).map_err(io_err(path))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// `training_state/state.json`.

@@ -6,6 +6,7 @@
 //! [`crate::optim::step`]). Everything random is a function of (seed, n), so `--resume` from a
 //! checkpoint repeats the losses of an uninterrupted run.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,7 +15,8 @@ use std::time::Instant;
 use burn::prelude::*;
 use serde::Serialize;
 use vip_nn::checkpoint;
-use vip_nn::policies::{AnyPolicy, PolicyConfig};
+use vip_nn::import::{module_tensor_shapes, VitFormat};
+use vip_nn::policies::{AnyPolicy, PolicyConfig, Transfer};
 use vip_nn::policy::scalar;
 
 use crate::config::{Stage, TrainConfig};
@@ -22,7 +24,8 @@ use crate::data::{Loader, TrainData};
 use crate::error::{Result, TrainError};
 use crate::optim::{adamw, param_ids, step, with_param_ids, StepOutput};
 use crate::run::{
-    resolve_checkpoint, CheckpointContent, RunDir, RunMeta, TrainingState, MODEL_FILE, RUN_FORMAT,
+    resolve_checkpoint, CheckpointContent, EncoderWeights, RunDir, RunMeta, TrainingState, FRESH,
+    FROM_CHECKPOINT, FROM_ENCODER_WEIGHTS, MODEL_FILE, RUN_FORMAT,
 };
 
 /// A new training run.
@@ -39,11 +42,15 @@ pub struct TrainPlan {
     /// Initialise parameters with these name prefixes from a checkpoint (fine-tuning from a
     /// pre-trained model); `None`: from scratch.
     pub init_from: Option<PathBuf>,
-    /// Prefixes to load from `init_from` (empty: the policy's own,
-    /// [`PolicyConfig::pretrained_prefixes`]).
-    pub init_prefixes: Vec<String>,
+    /// What to load from `init_from` ([`PolicyConfig::transfer_prefixes`]).
+    pub transfer: Transfer,
     /// Memory-map decoded frames from this folder (see `vip_data::frames`).
     pub cache_dir: Option<PathBuf>,
+    /// Start the ViT encoder from these weights (DINOv2 layouts, `vip_nn::import`), before
+    /// `init_from`; VIRT only.
+    pub encoder_weights: Option<PathBuf>,
+    /// Their layout (`None`: detected from the keys).
+    pub encoder_format: Option<VitFormat>,
 }
 
 /// What [`train`] reports as it goes.
@@ -137,43 +144,112 @@ pub fn train(
     let mut policy_config = plan.policy.clone();
     *policy_config.io_mut() = data.io.clone();
     policy_config.validate()?;
-    let init_prefixes: Vec<String> = if plan.init_prefixes.is_empty() {
-        policy_config.pretrained_prefixes().iter().map(|s| s.to_string()).collect()
-    } else {
-        plan.init_prefixes.clone()
-    };
+    let (load, keep_fresh) = policy_config.transfer_prefixes(plan.transfer);
+    let strings = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let init_from = plan.init_from.as_ref().map(|p| resolve_checkpoint(p)).transpose()?;
-    let meta = RunMeta {
+    if plan.encoder_weights.is_some() && policy_config.kind() != "virt" {
+        return Err(TrainError::Usage(format!(
+            "--encoder-weights loads ViT weights: a {} policy has a ResNet backbone (only virt has a ViT)",
+            policy_config.kind()
+        )));
+    }
+    let mut encoder_weights =
+        plan.encoder_weights.as_deref().map(EncoderWeights::hash).transpose()?;
+    if let (Some(w), Some(f)) = (&mut encoder_weights, plan.encoder_format) {
+        w.format = f.to_string();
+    }
+    let mut meta = RunMeta {
         format: RUN_FORMAT,
         stage: plan.train.stage,
         datasets: plan.datasets.clone(),
         policy: policy_config,
         train: plan.train.clone(),
-        init_prefixes: if init_from.is_some() { init_prefixes } else { vec![] },
+        init_prefixes: if init_from.is_some() { strings(load) } else { vec![] },
+        init_fresh: if init_from.is_some() { strings(keep_fresh) } else { vec![] },
         init_from,
+        encoder_weights,
+        started_from: Default::default(),
     };
-    // Build the model (and check the pre-trained checkpoint) before creating anything.
-    let from = fresh_start(&meta)?;
+    // Build the model (and check the pre-trained weights) before creating anything.
+    let (from, record) = fresh_start(&meta)?;
+    (meta.encoder_weights, meta.started_from) = record;
     let run = RunDir::create(&plan.out, &meta)?;
     run_loop(&run, &meta, Arc::new(data), from, stop_after, on_event)
 }
 
-/// Step 0 of a run: the policy initialised from the run's seed (its pre-trained prefixes loaded
-/// from `init_from`) and a new optimiser.
-fn fresh_start(meta: &RunMeta) -> Result<LoopStart> {
+/// What [`fresh_start`] loaded: the encoder weights with their detected layout, and where each
+/// top-level module started ([`RunMeta::started_from`]).
+type StartRecord = (Option<EncoderWeights>, BTreeMap<String, String>);
+
+/// Step 0 of a run: the policy initialised from the run's seed, its encoder loaded from
+/// `encoder_weights` and then its pre-trained prefixes from `init_from`, and a new optimiser.
+fn fresh_start(meta: &RunMeta) -> Result<(LoopStart, StartRecord)> {
     let device = Device::flex().autodiff();
     device.seed(meta.train.seed);
     let mut policy = meta.policy.init(&device)?;
+    let mut sources: BTreeMap<String, &str> =
+        module_tensor_shapes(&policy).into_keys().map(|k| (k, FRESH)).collect();
+    let mut encoder_weights = meta.encoder_weights.clone();
+    if let Some(w) = &mut encoder_weights {
+        w.check_unchanged()?;
+        let given = (!w.format.is_empty()).then(|| w.format.parse::<VitFormat>()).transpose()?;
+        let (loaded, format) = policy.load_encoder(&w.path, given).map_err(|e| {
+            TrainError::Usage(format!("--encoder-weights {}: {e}", w.path.display()))
+        })?;
+        policy = loaded;
+        w.format = format.to_string();
+        for (key, from) in sources.iter_mut() {
+            if key.starts_with("encoder.") {
+                *from = FROM_ENCODER_WEIGHTS;
+            }
+        }
+    }
     if let Some(path) = &meta.init_from {
         let prefixes: Vec<&str> = meta.init_prefixes.iter().map(String::as_str).collect();
-        policy = checkpoint::load_partial(policy, path, &prefixes).map_err(|e| {
+        let keep_fresh: Vec<&str> = meta.init_fresh.iter().map(String::as_str).collect();
+        policy = checkpoint::load_partial(policy, path, &prefixes, &keep_fresh).map_err(|e| {
             TrainError::Usage(format!(
                 "initialising from {}: {e} (was it trained with the same preset?)",
                 path.display()
             ))
         })?;
+        for (key, from) in sources.iter_mut() {
+            if checkpoint::is_transferred(key, &prefixes, &keep_fresh) {
+                *from = FROM_CHECKPOINT;
+            }
+        }
     }
-    Ok(LoopStart { policy, optim: adamw(&meta.train), step: 0, elapsed_s: 0.0 })
+    let start = LoopStart { policy, optim: adamw(&meta.train), step: 0, elapsed_s: 0.0 };
+    Ok((start, (encoder_weights, by_module(&sources))))
+}
+
+/// Where each parameter started, said per module: each top-level module once when all of its
+/// parameters share a source, else its sub-modules (recursively, down to single tensors).
+fn by_module(sources: &BTreeMap<String, &str>) -> BTreeMap<String, String> {
+    fn split(prefix: &str, keys: &[(&str, &str)], out: &mut BTreeMap<String, String>) {
+        let source = keys[0].1;
+        let leaf = keys.iter().all(|(k, _)| k.is_empty());
+        if !prefix.is_empty() && (leaf || keys.iter().all(|(_, s)| *s == source)) {
+            out.insert(prefix.to_string(), source.to_string());
+            return;
+        }
+        let mut groups: BTreeMap<&str, Vec<(&str, &str)>> = BTreeMap::new();
+        for &(key, source) in keys {
+            let (head, rest) = key.split_once('.').unwrap_or((key, ""));
+            groups.entry(head).or_default().push((rest, source));
+        }
+        for (head, keys) in groups {
+            let name =
+                if prefix.is_empty() { head.to_string() } else { format!("{prefix}.{head}") };
+            split(&name, &keys, out);
+        }
+    }
+    let keys: Vec<(&str, &str)> = sources.iter().map(|(k, s)| (k.as_str(), *s)).collect();
+    let mut out = BTreeMap::new();
+    if !keys.is_empty() {
+        split("", &keys, &mut out);
+    }
+    out
 }
 
 /// Continues a run from its `last` checkpoint with the settings in its `run.json`; a run killed
@@ -214,7 +290,7 @@ pub fn resume(
         )));
     }
     let from = match last {
-        None => fresh_start(&meta)?,
+        None => fresh_start(&meta)?.0,
         Some((state, last)) => {
             let device = Device::flex().autodiff();
             let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
@@ -394,4 +470,35 @@ fn metrics_line(m: &StepMetrics) -> String {
         v[format!("loss.{k}")] = serde_json::json!(x);
     }
     v.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sources_are_said_per_module_and_split_only_where_they_differ() {
+        let sources: BTreeMap<String, &str> = [
+            ("encoder.blocks.0.weight", FROM_ENCODER_WEIGHTS),
+            ("encoder.pos_embed", FROM_ENCODER_WEIGHTS),
+            ("net.unet.down.0.weight", FROM_CHECKPOINT),
+            ("net.unet.final_conv.weight", FRESH),
+            ("net.unet.final_conv.bias", FRESH),
+            ("action_head.weight", FRESH),
+        ]
+        .into_iter()
+        .map(|(k, s)| (k.to_string(), s))
+        .collect();
+        let got = by_module(&sources);
+        let want: BTreeMap<String, String> = [
+            ("action_head", FRESH),
+            ("encoder", FROM_ENCODER_WEIGHTS),
+            ("net.unet.down", FROM_CHECKPOINT),
+            ("net.unet.final_conv", FRESH),
+        ]
+        .into_iter()
+        .map(|(k, s)| (k.to_string(), s.to_string()))
+        .collect();
+        assert_eq!(got, want);
+    }
 }

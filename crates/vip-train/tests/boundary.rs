@@ -22,8 +22,10 @@ fn the_trainer_refuses_bad_settings_before_reading_anything() {
         train,
         out: dir.path().join("run"),
         init_from: None,
-        init_prefixes: vec![],
+        transfer: Default::default(),
         cache_dir: None,
+        encoder_weights: None,
+        encoder_format: None,
     };
     let bad = TrainConfig { proprio_noise: f32::INFINITY, ..TrainConfig::default() };
     let err = train(&plan(bad), None, &mut |_| {}).unwrap_err().to_string();

@@ -346,3 +346,77 @@ fn skip_idle_leaves_out_exactly_the_rows_where_the_demonstrator_holds_still() {
     // The expert pauses now and then and holds still after closing and before opening.
     assert!(dropped > 0 && dropped * 5 < all.len(), "{dropped} of {} rows idle", all.len());
 }
+
+/// The tiny DINOv2 of crates/vip-nn/tests/fixtures (gen_dinov2.py): 24 wide, 2 blocks, 2 heads,
+/// patch 14, trained grid 4x4, Hugging Face layout.
+fn tiny_dinov2() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../vip-nn/tests/fixtures/dinov2_tiny_hf.safetensors")
+}
+
+#[test]
+fn encoder_weights_start_the_encoder_and_run_json_names_them_and_what_started_fresh() {
+    use vip_nn::policies::{preset, PolicyConfig};
+    use vip_nn::vit::VitConfig;
+    let tmp = tempfile::tempdir().unwrap();
+    // virt-tiny with the fixture's encoder, trained at a 3x3 grid (the file's 4x4 is resized).
+    let PolicyConfig::Virt(virt) = preset("virt-tiny").unwrap() else { unreachable!() };
+    let encoder = VitConfig::new(24, 2, 2).with_pretrain_image_size(42);
+    let config = PolicyConfig::Virt(vip_nn::policies::VirtConfig { encoder, ..virt });
+    let preset_file = tmp.path().join("virt-dino.toml");
+    std::fs::write(&preset_file, config.to_toml()).unwrap();
+    let run = tmp.path().join("run");
+    run_ok(
+        vip()
+            .args(["finetune", "--from-scratch", "--steps", "2", "--lr", "1e-12"])
+            .arg("--preset")
+            .arg(&preset_file)
+            .arg("--encoder-weights")
+            .arg(tiny_dinov2())
+            .arg("--dataset")
+            .arg(dataset())
+            .arg("--out")
+            .arg(&run),
+    );
+
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let w = &meta["encoder_weights"];
+    assert_eq!(w["sha256"], "78a92970363a6a04c097a0c306a9655374e5036409ed230cdc27fae6e5bf9cf0");
+    assert_eq!(w["format"], "hf");
+    let from = &meta["started_from"];
+    assert_eq!(from["encoder"], "encoder-weights", "{from}");
+    assert_eq!(from["decoder"], "fresh", "{from}");
+    assert_eq!(from["action_head"], "fresh", "{from}");
+
+    // At a learning rate of 1e-12 the trained encoder is still the file's: block weights as
+    // stored, the position embedding resized to 3x3.
+    let ck = vip_nn::import::read_tensors(&run.join("checkpoints/last/model.safetensors")).unwrap();
+    let file = vip_nn::import::read_tensors(&tiny_dinov2()).unwrap();
+    let near = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+    let norm = &ck["encoder.blocks.1.norm1.weight"];
+    assert!(near(&norm.data, &file["encoder.layer.1.norm1.weight"].data));
+    assert_eq!(ck["encoder.pos_embed"].shape, [1, 10, 24]);
+
+    // Weights for another encoder size: one line naming the tensor; a ResNet policy: refused.
+    let refusal = |preset: &str| {
+        let out = vip()
+            .args(["finetune", "--from-scratch", "--preset", preset, "--steps", "1"])
+            .arg("--encoder-weights")
+            .arg(tiny_dinov2())
+            .arg("--dataset")
+            .arg(dataset())
+            .arg("--out")
+            .arg(tmp.path().join(preset))
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr).trim().to_string();
+        assert_eq!(err.lines().count(), 1, "{err}");
+        err
+    };
+    let err = refusal("virt-tiny");
+    assert!(err.contains("--encoder-weights") && err.contains("blocks.0."), "{err}");
+    let err = refusal("act-tiny");
+    assert!(err.contains("only virt"), "{err}");
+}

@@ -108,6 +108,12 @@ impl ActConfig {
         &["backbone.", "input_proj.", "encoder.", "decoder."]
     }
 
+    /// Parameter prefixes of the output heads: the action head. `Transfer::AllButHeads` loads everything
+    /// else.
+    pub fn head_prefixes(&self) -> &'static [&'static str] {
+        &["action_head."]
+    }
+
     /// Builds the policy.
     pub fn init(&self, device: &Device) -> Act {
         let d = self.d_model;

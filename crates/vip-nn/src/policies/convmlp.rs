@@ -47,6 +47,12 @@ impl ConvMlpConfig {
         &["backbone."]
     }
 
+    /// Parameter prefixes of the output heads: the action head. `Transfer::AllButHeads` loads everything
+    /// else.
+    pub fn head_prefixes(&self) -> &'static [&'static str] {
+        &["head."]
+    }
+
     /// Checks the configuration (one error naming the field and what it may be).
     pub fn validate(&self) -> crate::Result<()> {
         use crate::limits::{count, MAX_LAYERS, MAX_WIDTH};

@@ -138,6 +138,12 @@ impl DiffusionConfig {
         &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]
     }
 
+    /// Parameter prefixes of the output heads: the U-Net's last 1x1 convolution (to the action width), of the weights and of their EMA. `Transfer::AllButHeads` loads everything
+    /// else.
+    pub fn head_prefixes(&self) -> &'static [&'static str] {
+        &["net.unet.final_conv.", "ema.unet.final_conv."]
+    }
+
     /// Builds the policy; the EMA copy starts equal to the model.
     pub fn init(&self, device: &Device) -> Diffusion {
         self.init_unloaded(device).with_ema_from_net()

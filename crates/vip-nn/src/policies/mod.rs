@@ -146,6 +146,20 @@ impl PolicyConfig {
         each_kind!(PolicyConfig, self, c => c.pretrained_prefixes())
     }
 
+    /// What fine-tuning loads from a pre-trained checkpoint under `transfer`: the parameter
+    /// prefixes to load, and the prefixes among them that start fresh all the same.
+    pub fn transfer_prefixes(
+        &self,
+        transfer: Transfer,
+    ) -> (&'static [&'static str], &'static [&'static str]) {
+        match transfer {
+            Transfer::EncoderDecoder => (self.pretrained_prefixes(), &[]),
+            Transfer::AllButHeads => {
+                (&[""], each_kind!(PolicyConfig, self, c => c.head_prefixes()))
+            }
+        }
+    }
+
     /// Builds the policy with fresh weights.
     pub fn init(&self, device: &Device) -> Result<AnyPolicy> {
         Ok(match self.init_unloaded(device)? {
@@ -170,6 +184,18 @@ impl PolicyConfig {
     }
 }
 
+/// What fine-tuning takes from a pre-trained checkpoint (`vip finetune --transfer`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Transfer {
+    /// The policy's own choice, as the authors' code does ([`PolicyConfig::pretrained_prefixes`]:
+    /// VIRT's encoder, input projection and decoder); the rest starts fresh.
+    #[default]
+    EncoderDecoder,
+    /// Everything but the output heads ([`PolicyConfig::transfer_prefixes`]).
+    AllButHeads,
+}
+
 /// Any policy of this crate behind the [`Policy`] interface.
 // A few policies live at a time, each holding its weights elsewhere: the size gap between
 // variants is a few KiB of shapes and handles, not worth a Box in every match.
@@ -184,6 +210,29 @@ pub enum AnyPolicy {
     Diffusion(Diffusion),
     /// ConvMLP baseline.
     Convmlp(ConvMlp),
+}
+
+impl AnyPolicy {
+    /// Loads a ViT checkpoint (the DINOv2 layouts [`crate::import`] reads, position embeddings
+    /// resized to the encoder's grid) into the policy's image encoder, and returns the file's
+    /// layout. Only VIRT has a ViT; the baselines' ResNets are refused with one line.
+    pub fn load_encoder(
+        self,
+        path: &std::path::Path,
+        format: Option<crate::import::VitFormat>,
+    ) -> Result<(Self, crate::import::VitFormat)> {
+        match self {
+            AnyPolicy::Virt(mut v) => {
+                let (encoder, format) = crate::import::load_vit(v.encoder, path, format)?;
+                v.encoder = encoder;
+                Ok((AnyPolicy::Virt(v), format))
+            }
+            _ => Err(NnError::Config(
+                "encoder weights are ViT weights: this policy has a ResNet backbone (only virt loads them)"
+                    .into(),
+            )),
+        }
+    }
 }
 
 impl Policy for AnyPolicy {

@@ -146,6 +146,12 @@ impl VirtConfig {
         &["encoder.", "input_proj.", "decoder."]
     }
 
+    /// Parameter prefixes of the output heads: the action, log σ and stage heads. `Transfer::AllButHeads` loads everything
+    /// else.
+    pub fn head_prefixes(&self) -> &'static [&'static str] {
+        &["action_head.", "log_sigma_head.", "stage_head."]
+    }
+
     /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
     pub fn init(&self, device: &Device) -> Virt {
         let d = self.d_model;

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use vip_nn::checkpoint::{self, InstructionMode};
-use vip_nn::policies::{paper_preset, PolicyConfig};
+use vip_nn::import::VitFormat;
+use vip_nn::policies::{paper_preset, PolicyConfig, Transfer};
 use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
@@ -93,6 +94,16 @@ pub struct CommonArgs {
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Start VIRT's ViT encoder from these weights (DINOv2 layouts: Hugging Face `Dinov2Model`,
+    /// timm or torch-hub; .safetensors or .pth, as `vip nn features` reads). The position
+    /// embedding is resized to the policy's grid; every other tensor must match the preset's
+    /// encoder. run.json records the file's sha256. With --from, the pre-trained checkpoint's
+    /// encoder replaces them.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// Layout of --encoder-weights (default: detected from the tensor names).
+    #[arg(long, value_enum, requires = "encoder_weights")]
+    encoder_format: Option<VitFormat>,
     /// Stop this call after N steps in total (the run stays resumable).
     #[arg(long, hide = true)]
     stop_after: Option<usize>,
@@ -123,6 +134,11 @@ pub struct FinetuneArgs {
     /// Start from random weights (the "without pre-training" rows).
     #[arg(long)]
     from_scratch: bool,
+    /// What --from loads: encoder-decoder (the policy's choice, as the authors' code: VIRT's
+    /// encoder, input projection and decoder) or all-but-heads (everything except the output
+    /// heads). run.json's `started_from` lists what was loaded and what started fresh.
+    #[arg(long, value_enum, default_value_t = Transfer::EncoderDecoder, conflicts_with = "from_scratch")]
+    transfer: Transfer,
     /// Instruction: crop (target crop from the dataset's boxes), future (ground-truth future
     /// frame), none.
     #[arg(long, default_value = "crop")]
@@ -223,8 +239,10 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
         train,
         out: a.common.out.clone(),
         init_from: None,
-        init_prefixes: vec![],
+        transfer: Transfer::default(),
         cache_dir: a.common.cache.clone(),
+        encoder_weights: a.common.encoder_weights.clone(),
+        encoder_format: a.common.encoder_format,
     };
     run_plan(&plan, &a.common)
 }
@@ -256,8 +274,10 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
         train,
         out: a.common.out.clone(),
         init_from: a.from.clone(),
-        init_prefixes: vec![],
+        transfer: a.transfer,
         cache_dir: a.common.cache.clone(),
+        encoder_weights: a.common.encoder_weights.clone(),
+        encoder_format: a.common.encoder_format,
     };
     run_plan(&plan, &a.common)
 }
