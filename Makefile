@@ -6,7 +6,7 @@ CARGO ?= cargo
 OUT ?= out/demo
 VIP := target/release/vip
 
-.PHONY: setup setup-onnx build demo test lint test-onnx bench clean-demo
+.PHONY: setup setup-onnx setup-encoder build demo test lint test-onnx bench clean-demo
 
 setup:
 	@./scripts/setup.sh
@@ -14,6 +14,11 @@ setup:
 # Optional: ONNX Runtime for `--features onnx` (the CoTracker3 ONNX tracker).
 setup-onnx: setup
 	@./scripts/setup.sh --onnx
+
+# Optional: ViT-S/14 encoder weights for the paper-size specs (scripts/fetch-encoder.sh says what
+# they are: not the official DINOv2), converted and checked against ONNX Runtime.
+setup-encoder: build
+	@./scripts/fetch-encoder.sh "$(VIP)"
 
 build: setup
 	$(CARGO) build --release --locked -p vip
