@@ -267,6 +267,51 @@ fn sim_flows_sidecar_resume_and_settings() {
     assert!(extract(&flow_cfg, (2, 2), 1).is_err(), "bad shard");
 }
 
+/// FNV-1a over every stored clip of a sidecar, in (row, camera) order: the bits of each
+/// point, the validity mask, `usable` and `moving`.
+fn sidecar_digest(root: &std::path::Path) -> (usize, u64) {
+    let side = FlowSidecar::open(root).unwrap();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for b in bytes {
+            h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for ((row, cam), f) in &side.clips {
+        eat(&(*row as u64).to_le_bytes());
+        eat(&(*cam as u64).to_le_bytes());
+        eat(&[u8::from(f.usable)]);
+        eat(&(f.moving as u64).to_le_bytes());
+        for p in &f.points {
+            eat(&p.to_bits().to_le_bytes());
+        }
+        eat(&f.valid.iter().map(|v| u8::from(*v)).collect::<Vec<_>>());
+    }
+    (side.clips.len(), h)
+}
+
+#[test]
+fn sim_flows_of_evaluation_tasks_stay_bit_identical() {
+    // Reference from the tracker before it learnt to replay pretrain_mix scenes (commit
+    // 0badf85): the evaluation tasks' exact flows must not change.
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let ds = collect_small(&root, TaskKind::TransportBox, 1, 5, 1);
+    let cams: Vec<String> =
+        ["front", "hand"].iter().map(|c| format!("observation.images.{c}")).collect();
+    let frames = Arc::new(FrameStore::build(&ds, &cams, 64, 48, None).unwrap());
+    let config = FlowConfig { clip_stride: 30, ..FlowConfig::default() };
+    let make = || -> vip_flow::Result<Box<dyn Tracker>> {
+        Ok(Box::new(SimTracker::new(ds.clone(), &cams, 64, 48)?))
+    };
+    let plan = ExtractPlan { config: &config, tracker: "sim", shard: (0, 1), workers: 1 };
+    extract_dataset(ds.clone(), frames, &plan, &make, &|_, _| {}).unwrap();
+    let usable = FlowSidecar::open(&root).unwrap().usable_rows().len();
+    assert!(usable > 0, "the arm moves: some clips must be usable");
+    let (clips, digest) = sidecar_digest(&root);
+    assert_eq!((clips, digest), (14, 16506039345644363738), "sim flows of transport_box changed");
+}
+
 #[test]
 fn sim_tracker_refuses_pretrain_mix_datasets() {
     // Their shapes and moved cameras are not in the tracker's fixed scene: exact flows would be wrong.
