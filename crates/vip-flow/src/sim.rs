@@ -3,13 +3,20 @@
 //! carries it, the camera model projects it, and it is visible when the depth buffer there
 //! agrees. The scene is rebuilt per frame from what the dataset recorded (joints, gripper,
 //! cube poses), so any collected dataset can be processed after the fact.
+//!
+//! The evaluation tasks share one fixed scene (five cubes, fixed cameras). A `pretrain_mix`
+//! episode has a scene of its own (objects, cameras, container), a function of its seed
+//! alone: the seeds follow from what `vip collect` records in `meta/info.json` (the first
+//! seed, the episodes attempted and the seeds that failed), each episode's scene is rebuilt
+//! from its seed, and checked against the camera and object poses recorded at its first frame.
 
 use std::sync::Arc;
 
+use vip_data::info::{COLLECT_KEY, SIM_TASK_KEY};
 use vip_data::LeRobotDataset;
 use vip_sim::camera::{camera_model, CameraModel, CameraRig, RenderOptions};
 use vip_sim::env::TabletopEnv;
-use vip_sim::scene::{BoxColor, CAMERA_NAMES};
+use vip_sim::scene::{BoxColor, CAMERA_NAMES, PERIPHERAL_CAMERAS};
 use vip_sim::task::TaskKind;
 
 use crate::tracker::{Clip, Query, Tracker, Tracks};
@@ -18,14 +25,28 @@ use crate::{FlowError, Result};
 /// Depth disagreement (m) above which a projected point counts as occluded.
 pub const OCCLUSION_TOLERANCE_M: f32 = 0.01;
 
+/// Largest difference (m) between the camera and object positions of a rebuilt
+/// `pretrain_mix` scene and those its dataset recorded (as f32) for the scene to be the same.
+pub const SCENE_MATCH_TOLERANCE: f64 = 1e-4;
+
 /// Ground-truth tracker over a simulator dataset.
 pub struct SimTracker {
     ds: Arc<LeRobotDataset>,
     env: TabletopEnv,
+    scenes: Scenes,
     rig: CameraRig,
     camera_index: Vec<usize>,
     width: usize,
     height: usize,
+}
+
+/// Where the scene of a row comes from.
+enum Scenes {
+    /// The evaluation tasks' fixed scene, built once.
+    Fixed,
+    /// `pretrain_mix`: episode `ds.episodes[e]` was collected with seed `seeds[e]`; `loaded`
+    /// is the episode whose scene the env holds.
+    Mix { seeds: Vec<u64>, loaded: Option<usize> },
 }
 
 struct View {
@@ -62,20 +83,45 @@ impl SimTracker {
                     .ok_or_else(|| FlowError::Usage(format!("'{c}' is not a simulator camera")))
             })
             .collect::<Result<Vec<_>>>()?;
-        // Five cubes always; cubes a task does not use are parked out of sight.
-        let mut env =
-            TabletopEnv::with_offscreen(TaskKind::TransportBox, (width.max(640), height.max(480)))?;
-        check_fixed_cameras(&ds, &env)?;
+        let offscreen = (width.max(640), height.max(480));
+        let (mut env, scenes) = if is_pretrain_mix(&ds) {
+            let seeds = episode_seeds(&ds)?;
+            let env = TabletopEnv::with_offscreen(TaskKind::PretrainMix, offscreen)?;
+            (env, Scenes::Mix { seeds, loaded: None })
+        } else {
+            // Five cubes always; cubes a task does not use are parked out of sight.
+            let env = TabletopEnv::with_offscreen(TaskKind::TransportBox, offscreen)?;
+            check_fixed_cameras(&ds, &env)?;
+            (env, Scenes::Fixed)
+        };
         let rig = CameraRig::new(
             &mut env,
             width,
             height,
             RenderOptions { depth: true, segmentation: true },
         )?;
-        Ok(Self { ds, env, rig, camera_index, width, height })
+        Ok(Self { ds, env, scenes, rig, camera_index, width, height })
     }
 
-    fn set_row(&mut self, row: usize) {
+    /// Makes the env hold the scene of dataset row `row`'s episode.
+    fn load_scene(&mut self, row: usize) -> Result<()> {
+        let Scenes::Mix { seeds, loaded } = &mut self.scenes else { return Ok(()) };
+        let e = self.ds.episodes.partition_point(|ep| ep.to_index <= row);
+        if *loaded == Some(e) {
+            return Ok(());
+        }
+        let seed = *seeds.get(e).ok_or_else(|| {
+            FlowError::Usage(format!("row {row} is past the end of {}", self.ds.root.display()))
+        })?;
+        *loaded = None;
+        self.env.reset(seed);
+        check_scene(&self.ds, e, seed, &self.env)?;
+        *loaded = Some(e);
+        Ok(())
+    }
+
+    fn set_row(&mut self, row: usize) -> Result<()> {
+        self.load_scene(row)?;
         let (state, sd) = self.ds.vector("observation.state").expect("checked");
         let (poses, pd) = self.ds.vector("sim.object_poses").expect("checked");
         let s = &state[row * sd..(row + 1) * sd];
@@ -100,10 +146,11 @@ impl SimTracker {
             })
             .collect();
         self.env.set_state(&q, s[7] as f64, &cubes);
+        Ok(())
     }
 
     fn view(&mut self, row: usize, camera: usize) -> Result<View> {
-        self.set_row(row);
+        self.set_row(row)?;
         let ci = self.camera_index[camera];
         let img = self.rig.render_camera(&mut self.env, ci)?;
         let model = camera_model(&self.env, ci, self.width, self.height);
@@ -118,9 +165,92 @@ impl SimTracker {
     }
 }
 
-/// The tracker rebuilds the evaluation tasks' fixed scene (cubes, fixed cameras); a dataset
-/// recorded with other camera poses (`pretrain_mix` jitters them per episode, and draws other
-/// shapes) would get wrong flows, so it is refused.
+/// Was `ds` collected from the `pretrain_mix` scenario (`meta/info.json`'s `vip_task`)?
+fn is_pretrain_mix(ds: &LeRobotDataset) -> bool {
+    ds.info.extra.get(SIM_TASK_KEY).and_then(|v| v.as_str()) == Some(TaskKind::PretrainMix.name())
+}
+
+/// The seed of each episode of a `pretrain_mix` dataset, in `ds.episodes` order: `vip collect`
+/// runs seeds `seed .. seed + episodes` and writes those that did not fail, in order.
+fn episode_seeds(ds: &LeRobotDataset) -> Result<Vec<u64>> {
+    let lacking = || {
+        FlowError::Usage(format!(
+            "{}: meta/info.json lacks the episodes' seeds (`{COLLECT_KEY}` with settings.seed, settings.episodes and failed_seeds, which older versions of `vip collect` did not write): the sim tracker cannot rebuild its pretrain_mix scenes; collect it again or use --tracker klt",
+            ds.root.display()
+        ))
+    };
+    let collect = ds.info.extra.get(COLLECT_KEY).ok_or_else(lacking)?;
+    let number = |path: &str| collect.pointer(path).and_then(|v| v.as_u64()).ok_or_else(lacking);
+    let (first, attempted) = (number("/settings/seed")?, number("/settings/episodes")?);
+    let failed: Vec<u64> = collect
+        .get("failed_seeds")
+        .and_then(|v| serde_json::from_value(v.clone()).ok())
+        .ok_or_else(lacking)?;
+    let written: Vec<u64> =
+        (first..first.saturating_add(attempted)).filter(|s| !failed.contains(s)).collect();
+    ds.episodes
+        .iter()
+        .map(|e| {
+            usize::try_from(e.episode_index).ok().and_then(|i| written.get(i).copied()).ok_or_else(
+                || {
+                    FlowError::Usage(format!(
+                        "{} episode {} has no seed: `{COLLECT_KEY}` in meta/info.json accounts for {} episodes; use --tracker klt",
+                        ds.root.display(),
+                        e.episode_index,
+                        written.len()
+                    ))
+                },
+            )
+        })
+        .collect()
+}
+
+/// Checks that the env's scene, just reset to `seed`, is the one episode `ds.episodes[e]` was
+/// recorded in: the front, left and right cameras and every object at its first frame.
+fn check_scene(ds: &LeRobotDataset, e: usize, seed: u64, env: &TabletopEnv) -> Result<()> {
+    let ep = &ds.episodes[e];
+    let row = ep.from_index;
+    let mut differs: Option<String> = None;
+    if let Some((cams, dim)) = ds.vector("sim.camera_poses") {
+        for ci in 0..PERIPHERAL_CAMERAS.len() {
+            let recorded = &cams[row * dim + ci * 7..row * dim + ci * 7 + 3];
+            let rebuilt = camera_model(env, ci, 1, 1).position;
+            if recorded
+                .iter()
+                .zip(rebuilt)
+                .any(|(r, b)| (*r as f64 - b).abs() > SCENE_MATCH_TOLERANCE)
+            {
+                differs = Some(format!("camera {}", CAMERA_NAMES[ci]));
+            }
+        }
+    }
+    let (poses, dim) = ds.vector("sim.object_poses").expect("checked in new");
+    for (k, c) in BoxColor::ALL.iter().enumerate() {
+        let recorded = &poses[row * dim + k * 7..row * dim + k * 7 + 3];
+        let same = match env.cube_body_id(*c) {
+            Some(_) => recorded
+                .iter()
+                .zip(env.cube_pos(*c))
+                .all(|(r, b)| (*r as f64 - b).abs() <= SCENE_MATCH_TOLERANCE),
+            None => recorded.iter().all(|v| *v == 0.0),
+        };
+        if !same {
+            differs = Some(format!("object {k}"));
+        }
+    }
+    match differs {
+        None => Ok(()),
+        Some(what) => Err(FlowError::Usage(format!(
+            "{} episode {}: the pretrain_mix scene of its seed {seed} does not match the recording ({what} differs; collected by another version of vip?): collect it again or use --tracker klt",
+            ds.root.display(),
+            ep.episode_index
+        ))),
+    }
+}
+
+/// The tracker rebuilds the evaluation tasks' fixed scene (cubes, fixed cameras) for datasets
+/// not marked `pretrain_mix`; one recorded with other camera poses would get wrong flows, so
+/// it is refused.
 fn check_fixed_cameras(ds: &LeRobotDataset, env: &TabletopEnv) -> Result<()> {
     let Some((poses, dim)) = ds.vector("sim.camera_poses") else { return Ok(()) };
     let fixed = camera_model(env, 0, 1, 1).position;
@@ -128,7 +258,7 @@ fn check_fixed_cameras(ds: &LeRobotDataset, env: &TabletopEnv) -> Result<()> {
         let recorded = &poses[e.from_index * dim..e.from_index * dim + 3];
         if recorded.iter().zip(fixed).any(|(r, f)| (*r as f64 - f).abs() > 1e-3) {
             return Err(FlowError::Usage(format!(
-                "{} episode {} was recorded with moved cameras (a pretrain_mix dataset?): the sim tracker only rebuilds the evaluation tasks' scene; use --tracker klt",
+                "{} episode {} was recorded with moved cameras, and meta/info.json does not say `{SIM_TASK_KEY}: pretrain_mix`: the sim tracker cannot rebuild its scene; use --tracker klt",
                 ds.root.display(),
                 e.episode_index
             )));

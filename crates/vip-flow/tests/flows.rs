@@ -1,5 +1,6 @@
 //! KLT accuracy on a known shift and under occlusion, the usable/unusable rule, the
-//! simulator's exact flows, and the sidecar (resume, shards, settings mismatch).
+//! simulator's exact flows (evaluation tasks unchanged, `pretrain_mix` scenes replayed), and
+//! the sidecar (resume, shards, settings mismatch).
 
 use std::sync::Arc;
 
@@ -11,7 +12,11 @@ use vip_flow::extract::{extract_clip, grid_queries, sample_frames, FlowConfig};
 use vip_flow::klt::KltTracker;
 use vip_flow::sim::SimTracker;
 use vip_flow::store::{extract_dataset, ExtractPlan, FlowSidecar};
-use vip_flow::tracker::{Clip, Query, Tracker};
+use vip_flow::tracker::{clip_images, Clip, Query, Tracker};
+use vip_sim::camera::{CameraRig, RenderOptions};
+use vip_sim::env::TabletopEnv;
+use vip_sim::expert::Expert;
+use vip_sim::scene::BoxColor;
 use vip_sim::task::TaskKind;
 
 const W: usize = 128;
@@ -312,14 +317,146 @@ fn sim_flows_of_evaluation_tasks_stay_bit_identical() {
     assert_eq!((clips, digest), (14, 16506039345644363738), "sim flows of transport_box changed");
 }
 
+/// A `pretrain_mix` expert episode run again live, as `vip collect` ran it.
+struct LiveEpisode {
+    /// Per frame: one camera's segmentation (body ids).
+    segmentation: Vec<Vec<i32>>,
+    /// Per frame: the centre of every object in the scene, slot order.
+    centres: Vec<Vec<[f64; 3]>>,
+    /// Per slot: the object's body id, if the scene has it.
+    bodies: Vec<Option<usize>>,
+}
+
+/// Runs the expert episode of `seed` for `frames` frames, with camera `camera` at `w` x `h`.
+fn live_episode(seed: u64, camera: usize, (w, h): (usize, usize), frames: usize) -> LiveEpisode {
+    let mut env = TabletopEnv::with_offscreen(TaskKind::PretrainMix, (640, 480)).unwrap();
+    env.reset(seed);
+    let mut rig =
+        CameraRig::new(&mut env, w, h, RenderOptions { depth: false, segmentation: true }).unwrap();
+    let mut expert = Expert::new(&env, seed);
+    let bodies: Vec<Option<usize>> = BoxColor::ALL.iter().map(|c| env.cube_body_id(*c)).collect();
+    let (mut segs, mut centres) = (Vec::new(), Vec::new());
+    for _ in 0..frames {
+        segs.push(rig.render_camera(&mut env, camera).unwrap().segmentation.unwrap());
+        centres.push(env.cube_colors().iter().map(|c| env.cube_pos(*c)).collect());
+        let action = expert.act(&env);
+        env.step(&action).unwrap();
+    }
+    LiveEpisode { segmentation: segs, centres, bodies }
+}
+
 #[test]
-fn sim_tracker_refuses_pretrain_mix_datasets() {
-    // Their shapes and moved cameras are not in the tracker's fixed scene: exact flows would be wrong.
+fn sim_flows_replay_pretrain_mix_scenes() {
+    let (w, h) = (128, 96);
     let dir = tempfile::tempdir().unwrap();
-    let ds = collect_small(&dir.path().join("mix"), TaskKind::PretrainMix, 1, 0, 1);
-    let err = SimTracker::new(ds, &["observation.images.front".to_string()], 64, 48)
-        .err()
-        .expect("refused")
+    let root = dir.path().join("mix");
+    let cfg = CollectConfig {
+        seed: 10,
+        image_size: (w, h),
+        storage: Storage::Image,
+        workers: 2,
+        ..CollectConfig::new(TaskKind::PretrainMix, 3, &root)
+    };
+    collect(&cfg, |_, _| {}).unwrap();
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    assert_eq!(ds.episodes.len(), 3, "the expert solved every episode");
+    let cams: Vec<String> =
+        ["front", "left", "hand"].iter().map(|c| format!("observation.images.{c}")).collect();
+    let frames = Arc::new(FrameStore::build(&ds, &cams, w, h, None).unwrap());
+    let config = FlowConfig { clip_stride: 30, ..FlowConfig::default() };
+    let make = || -> vip_flow::Result<Box<dyn Tracker>> {
+        Ok(Box::new(SimTracker::new(ds.clone(), &cams, w, h)?))
+    };
+    let plan = ExtractPlan { config: &config, tracker: "sim", shard: (0, 1), workers: 2 };
+    let s = extract_dataset(ds.clone(), frames.clone(), &plan, &make, &|_, _| {}).unwrap();
+    assert_eq!(s.episodes_complete, 3);
+    // Every episode has flows, and usable clips: its target is carried across the table.
+    let side = FlowSidecar::open(&root).unwrap();
+    for ep in &ds.episodes {
+        let usable =
+            side.usable_rows().iter().filter(|r| (ep.from_index..ep.to_index).contains(*r)).count();
+        assert!(usable > 0, "episode {} has no usable clip", ep.episode_index);
+    }
+
+    // Strict: points on the target, taken at a frame where it is being carried, land on the
+    // target's pixels in the segmentation of a live rerun of the episode, wherever the tracker
+    // calls them visible.
+    let (poses, pd) = ds.vector("sim.object_poses").unwrap();
+    let targets = ds.ints("sim.target_object").unwrap();
+    let mut sim = SimTracker::new(ds.clone(), &cams, w, h).unwrap();
+    let (mut hits, mut checked, mut moved) = (0usize, 0usize, 0usize);
+    for (e, ep) in ds.episodes.iter().enumerate() {
+        let LiveEpisode { segmentation: segs, centres, bodies } =
+            live_episode(10 + e as u64, 0, (w, h), ep.length);
+        let slot = targets[ep.from_index] as usize;
+        let body = bodies[slot].expect("the target is in the scene") as i32;
+        for (f, c) in centres.iter().enumerate() {
+            let recorded = &poses[(ep.from_index + f) * pd..][..pd];
+            for (k, p) in c.iter().enumerate() {
+                for a in 0..3 {
+                    assert!((recorded[k * 7 + a] as f64 - p[a]).abs() < 1e-5, "the rerun differs");
+                }
+            }
+        }
+        // The clip over which the target travels farthest.
+        let k = config.future_offset;
+        let start = (0..ep.length - k)
+            .max_by(|&a, &b| {
+                let d = |f: usize| {
+                    let (p, q) = (centres[f][slot], centres[f + k][slot]);
+                    (p[0] - q[0]).hypot(p[1] - q[1])
+                };
+                d(a).partial_cmp(&d(b)).unwrap()
+            })
+            .unwrap();
+        let rel = sample_frames(k + 1, config.time_samples);
+        let rows: Vec<usize> = rel.iter().map(|r| ep.from_index + start + r).collect();
+        let queries: Vec<Query> = (0..w * h)
+            .filter(|i| segs[start][*i] == body)
+            .map(|i| Query { t: 0, x: (i % w) as f32, y: (i / w) as f32 })
+            .collect();
+        assert!(queries.len() >= 10, "episode {e}: the target covers {} px", queries.len());
+        let imgs = clip_images(&frames, 0, &rows);
+        let tracks = sim.track(&Clip::of(&frames, &imgs, &rows, 0), &queries).unwrap();
+        for (p, q) in queries.iter().enumerate() {
+            for (t, r) in rel.iter().enumerate().skip(1) {
+                if !tracks.vis(t, p) {
+                    continue;
+                }
+                let (x, y) = tracks.pos(t, p);
+                moved += usize::from((x - q.x).hypot(y - q.y) > 2.0);
+                checked += 1;
+                let seg = &segs[start + r];
+                hits += usize::from(seg[y.round() as usize * w + x.round() as usize] == body);
+            }
+        }
+    }
+    assert!(checked >= 100 && moved * 2 >= checked, "{checked} visible samples, {moved} moved");
+    assert!(hits as f64 >= 0.97 * checked as f64, "on the target: {hits} of {checked}");
+
+    // A dataset whose seeds are not recorded (older `vip collect`) or whose seeds give other
+    // scenes is refused with one line, not given wrong flows.
+    let info_path = root.join("meta/info.json");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&info_path).unwrap()).unwrap();
+    let edit = |f: &dyn Fn(&mut serde_json::Value)| {
+        let mut v = info.clone();
+        f(&mut v);
+        std::fs::write(&info_path, serde_json::to_vec(&v).unwrap()).unwrap();
+        Arc::new(LeRobotDataset::open(&root).unwrap())
+    };
+    let old = edit(&|v| {
+        v.as_object_mut().unwrap().remove("vip_collect");
+    });
+    let err = SimTracker::new(old, &cams, w, h).err().expect("refused").to_string();
+    assert!(err.contains("seeds") && err.contains("--tracker klt") && !err.contains('\n'), "{err}");
+    let shifted = edit(&|v| v["vip_collect"]["settings"]["seed"] = 11.into());
+    let mut sim = SimTracker::new(shifted, &cams, w, h).unwrap();
+    let rows: Vec<usize> = (0..8).collect();
+    let imgs = clip_images(&frames, 0, &rows);
+    let err = sim
+        .track(&Clip::of(&frames, &imgs, &rows, 0), &[Query { t: 0, x: 5.0, y: 5.0 }])
+        .expect_err("refused")
         .to_string();
-    assert!(err.contains("--tracker klt") && err.contains("pretrain_mix"), "{err}");
+    assert!(err.contains("does not match") && err.contains("seed 11"), "{err}");
 }
