@@ -35,6 +35,9 @@ pub struct SimTracker {
     env: TabletopEnv,
     scenes: Scenes,
     rig: CameraRig,
+    /// The views of the last clip, by (row, camera): extraction tracks each clip twice (the
+    /// grid, then points around the moving ones) over the same frames.
+    last_views: Vec<((usize, usize), Arc<View>)>,
     camera_index: Vec<usize>,
     width: usize,
     height: usize,
@@ -100,7 +103,7 @@ impl SimTracker {
             height,
             RenderOptions { depth: true, segmentation: true },
         )?;
-        Ok(Self { ds, env, scenes, rig, camera_index, width, height })
+        Ok(Self { ds, env, scenes, rig, last_views: Vec::new(), camera_index, width, height })
     }
 
     /// Makes the env hold the scene of dataset row `row`'s episode.
@@ -302,8 +305,17 @@ impl Tracker for SimTracker {
                 clip.width, clip.height
             )));
         }
-        let views: Vec<View> =
-            clip.rows.iter().map(|&r| self.view(r, clip.camera)).collect::<Result<_>>()?;
+        let mut views: Vec<Arc<View>> = Vec::with_capacity(n);
+        for &r in clip.rows {
+            let key = (r, clip.camera);
+            let view = match self.last_views.iter().find(|(k, _)| *k == key) {
+                Some((_, v)) => v.clone(),
+                None => Arc::new(self.view(r, clip.camera)?),
+            };
+            views.push(view);
+        }
+        self.last_views =
+            clip.rows.iter().map(|&r| (r, clip.camera)).zip(views.iter().cloned()).collect();
         for (i, q) in queries.iter().enumerate() {
             let v0 = &views[q.t];
             let (px, py) = (
