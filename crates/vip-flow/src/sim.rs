@@ -86,14 +86,13 @@ impl SimTracker {
                     .ok_or_else(|| FlowError::Usage(format!("'{c}' is not a simulator camera")))
             })
             .collect::<Result<Vec<_>>>()?;
-        let offscreen = (width.max(640), height.max(480));
         let (mut env, scenes) = if is_pretrain_mix(&ds) {
             let seeds = episode_seeds(&ds)?;
-            let env = TabletopEnv::with_offscreen(TaskKind::PretrainMix, offscreen)?;
+            let env = TabletopEnv::for_images(TaskKind::PretrainMix, width, height)?;
             (env, Scenes::Mix { seeds, loaded: None })
         } else {
             // Five cubes always; cubes a task does not use are parked out of sight.
-            let env = TabletopEnv::with_offscreen(TaskKind::TransportBox, offscreen)?;
+            let env = TabletopEnv::for_images(TaskKind::TransportBox, width, height)?;
             check_fixed_cameras(&ds, &env)?;
             (env, Scenes::Fixed)
         };
