@@ -8,6 +8,7 @@
 # here does not look at the episodes that `vip experiment` reports:
 #   A  today's cpu spec: cameras front,left at 56x42, instruction crop 28x28, 4,000 steps;
 #   B  sees more: cameras front,hand at 84x56, instruction crop 42x42, 6,000 steps.
+# Each checkpoint is evaluated with the rule and with its own stage head.
 # Every stage resumes or is skipped when its output exists. Prints each evaluation's
 # "episodes by final staged reward" line (1: A in the container, 2: B in too, 3: B on A).
 set -euo pipefail
@@ -31,10 +32,14 @@ train() { # name, extra flags...
 train A --cameras front,left --image-size 56x42 --instruction-size 28x28 --steps 4000
 train B --cameras front,hand --image-size 84x56 --instruction-size 42x42 --steps 6000
 
+# Each checkpoint with the rule and with its own stage head (the previous default).
 for run in A B; do
-    eval_dir="$out/evals/$run"
-    [ -f "$eval_dir/eval.json" ] ||
-        "$vip" eval --checkpoint "$out/runs/$run" --task stack_boxes --episodes 40 --seed 200000 \
-            --out "$eval_dir"
-    echo "$run: $(grep -h 'Episodes by final staged reward' "$eval_dir/eval.md")"
+    for source in rule head; do
+        eval_dir="$out/evals/$run"
+        [ "$source" = rule ] || eval_dir="$eval_dir-$source"
+        [ -f "$eval_dir/eval.json" ] ||
+            "$vip" eval --checkpoint "$out/runs/$run" --task stack_boxes --episodes 40 --seed 200000 \
+                --stage-source "$source" --out "$eval_dir"
+        echo "$run, $source: $(grep -h 'Episodes by final staged reward' "$eval_dir/eval.md")"
+    done
 done
