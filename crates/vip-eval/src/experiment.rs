@@ -3,13 +3,15 @@
 //! laptop-class CPU; `paper`: the paper's sizes, for a GPU). [`run_experiment`] runs every stage
 //! as a `vip` subcommand (so `commands.sh` in the output folder replays it), skips what is already
 //! done (re-running resumes), and writes `report.md` with our numbers beside the paper's and
-//! PNG bar charts.
+//! PNG bar charts. Each arm trains one run per training seed (`seeds` in the size preset); the
+//! report pools an arm's seeds and gives VIP − scratch with a 95 % interval
+//! ([`Difference`]).
 
 mod report;
 mod run;
 mod spec;
 
-pub use report::{write_report, CellResult};
+pub use report::{differences, write_report, CellResult, Difference};
 pub use run::run_experiment;
 pub use spec::{ExperimentSpec, SizePreset};
 

@@ -2,8 +2,10 @@
 //!
 //! - [`eval`]: seeded episodes in parallel simulators, batched policy calls, success with a
 //!   Wilson interval, speed, perturbations, videos.
-//! - [`experiment`]: grids that mirror the paper's tables, resumable, with `report.md` and charts.
-//! - [`stats`]: Wilson intervals (quantiles are `vip_core::stats`).
+//! - [`experiment`]: grids that mirror the paper's tables, several training seeds per arm,
+//!   resumable, with `report.md` (VIP − scratch with its interval) and charts.
+//! - [`stats`]: Wilson intervals, and Newcombe's interval of a difference of two success rates
+//!   (quantiles are `vip_core::stats`).
 //! - [`plot`]: PNG line charts (training curves, log y for losses), grouped bar charts with
 //!   error whiskers (success rates per task), and the curves of a run's `metrics.jsonl`.
 

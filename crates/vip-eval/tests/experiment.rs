@@ -1,9 +1,11 @@
-//! The shipped experiment specs parse and name presets for every policy and size; a report is
-//! written with our numbers beside the paper's and a chart.
+//! The shipped experiment specs parse and name presets for every policy and size; training
+//! seeds parse (one seed when absent); a report is written with our numbers beside the paper's,
+//! VIP − scratch with its interval, and a chart.
 
 use std::path::PathBuf;
 
 use vip_eval::experiment::{paper_success, write_report, CellResult, ExperimentSpec};
+use vip_eval::stats::{newcombe_interval, wilson_interval};
 
 fn specs() -> Vec<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
@@ -46,9 +48,7 @@ fn shipped_specs_parse_and_are_complete() {
     }
 }
 
-#[test]
-fn the_paper_size_defaults_to_the_registrys_paper_presets() {
-    let size = r#"presets = { act = "act-tiny" }
+const SIZE: &str = r#"presets = { act = "act-tiny" }
 image_size = "64x48"
 finetune_episodes = 1
 pretrain_episodes = 1
@@ -60,16 +60,25 @@ batch_size = 1
 lr = 1e-4
 eval_episodes = 1
 "#;
-    let head = r#"name = "x"
+
+const HEAD: &str = r#"name = "x"
 title = "t"
 policies = ["virt", "act"]
 pretrain = [true]
 tasks = ["move_box"]
 "#;
+
+/// Writes `text` as a spec file and reads it.
+fn spec_from(text: &str) -> vip_eval::Result<ExperimentSpec> {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("x.toml");
-    std::fs::write(&p, format!("{head}[sizes.paper]\n{size}[sizes.cpu]\n{size}")).unwrap();
-    let spec = ExperimentSpec::from_file(&p).unwrap();
+    std::fs::write(&p, text).unwrap();
+    ExperimentSpec::from_file(&p)
+}
+
+#[test]
+fn the_paper_size_defaults_to_the_registrys_paper_presets() {
+    let spec = spec_from(&format!("{HEAD}[sizes.paper]\n{SIZE}[sizes.cpu]\n{SIZE}")).unwrap();
     let (paper, cpu) = (&spec.sizes["paper"], &spec.sizes["cpu"]);
     assert_eq!(paper.preset_for("paper", "virt").unwrap(), "virt-s14");
     assert_eq!(paper.preset_for("paper", "act").unwrap(), "act-tiny", "the spec's own wins");
@@ -88,32 +97,93 @@ fn bad_specs_are_refused_with_the_file_named() {
 }
 
 #[test]
+fn training_seeds_parse_one_seed_when_absent() {
+    let old = spec_from(&format!("{HEAD}[sizes.cpu]\n{SIZE}")).unwrap();
+    assert_eq!(old.sizes["cpu"].seeds, [0], "a spec from before training seeds trains one");
+    let spec = spec_from(&format!("{HEAD}[sizes.cpu]\nseeds = [0, 1, 2]\n{SIZE}")).unwrap();
+    let cpu = &spec.sizes["cpu"];
+    assert_eq!(cpu.seeds, [0, 1, 2]);
+    // Seed 0 keeps `vip eval`'s default scenes; each other seed gets its own, after them.
+    let first: Vec<_> = cpu.seeds.iter().map(|&s| cpu.eval_seed(s).unwrap()).collect();
+    assert_eq!(first, [100_000, 100_001, 100_002]);
+    for (bad, says) in [
+        ("seeds = []", "seeds"),
+        ("seeds = [1, 1]", "seeds"),
+        ("seeds = [1000000]", "pre-training"),
+        ("train_args = [\"--seed\", \"3\"]", "--seed"),
+        ("eval_args = [\"--episodes=5\"]", "--episodes"),
+    ] {
+        let e = spec_from(&format!("{HEAD}[sizes.cpu]\n{bad}\n{SIZE}")).unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("`cpu`") && e.contains(says), "{bad}: {e}");
+    }
+}
+
+fn cell(pretrained: bool, task: &str, training_seed: u64, successes: usize) -> CellResult {
+    CellResult {
+        policy: "virt".into(),
+        pretrained,
+        task: task.into(),
+        instruction: "crop".into(),
+        perturbation: "none".into(),
+        training_seed,
+        eval_seed: 100_000 + 50 * training_seed,
+        successes,
+        episodes: 50,
+        success_rate: successes as f64 / 50.0,
+        ci95: wilson_interval(successes, 50),
+        inference_hz: 100.0,
+        paper: paper_success("virt", pretrained, task),
+    }
+}
+
+#[test]
 fn report_puts_our_numbers_beside_the_papers() {
     let spec =
         ExperimentSpec::from_file(&specs().into_iter().find(|p| p.ends_with("main.toml")).unwrap())
             .unwrap();
-    let cell = |pt: bool, task: &str, rate: f64| CellResult {
-        policy: "virt".into(),
-        pretrained: pt,
-        task: task.into(),
-        instruction: "crop".into(),
-        perturbation: "none".into(),
-        success_rate: rate,
-        ci95: vip_eval::stats::wilson_interval((rate * 50.0) as usize, 50),
-        episodes: 50,
-        inference_hz: 100.0,
-        paper: paper_success("virt", pt, task),
-    };
     let results = vec![
-        cell(true, "move_box", 0.3),
-        cell(false, "move_box", 0.1),
-        cell(true, "stack_boxes", 0.0),
+        cell(true, "move_box", 0, 15),
+        cell(true, "move_box", 1, 16),
+        cell(false, "move_box", 0, 5),
+        cell(false, "move_box", 1, 9),
+        cell(true, "stack_boxes", 0, 0),
     ];
     let dir = tempfile::tempdir().unwrap();
     write_report(dir.path(), &spec, "cpu", &results).unwrap();
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
-    assert!(md.contains("| virt | VIP | move_box | crop | none | 0.30 |"), "{md}");
-    assert!(md.contains("| 0.92 |") && md.contains("| 0.87 |") && md.contains("| 0.68 |"), "{md}");
+    // An arm pooled over its training seeds, each seed's rate beside it.
+    assert!(md.contains("| virt | VIP | move_box | crop | none | 0.31 | "), "{md}");
+    assert!(md.contains("| 31/100 | 0: 0.30, 1: 0.32 | 0.92 |"), "{md}");
+    assert!(md.contains("| 14/100 | 0: 0.10, 1: 0.18 | 0.87 |"), "{md}");
+    assert!(md.contains("| 0/50 | 0: 0.00 | 0.68 |"), "{md}");
+    let (lo, hi) = newcombe_interval(31, 100, 14, 100);
+    let row = format!("| virt | move_box | crop | none | 31/100 | 14/100 | +0.17 | {lo:+.2} to {hi:+.2} | +0.05 | yes, above |");
+    assert!(md.contains("## VIP − scratch") && md.contains(&row), "{row}\n{md}");
+    assert!(!md.contains("| virt | stack_boxes | crop |"), "no scratch arm, no difference: {md}");
     assert!(dir.path().join("success_crop_none.png").exists());
     assert_eq!(paper_success("act", false, "move_box"), None);
+
+    // results.json: every (cell, training seed) with its counts, and the differences apart.
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("results.json")).unwrap()).unwrap();
+    let cells = json["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 5);
+    assert_eq!(cells[1]["training_seed"], 1);
+    assert_eq!(cells[1]["successes"], 16);
+    assert_eq!(cells[1]["episodes"], 50);
+    assert_eq!(cells[1]["eval_seed"], 100_050);
+    assert_eq!(cells[1]["paper"], 0.92);
+    let diffs = json["differences"].as_array().unwrap();
+    assert_eq!(diffs.len(), 1, "{diffs:?}");
+    let d = &diffs[0];
+    assert_eq!((d["task"].as_str(), d["instruction"].as_str()), (Some("move_box"), Some("crop")));
+    assert_eq!((d["vip_successes"].as_u64(), d["vip_episodes"].as_u64()), (Some(31), Some(100)));
+    assert_eq!(
+        (d["scratch_successes"].as_u64(), d["scratch_episodes"].as_u64()),
+        (Some(14), Some(100))
+    );
+    assert!((d["difference"].as_f64().unwrap() - 0.17).abs() < 1e-12);
+    assert_eq!(d["ci95"][0].as_f64().unwrap(), lo);
+    assert_eq!(d["ci95"][1].as_f64().unwrap(), hi);
+    assert_eq!(d["paper"], 0.05, "the paper's 0.92 − 0.87 to its two decimals");
 }

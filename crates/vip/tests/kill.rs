@@ -310,7 +310,8 @@ fn a_killed_experiment_finishes_with_the_uninterrupted_results() {
     let cells = |out: &Path| -> Vec<(String, f64, u64)> {
         let v: serde_json::Value =
             serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
-        v.as_array()
+        v["cells"]
+            .as_array()
             .unwrap()
             .iter()
             .map(|c| {

@@ -8,15 +8,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use super::report::{write_report, CellResult};
+use super::spec::PRETRAIN_DATA_SEED;
 use super::{paper_success, ExperimentSpec, SizePreset};
 use crate::error::{EvalError, Result};
 
 impl SizePreset {
     /// The flags `vip pretrain` and `vip finetune` share at this size: steps, batch, learning
-    /// rate, workers, the run folder, then the spec's extra training arguments.
-    fn training_flags(&self, steps: usize, workers: &str, run: &Path) -> Vec<String> {
+    /// rate, seed, workers, the run folder, then the spec's extra training arguments.
+    fn training_flags(&self, steps: usize, seed: u64, workers: &str, run: &Path) -> Vec<String> {
         let mut args = vec![s("--steps"), s(steps), s("--batch-size"), s(self.batch_size)];
-        args.extend([s("--lr"), s(self.lr), s("--workers"), s(workers)]);
+        args.extend([s("--lr"), s(self.lr), s("--seed"), s(seed), s("--workers"), s(workers)]);
         args.extend([s("--out"), s(run.display())]);
         args.extend(self.train_args.iter().cloned());
         args
@@ -131,10 +132,10 @@ pub fn run_experiment(
         }
         Ok(dir)
     };
-    let mut pretrained_runs: BTreeMap<String, PathBuf> = BTreeMap::new();
+    let mut pretrained_runs: BTreeMap<(&str, u64), PathBuf> = BTreeMap::new();
     if spec.pretrain.contains(&true) {
         // Pre-training corpus: its own seeds, far from the fine-tuning ones.
-        let ds = collect(&mut r, &z.pretrain_task, z.pretrain_episodes, 500_000)?;
+        let ds = collect(&mut r, &z.pretrain_task, z.pretrain_episodes, PRETRAIN_DATA_SEED)?;
         // `vip flows` writes this marker last, once every episode has its flows (it skips the
         // episodes done before it was interrupted).
         if !ds.join("flows/complete.json").is_file() {
@@ -148,86 +149,126 @@ pub fn run_experiment(
         }
         for policy in &spec.policies {
             let preset = z.preset_for(size, policy)?;
-            let run = out.join("runs").join(format!("pretrain-{policy}"));
-            let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
-            args.extend([s("--preset"), preset]);
-            args.extend(z.training_flags(z.pretrain_steps, &w, &run));
-            train(&mut r, &run, z.pretrain_steps, args)?;
-            pretrained_runs.insert(policy.clone(), run);
+            for &seed in &z.seeds {
+                let run = out.join("runs").join(seeded(format!("pretrain-{policy}"), seed));
+                let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
+                args.extend([s("--preset"), preset.clone()]);
+                args.extend(z.training_flags(z.pretrain_steps, seed, &w, &run));
+                train(&mut r, &run, z.pretrain_steps, args)?;
+                pretrained_runs.insert((policy.as_str(), seed), run);
+            }
         }
     }
+    // Both arms of every policy, and every (instruction, perturbation) of a fine-tuned run.
+    let arms: Vec<(&str, bool)> = spec
+        .policies
+        .iter()
+        .flat_map(|p| spec.pretrain.iter().map(move |&pt| (&**p, pt)))
+        .collect();
+    let conditions: Vec<(&str, &str)> = spec
+        .instructions
+        .iter()
+        .flat_map(|i| spec.perturbations.iter().map(move |p| (&**i, &**p)))
+        .collect();
     let mut results = Vec::new();
     for task in &spec.tasks {
         let ds = collect(&mut r, task, z.finetune_episodes, 0)?;
-        for policy in &spec.policies {
-            for &pt in &spec.pretrain {
-                let tag = format!("{policy}-{}-{task}", if pt { "vip" } else { "scratch" });
+        for &(policy, pt) in &arms {
+            for &seed in &z.seeds {
+                let arm = if pt { "vip" } else { "scratch" };
+                let tag = seeded(format!("{policy}-{arm}-{task}"), seed);
                 let run = out.join("runs").join(&tag);
                 let mut args = vec![s("finetune"), s("--dataset"), s(ds.display())];
                 if pt {
-                    args.extend([s("--from"), s(pretrained_runs[policy].display())]);
+                    args.extend([s("--from"), s(pretrained_runs[&(policy, seed)].display())]);
                 } else {
-                    args.extend([s("--from-scratch"), s("--preset"), z.preset_for(size, policy)?]);
+                    let preset = z.preset_for(size, policy)?;
+                    args.extend([s("--from-scratch"), s("--preset"), preset]);
                 }
-                args.extend(z.training_flags(z.finetune_steps, &w, &run));
+                args.extend(z.training_flags(z.finetune_steps, seed, &w, &run));
                 train(&mut r, &run, z.finetune_steps, args)?;
                 let _ = r.run(&[s("plot"), s(run.display())]);
-                for instruction in &spec.instructions {
-                    for perturbation in &spec.perturbations {
-                        let dir =
-                            out.join("evals").join(format!("{tag}-{instruction}-{perturbation}"));
-                        if !dir.join("eval.json").exists() {
-                            let mut args = vec![
-                                s("eval"),
-                                s("--checkpoint"),
-                                s(run.display()),
-                                s("--task"),
-                                s(task),
-                                s("--episodes"),
-                                s(z.eval_episodes),
-                            ];
-                            args.extend([
-                                s("--instruction"),
-                                instruction.clone(),
-                                s("--perturb"),
-                                perturbation.clone(),
-                                s("--workers"),
-                                w.clone(),
-                            ]);
-                            args.extend([
-                                s("--video-every"),
-                                s(z.eval_episodes.max(1)),
-                                s("--out"),
-                                s(dir.display()),
-                                s("--json"),
-                            ]);
-                            args.extend(z.eval_args.iter().cloned());
-                            r.run(&args)?;
-                        }
-                        let v: serde_json::Value = serde_json::from_slice(
-                            &fs::read(dir.join("eval.json")).map_err(|e| EvalError::io(&dir, e))?,
-                        )
-                        .map_err(|e| EvalError::Usage(format!("{}: {e}", dir.display())))?;
-                        let ci = &v["success_ci95"];
-                        results.push(CellResult {
-                            policy: policy.clone(),
-                            pretrained: pt,
-                            task: task.clone(),
-                            instruction: instruction.clone(),
-                            perturbation: perturbation.clone(),
-                            success_rate: v["success_rate"].as_f64().unwrap_or(f64::NAN),
-                            ci95: (ci[0].as_f64().unwrap_or(0.0), ci[1].as_f64().unwrap_or(1.0)),
-                            episodes: v["episodes"].as_u64().unwrap_or(0) as usize,
-                            inference_hz: v["inference_hz"].as_f64().unwrap_or(f64::NAN),
-                            paper: (instruction == "crop" && perturbation == "none")
-                                .then(|| paper_success(policy, pt, task))
-                                .flatten(),
-                        });
-                    }
+                for &(instruction, perturbation) in &conditions {
+                    let cell =
+                        Cell { policy, pretrained: pt, task, instruction, perturbation, seed };
+                    let dir = out.join("evals").join(format!("{tag}-{instruction}-{perturbation}"));
+                    results.push(evaluate(&mut r, z, &cell, &run, &dir, &w)?);
                 }
             }
         }
     }
     write_report(out, spec, size, &results)?;
     Ok(results)
+}
+
+/// The name of a run or evaluation folder of training seed `seed`: `name` itself for seed 0
+/// (the folders of an experiment from before training seeds keep resuming), else
+/// `name-seed<seed>`.
+fn seeded(name: String, seed: u64) -> String {
+    if seed == 0 {
+        name
+    } else {
+        format!("{name}-seed{seed}")
+    }
+}
+
+/// Which cell of the grid.
+struct Cell<'a> {
+    policy: &'a str,
+    pretrained: bool,
+    task: &'a str,
+    instruction: &'a str,
+    perturbation: &'a str,
+    seed: u64,
+}
+
+/// Evaluates the run `run` into `dir` unless `dir/eval.json` already holds this cell's
+/// episodes (the same count and first seed: a spec whose `eval_episodes` changed evaluates
+/// again), and reads the result.
+fn evaluate(
+    r: &mut Runner,
+    z: &SizePreset,
+    c: &Cell,
+    run: &Path,
+    dir: &Path,
+    workers: &str,
+) -> Result<CellResult> {
+    let eval_seed = z.eval_seed(c.seed).expect("checked by ExperimentSpec::from_file");
+    let read = || -> Result<serde_json::Value> {
+        let bytes = fs::read(dir.join("eval.json")).map_err(|e| EvalError::io(dir, e))?;
+        serde_json::from_slice(&bytes)
+            .map_err(|e| EvalError::Usage(format!("{}: {e}", dir.display())))
+    };
+    let done = |v: &serde_json::Value| {
+        v["episodes"].as_u64() == Some(z.eval_episodes as u64)
+            && v["seed"].as_u64() == Some(eval_seed)
+    };
+    if !dir.join("eval.json").exists() || !done(&read()?) {
+        let mut args = vec![s("eval"), s("--checkpoint"), s(run.display()), s("--task"), s(c.task)];
+        args.extend([s("--episodes"), s(z.eval_episodes), s("--seed"), s(eval_seed)]);
+        args.extend([s("--instruction"), s(c.instruction), s("--perturb"), s(c.perturbation)]);
+        args.extend([s("--workers"), s(workers), s("--video-every"), s(z.eval_episodes.max(1))]);
+        args.extend([s("--out"), s(dir.display()), s("--json")]);
+        args.extend(z.eval_args.iter().cloned());
+        r.run(&args)?;
+    }
+    let v = read()?;
+    let ci = &v["success_ci95"];
+    Ok(CellResult {
+        policy: s(c.policy),
+        pretrained: c.pretrained,
+        task: s(c.task),
+        instruction: s(c.instruction),
+        perturbation: s(c.perturbation),
+        training_seed: c.seed,
+        eval_seed,
+        successes: v["successes"].as_u64().unwrap_or(0) as usize,
+        episodes: v["episodes"].as_u64().unwrap_or(0) as usize,
+        success_rate: v["success_rate"].as_f64().unwrap_or(f64::NAN),
+        ci95: (ci[0].as_f64().unwrap_or(0.0), ci[1].as_f64().unwrap_or(1.0)),
+        inference_hz: v["inference_hz"].as_f64().unwrap_or(f64::NAN),
+        paper: (c.instruction == "crop" && c.perturbation == "none")
+            .then(|| paper_success(c.policy, c.pretrained, c.task))
+            .flatten(),
+    })
 }

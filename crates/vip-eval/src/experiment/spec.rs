@@ -34,12 +34,18 @@ pub struct SizePreset {
     pub batch_size: usize,
     /// Peak learning rate of both stages.
     pub lr: f64,
-    /// Evaluation episodes per cell.
+    /// Training seeds (`--seed` of `vip pretrain` and `vip finetune`): each arm trains one
+    /// pre-training run and one fine-tuning run per seed. Default `[0]`.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per cell, and so per training seed: an arm gets
+    /// `seeds.len() × eval_episodes` episodes per task.
     pub eval_episodes: usize,
-    /// Extra arguments for `vip pretrain` and `vip finetune` (e.g. `["--chunk", "16"]`).
+    /// Extra arguments for `vip pretrain` and `vip finetune` (e.g. `["--chunk", "16"]`; not
+    /// `--seed`: that is `seeds`).
     #[serde(default)]
     pub train_args: Vec<String>,
-    /// Extra arguments for `vip eval`.
+    /// Extra arguments for `vip eval` (not `--seed` or `--episodes`: the grid sets them).
     #[serde(default)]
     pub eval_args: Vec<String>,
 }
@@ -74,6 +80,13 @@ fn default_instructions() -> Vec<String> {
 fn default_perturbations() -> Vec<String> {
     vec!["none".into()]
 }
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+/// First seed of the pre-training corpus (`vip collect --seed`): the evaluation seeds stay
+/// below it.
+pub(super) const PRETRAIN_DATA_SEED: u64 = 500_000;
 
 impl ExperimentSpec {
     /// Reads a spec file.
@@ -87,11 +100,62 @@ impl ExperimentSpec {
                 path.display()
             )));
         }
+        for (name, size) in &spec.sizes {
+            size.check()
+                .map_err(|e| EvalError::Usage(format!("{}: size `{name}`: {e}", path.display())))?;
+        }
         Ok(spec)
     }
 }
 
 impl SizePreset {
+    /// What the types cannot say: seeds given once each, evaluation seeds clear of the
+    /// pre-training corpus, and no flag the grid sets itself among the extra arguments.
+    fn check(&self) -> std::result::Result<(), String> {
+        let mut seeds = self.seeds.clone();
+        seeds.sort_unstable();
+        seeds.dedup();
+        if seeds.is_empty() || seeds.len() != self.seeds.len() {
+            return Err(format!(
+                "`seeds` must list distinct seeds, at least one: {:?}",
+                self.seeds
+            ));
+        }
+        // Seeds are sorted: the last one's evaluation ends highest.
+        let end = seeds.last().and_then(|s| s.checked_add(1)).and_then(|s| self.eval_seed(s));
+        if end.is_none_or(|end| end > PRETRAIN_DATA_SEED) {
+            return Err(format!(
+                "the evaluation seeds of `seeds` {seeds:?} reach those of the pre-training corpus ({PRETRAIN_DATA_SEED})"
+            ));
+        }
+        let set = |args: &[String], flags: &[&str]| {
+            args.iter().find(|a| flags.iter().any(|f| a.split('=').next() == Some(*f))).cloned()
+        };
+        if let Some(flag) = set(&self.train_args, &["--seed"]) {
+            return Err(format!(
+                "`train_args` must not set {flag}: the training seeds are `seeds`"
+            ));
+        }
+        if let Some(flag) = set(&self.eval_args, &["--seed", "--episodes"]) {
+            return Err(format!(
+                "`eval_args` must not set {flag}: the grid sets it from `seeds` and `eval_episodes`"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Seed of the first evaluation episode of the runs trained with `seed`: training seed
+    /// `k` is evaluated on seeds `100000 + k·E` to `100000 + (k+1)·E − 1` (`E =
+    /// eval_episodes`), the same for both arms, so VIP and scratch meet the same scenes (a
+    /// paired design) and seed 0 keeps `vip eval`'s default seeds. The training seeds get
+    /// different scenes, not the same ones again: the pooled interval of an arm
+    /// ([`crate::stats::newcombe_interval`]) counts `seeds × E` episodes as independent
+    /// trials, and `seeds × E` distinct scenes are closer to that than `E` scenes seen
+    /// `seeds` times. `None` on overflow.
+    pub fn eval_seed(&self, seed: u64) -> Option<u64> {
+        seed.checked_mul(self.eval_episodes as u64)?.checked_add(crate::eval::DEFAULT_EVAL_SEED)
+    }
+
     /// The policy preset of `policy` at this size, named `size` in its spec: the spec's own,
     /// or for the `paper` size the registry's paper-size preset of that kind.
     pub fn preset_for(&self, size: &str, policy: &str) -> Result<String> {

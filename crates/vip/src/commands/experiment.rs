@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use vip_eval::experiment::{run_experiment, ExperimentSpec};
+use vip_eval::experiment::{differences, run_experiment, ExperimentSpec};
 
 /// Arguments of `vip experiment`.
 #[derive(Args, Debug)]
@@ -32,11 +32,29 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
     for c in &results {
         let [policy, pretraining, task, instruction, perturbation] = c.cell(["VIP", "scratch"]);
         println!(
-            "{policy:<10} {pretraining:<8} {task:<14} {instruction:<7} {perturbation:<11} success {:.2} [{:.2}, {:.2}]{}",
+            "{policy:<10} {pretraining:<8} {task:<14} {instruction:<7} {perturbation:<11} seed {:<3} success {:.2} [{:.2}, {:.2}]{}",
+            c.training_seed,
             c.success_rate,
             c.ci95.0,
             c.ci95.1,
             c.paper.map_or(String::new(), |p| format!("  (paper {p:.2})"))
+        );
+    }
+    for d in differences(&results) {
+        println!(
+            "{:<10} VIP − scratch {:<14} {:<7} {:<11} {:+.2} [{:+.2}, {:+.2}] ({}/{} vs {}/{}){}",
+            d.policy,
+            d.task,
+            d.instruction,
+            d.perturbation,
+            d.difference,
+            d.ci95.0,
+            d.ci95.1,
+            d.vip_successes,
+            d.vip_episodes,
+            d.scratch_successes,
+            d.scratch_episodes,
+            d.paper.map_or(String::new(), |p| format!("  (paper {p:+.2})"))
         );
     }
     println!("report: {}", a.out.join("report.md").display());
