@@ -45,6 +45,14 @@ fn shipped_specs_parse_and_are_complete() {
         for t in &spec.tasks {
             t.parse::<vip_sim::task::TaskKind>().unwrap();
         }
+        // A spec that compares pre-training on and off can see a difference at the cpu size:
+        // at least three training seeds and 200 episodes per arm and task.
+        if spec.pretrain.contains(&true) && spec.pretrain.contains(&false) {
+            let cpu = &spec.sizes["cpu"];
+            assert!(cpu.seeds.len() >= 3, "{}: seeds {:?}", path.display(), cpu.seeds);
+            let per_arm = cpu.seeds.len() * cpu.eval_episodes;
+            assert!(per_arm >= 200, "{}: {per_arm} episodes per arm", path.display());
+        }
     }
 }
 
