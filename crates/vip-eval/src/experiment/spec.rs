@@ -1,0 +1,172 @@
+//! The spec file: [`ExperimentSpec`] and its size presets.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{EvalError, Result};
+
+/// Sizes of one preset of a spec.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SizePreset {
+    /// Policy preset per policy kind (e.g. `virt = "virt-tiny"`); a kind the `paper` size
+    /// leaves out gets its paper-size preset (`vip_nn::policies::paper_preset`).
+    #[serde(default)]
+    pub presets: BTreeMap<String, String>,
+    /// Camera image size of the collected datasets, WIDTHxHEIGHT.
+    pub image_size: String,
+    /// Fine-tuning episodes collected per task.
+    pub finetune_episodes: usize,
+    /// Pre-training episodes collected.
+    pub pretrain_episodes: usize,
+    /// Simulator scenario of the pre-training corpus.
+    pub pretrain_task: String,
+    /// Point tracker for the pre-training flows (`sim`, `klt`, `onnx:PATH`).
+    pub flow_tracker: String,
+    /// Pre-training steps.
+    pub pretrain_steps: usize,
+    /// Fine-tuning steps.
+    pub finetune_steps: usize,
+    /// Batch size of both stages.
+    pub batch_size: usize,
+    /// Peak learning rate of both stages.
+    pub lr: f64,
+    /// Training seeds (`--seed` of `vip pretrain` and `vip finetune`): each arm trains one
+    /// pre-training run and one fine-tuning run per seed. Default `[0]`.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per cell, and so per training seed: an arm gets
+    /// `seeds.len() × eval_episodes` episodes per task.
+    pub eval_episodes: usize,
+    /// Extra arguments for `vip pretrain` and `vip finetune` (e.g. `["--chunk", "16"]`; not
+    /// `--seed`: that is `seeds`).
+    #[serde(default)]
+    pub train_args: Vec<String>,
+    /// Extra arguments for `vip eval` (not `--seed` or `--episodes`: the grid sets them).
+    #[serde(default)]
+    pub eval_args: Vec<String>,
+}
+
+/// An experiment spec (`experiments/<name>.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    /// Short name.
+    pub name: String,
+    /// Title of the report (which paper table it mirrors).
+    pub title: String,
+    /// Policy kinds (`virt`, `act`, `diffusion`, `convmlp`).
+    pub policies: Vec<String>,
+    /// Pre-training on and/or off.
+    pub pretrain: Vec<bool>,
+    /// Tasks.
+    pub tasks: Vec<String>,
+    /// Inference instructions (`crop`, `future`, `none`).
+    #[serde(default = "default_instructions")]
+    pub instructions: Vec<String>,
+    /// Perturbations (`none`, `brightness`, `noise`, `blur`).
+    #[serde(default = "default_perturbations")]
+    pub perturbations: Vec<String>,
+    /// Size presets by name (`cpu`, `paper`).
+    pub sizes: BTreeMap<String, SizePreset>,
+}
+
+fn default_instructions() -> Vec<String> {
+    vec!["crop".into()]
+}
+fn default_perturbations() -> Vec<String> {
+    vec!["none".into()]
+}
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+/// First seed of the pre-training corpus (`vip collect --seed`): the evaluation seeds stay
+/// below it.
+pub(super) const PRETRAIN_DATA_SEED: u64 = 500_000;
+
+impl ExperimentSpec {
+    /// Reads a spec file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+        let spec: Self = toml::from_str(&text)
+            .map_err(|e| EvalError::Usage(format!("{}: {e}", path.display())))?;
+        if spec.policies.is_empty() || spec.tasks.is_empty() || spec.pretrain.is_empty() {
+            return Err(EvalError::Usage(format!(
+                "{}: policies, tasks and pretrain must not be empty",
+                path.display()
+            )));
+        }
+        for (name, size) in &spec.sizes {
+            size.check()
+                .map_err(|e| EvalError::Usage(format!("{}: size `{name}`: {e}", path.display())))?;
+        }
+        Ok(spec)
+    }
+}
+
+impl SizePreset {
+    /// What the types cannot say: seeds given once each, evaluation seeds clear of the
+    /// pre-training corpus, and no flag the grid sets itself among the extra arguments.
+    fn check(&self) -> std::result::Result<(), String> {
+        let mut seeds = self.seeds.clone();
+        seeds.sort_unstable();
+        seeds.dedup();
+        if seeds.is_empty() || seeds.len() != self.seeds.len() {
+            return Err(format!(
+                "`seeds` must list distinct seeds, at least one: {:?}",
+                self.seeds
+            ));
+        }
+        // Seeds are sorted: the last one's evaluation ends highest.
+        let end = seeds.last().and_then(|s| s.checked_add(1)).and_then(|s| self.eval_seed(s));
+        if end.is_none_or(|end| end > PRETRAIN_DATA_SEED) {
+            return Err(format!(
+                "the evaluation seeds of `seeds` {seeds:?} reach those of the pre-training corpus ({PRETRAIN_DATA_SEED})"
+            ));
+        }
+        let set = |args: &[String], flags: &[&str]| {
+            args.iter().find(|a| flags.iter().any(|f| a.split('=').next() == Some(*f))).cloned()
+        };
+        if let Some(flag) = set(&self.train_args, &["--seed"]) {
+            return Err(format!(
+                "`train_args` must not set {flag}: the training seeds are `seeds`"
+            ));
+        }
+        if let Some(flag) = set(&self.eval_args, &["--seed", "--episodes"]) {
+            return Err(format!(
+                "`eval_args` must not set {flag}: the grid sets it from `seeds` and `eval_episodes`"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Seed of the first evaluation episode of the runs trained with `seed`: training seed
+    /// `k` is evaluated on seeds `100000 + k·E` to `100000 + (k+1)·E − 1` (`E =
+    /// eval_episodes`), the same for both arms, so VIP and scratch meet the same scenes (a
+    /// paired design) and seed 0 keeps `vip eval`'s default seeds. The training seeds get
+    /// different scenes, not the same ones again: the pooled interval of an arm
+    /// ([`crate::stats::newcombe_interval`]) counts `seeds × E` episodes as independent
+    /// trials, and `seeds × E` distinct scenes are closer to that than `E` scenes seen
+    /// `seeds` times. `None` on overflow.
+    pub fn eval_seed(&self, seed: u64) -> Option<u64> {
+        seed.checked_mul(self.eval_episodes as u64)?.checked_add(crate::eval::DEFAULT_EVAL_SEED)
+    }
+
+    /// The policy preset of `policy` at this size, named `size` in its spec: the spec's own,
+    /// or for the `paper` size the registry's paper-size preset of that kind.
+    pub fn preset_for(&self, size: &str, policy: &str) -> Result<String> {
+        if let Some(name) = self.presets.get(policy) {
+            return Ok(name.clone());
+        }
+        match vip_nn::policies::paper_preset(policy) {
+            Some(name) if size == "paper" => Ok(name.to_string()),
+            _ => Err(EvalError::Usage(format!(
+                "size `{size}` names no policy preset for `{policy}`"
+            ))),
+        }
+    }
+}
