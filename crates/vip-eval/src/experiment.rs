@@ -13,7 +13,7 @@ mod spec;
 
 pub use report::{differences, write_report, CellResult, Difference};
 pub use run::run_experiment;
-pub use spec::{ExperimentSpec, SizePreset};
+pub use spec::{ExperimentSpec, SizePreset, TaskSettings};
 
 /// The paper's success rate for (policy, pre-trained, task), docs/architecture.md, *Models* (100 trials each).
 pub fn paper_success(policy: &str, pretrained: bool, task: &str) -> Option<f64> {

@@ -126,6 +126,26 @@ fn training_seeds_parse_one_seed_when_absent() {
     }
 }
 
+#[test]
+fn a_task_can_have_its_own_episodes_steps_image_size_and_flags() {
+    let task = "[sizes.cpu.tasks.move_box]\nfinetune_episodes = 7\nimage_size = \"112x84\"\nfinetune_steps = 9\ntrain_args = [\"--image-size\", \"84x56\"]\n";
+    let size = format!("{SIZE}train_args = [\"--chunk\", \"4\", \"--image-size\", \"56x42\"]\n");
+    let spec = spec_from(&format!("{HEAD}[sizes.cpu]\n{size}{task}")).unwrap();
+    let cpu = &spec.sizes["cpu"];
+    assert_eq!(cpu.finetune_episodes_for("move_box"), 7);
+    assert_eq!(cpu.finetune_steps_for("move_box"), 9);
+    assert_eq!(cpu.image_size_for("move_box"), "112x84");
+    assert_eq!(cpu.finetune_args_for("move_box"), ["--chunk", "4", "--image-size", "84x56"]);
+    assert_eq!(
+        cpu.finetune_steps_for("stack_boxes"),
+        1,
+        "a task without settings keeps the size's"
+    );
+    let other = task.replace("move_box", "stack_boxes");
+    let e = spec_from(&format!("{HEAD}[sizes.cpu]\n{SIZE}{other}")).unwrap_err().to_string();
+    assert!(e.contains("x.toml") && e.contains("tasks.stack_boxes"), "{e}");
+}
+
 fn cell(pretrained: bool, task: &str, training_seed: u64, successes: usize) -> CellResult {
     CellResult {
         policy: "virt".into(),

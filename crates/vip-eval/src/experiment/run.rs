@@ -15,11 +15,18 @@ use crate::error::{EvalError, Result};
 impl SizePreset {
     /// The flags `vip pretrain` and `vip finetune` share at this size: steps, batch, learning
     /// rate, seed, workers, the run folder, then the spec's extra training arguments.
-    fn training_flags(&self, steps: usize, seed: u64, workers: &str, run: &Path) -> Vec<String> {
+    fn training_flags(
+        &self,
+        steps: usize,
+        seed: u64,
+        workers: &str,
+        run: &Path,
+        extra: Vec<String>,
+    ) -> Vec<String> {
         let mut args = vec![s("--steps"), s(steps), s("--batch-size"), s(self.batch_size)];
         args.extend([s("--lr"), s(self.lr), s("--seed"), s(seed), s("--workers"), s(workers)]);
         args.extend([s("--out"), s(run.display())]);
-        args.extend(self.train_args.iter().cloned());
+        args.extend(extra);
         args
     }
 }
@@ -111,25 +118,27 @@ pub fn run_experiment(
     let mut r = Runner { exe: exe.to_path_buf(), log };
     let data = out.join("data");
     let w = s(workers);
+    // `vip collect` on a finished dataset with the same settings has nothing to do, and refuses
+    // one collected with other settings (a changed spec), so it always runs.
     let collect = |r: &mut Runner, task: &str, episodes: usize, seed: u64| -> Result<PathBuf> {
         let dir = data.join(task);
-        if !dir.join("meta/info.json").exists() {
-            r.run(&[
-                s("collect"),
-                s("--task"),
-                s(task),
-                s("--episodes"),
-                s(episodes),
-                s("--seed"),
-                s(seed),
-                s("--image-size"),
-                z.image_size.clone(),
-                s("--workers"),
-                w.clone(),
-                s("--out"),
-                s(dir.display()),
-            ])?;
-        }
+        let size =
+            if task == z.pretrain_task { z.image_size.clone() } else { z.image_size_for(task) };
+        r.run(&[
+            s("collect"),
+            s("--task"),
+            s(task),
+            s("--episodes"),
+            s(episodes),
+            s("--seed"),
+            s(seed),
+            s("--image-size"),
+            size,
+            s("--workers"),
+            w.clone(),
+            s("--out"),
+            s(dir.display()),
+        ])?;
         Ok(dir)
     };
     let mut pretrained_runs: BTreeMap<(&str, u64), PathBuf> = BTreeMap::new();
@@ -153,7 +162,8 @@ pub fn run_experiment(
                 let run = out.join("runs").join(seeded(format!("pretrain-{policy}"), seed));
                 let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
                 args.extend([s("--preset"), preset.clone()]);
-                args.extend(z.training_flags(z.pretrain_steps, seed, &w, &run));
+                let extra = z.train_args.clone();
+                args.extend(z.training_flags(z.pretrain_steps, seed, &w, &run, extra));
                 train(&mut r, &run, z.pretrain_steps, args)?;
                 pretrained_runs.insert((policy.as_str(), seed), run);
             }
@@ -172,7 +182,8 @@ pub fn run_experiment(
         .collect();
     let mut results = Vec::new();
     for task in &spec.tasks {
-        let ds = collect(&mut r, task, z.finetune_episodes, 0)?;
+        let ds = collect(&mut r, task, z.finetune_episodes_for(task), 0)?;
+        let steps = z.finetune_steps_for(task);
         for &(policy, pt) in &arms {
             for &seed in &z.seeds {
                 let arm = if pt { "vip" } else { "scratch" };
@@ -185,8 +196,8 @@ pub fn run_experiment(
                     let preset = z.preset_for(size, policy)?;
                     args.extend([s("--from-scratch"), s("--preset"), preset]);
                 }
-                args.extend(z.training_flags(z.finetune_steps, seed, &w, &run));
-                train(&mut r, &run, z.finetune_steps, args)?;
+                args.extend(z.training_flags(steps, seed, &w, &run, z.finetune_args_for(task)));
+                train(&mut r, &run, steps, args)?;
                 let _ = r.run(&[s("plot"), s(run.display())]);
                 for &(instruction, perturbation) in &conditions {
                     let cell =

@@ -48,6 +48,26 @@ pub struct SizePreset {
     /// Extra arguments for `vip eval` (not `--seed` or `--episodes`: the grid sets them).
     #[serde(default)]
     pub eval_args: Vec<String>,
+    /// Settings of one task that differ from the size's (e.g. the paper's 50 / 100 / 100
+    /// fine-tuning episodes, or what the policy sees of a stacking task).
+    #[serde(default)]
+    pub tasks: BTreeMap<String, TaskSettings>,
+}
+
+/// What one task of a size does differently from the size's settings.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSettings {
+    /// Fine-tuning episodes collected for this task.
+    pub finetune_episodes: Option<usize>,
+    /// Camera image size of this task's dataset, WIDTHxHEIGHT.
+    pub image_size: Option<String>,
+    /// Fine-tuning steps of this task.
+    pub finetune_steps: Option<usize>,
+    /// Extra arguments of this task's `vip finetune`: a flag named here replaces the same flag
+    /// of the size's `train_args` (e.g. `["--cameras", "front,hand", "--image-size", "84x56"]`).
+    #[serde(default)]
+    pub train_args: Vec<String>,
 }
 
 /// An experiment spec (`experiments/<name>.toml`).
@@ -101,8 +121,15 @@ impl ExperimentSpec {
             )));
         }
         for (name, size) in &spec.sizes {
-            size.check()
-                .map_err(|e| EvalError::Usage(format!("{}: size `{name}`: {e}", path.display())))?;
+            let in_size =
+                |e: String| EvalError::Usage(format!("{}: size `{name}`: {e}", path.display()));
+            size.check().map_err(in_size)?;
+            if let Some(task) = size.tasks.keys().find(|t| !spec.tasks.contains(t)) {
+                return Err(in_size(format!(
+                    "`tasks.{task}` names a task the spec does not run ({:?})",
+                    spec.tasks
+                )));
+            }
         }
         Ok(spec)
     }
@@ -131,7 +158,10 @@ impl SizePreset {
         let set = |args: &[String], flags: &[&str]| {
             args.iter().find(|a| flags.iter().any(|f| a.split('=').next() == Some(*f))).cloned()
         };
-        if let Some(flag) = set(&self.train_args, &["--seed"]) {
+        let task_args = self.tasks.values().flat_map(|t| t.train_args.iter().cloned());
+        if let Some(flag) =
+            set(&self.train_args.iter().cloned().chain(task_args).collect::<Vec<_>>(), &["--seed"])
+        {
             return Err(format!(
                 "`train_args` must not set {flag}: the training seeds are `seeds`"
             ));
@@ -156,6 +186,31 @@ impl SizePreset {
         seed.checked_mul(self.eval_episodes as u64)?.checked_add(crate::eval::DEFAULT_EVAL_SEED)
     }
 
+    /// This task's own settings (all `None` / empty when the size has none for it).
+    pub fn task(&self, task: &str) -> TaskSettings {
+        self.tasks.get(task).cloned().unwrap_or_default()
+    }
+
+    /// Fine-tuning episodes collected for `task`.
+    pub fn finetune_episodes_for(&self, task: &str) -> usize {
+        self.task(task).finetune_episodes.unwrap_or(self.finetune_episodes)
+    }
+
+    /// Camera image size of `task`'s dataset.
+    pub fn image_size_for(&self, task: &str) -> String {
+        self.task(task).image_size.unwrap_or_else(|| self.image_size.clone())
+    }
+
+    /// Fine-tuning steps of `task`.
+    pub fn finetune_steps_for(&self, task: &str) -> usize {
+        self.task(task).finetune_steps.unwrap_or(self.finetune_steps)
+    }
+
+    /// The size's `train_args` with `task`'s own flags in place of the same flags.
+    pub fn finetune_args_for(&self, task: &str) -> Vec<String> {
+        replace_flags(&self.train_args, &self.task(task).train_args)
+    }
+
     /// The policy preset of `policy` at this size, named `size` in its spec: the spec's own,
     /// or for the `paper` size the registry's paper-size preset of that kind.
     pub fn preset_for(&self, size: &str, policy: &str) -> Result<String> {
@@ -168,5 +223,56 @@ impl SizePreset {
                 "size `{size}` names no policy preset for `{policy}`"
             ))),
         }
+    }
+}
+
+/// `base` with every flag that `over` names left out (with its values: the arguments up to the
+/// next `--flag`), then `over`.
+pub fn replace_flags(base: &[String], over: &[String]) -> Vec<String> {
+    let name = |a: &str| a.starts_with("--").then(|| a.split('=').next().unwrap_or(a).to_string());
+    let replaced: Vec<String> = over.iter().filter_map(|a| name(a)).collect();
+    let mut out = Vec::new();
+    let mut skipping = false;
+    for a in base {
+        if let Some(flag) = name(a) {
+            skipping = replaced.contains(&flag);
+        }
+        if !skipping {
+            out.push(a.clone());
+        }
+    }
+    out.extend(over.iter().cloned());
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_flags_replace_the_sizes_flags_of_the_same_name() {
+        let v = |a: &[&str]| a.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let base = v(&[
+            "--chunk",
+            "16",
+            "--image-size",
+            "56x42",
+            "--cameras=front,left",
+            "--relative-actions",
+        ]);
+        let over = v(&["--image-size", "84x56", "--cameras", "front,hand"]);
+        assert_eq!(
+            replace_flags(&base, &over),
+            v(&[
+                "--chunk",
+                "16",
+                "--relative-actions",
+                "--image-size",
+                "84x56",
+                "--cameras",
+                "front,hand"
+            ])
+        );
+        assert_eq!(replace_flags(&base, &[]), base);
     }
 }
