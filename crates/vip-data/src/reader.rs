@@ -142,16 +142,18 @@ pub fn load_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
     }
     let mut out = Vec::new();
     for path in files {
-        let (cols, _) = read_columns(&path)?;
+        // `tasks` is a list column: read_columns reports it among the columns it skips.
+        let (cols, skipped) = read_columns(&path)?;
         let ep = col_i64(&cols, "episode_index", &path)?;
         let length = col_i64(&cols, "length", &path)?;
         let dchunk = col_i64(&cols, "data/chunk_index", &path)?;
         let dfile = col_i64(&cols, "data/file_index", &path)?;
         let from = col_i64(&cols, "dataset_from_index", &path)?;
         let to = col_i64(&cols, "dataset_to_index", &path)?;
-        let tasks: Vec<Vec<String>> = match cols.iter().find(|(n, _)| n == "tasks") {
-            Some(_) => read_task_lists(&path)?,
-            None => vec![Vec::new(); ep.len()],
+        let tasks: Vec<Vec<String>> = if skipped.iter().any(|n| n == "tasks") {
+            read_task_lists(&path)?
+        } else {
+            vec![Vec::new(); ep.len()]
         };
         let video_keys: BTreeSet<String> = cols
             .iter()

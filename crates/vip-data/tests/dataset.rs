@@ -88,6 +88,9 @@ fn png_storage_round_trips_exactly() {
     assert_eq!(ds.tasks, vec!["pick the red box".to_string(), "pick the blue box".to_string()]);
     assert_eq!(ds.task_of_row(12), Some("pick the blue box"));
     assert_eq!(ds.task_of_row(35), Some("pick the red box"));
+    // Each episode's own task list (meta/episodes' `tasks`, a list column).
+    let per_episode: Vec<Vec<String>> = ds.episodes.iter().map(|e| e.tasks.clone()).collect();
+    assert_eq!(per_episode, [["pick the red box"], ["pick the blue box"], ["pick the red box"]]);
     let frames = FrameStore::build(&ds, &CAMS.map(String::from), W, H, None).unwrap();
     let mut row = 0;
     for e in &eps {
