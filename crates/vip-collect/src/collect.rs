@@ -19,17 +19,14 @@ use std::sync::Arc;
 use crossbeam_channel::bounded;
 use vip_core::thread::{catch, join_all};
 use vip_data::info::{DatasetInfo, COLLECT_KEY, SIM_TASK_KEY};
-use vip_data::{ColumnData, DatasetWriter, EpisodeRecord, Storage, WriterOptions};
-use vip_sim::camera::{camera_model, validate_image_size, CameraRig, RenderOptions};
-use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
+use vip_data::{DatasetWriter, EpisodeRecord, Storage, WriterOptions};
+use vip_sim::camera::{validate_image_size, CameraRig, RenderOptions};
+use vip_sim::env::{TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::Expert;
-use vip_sim::ik::quat_from_xmat;
-use vip_sim::scene::{BoxColor, CAMERA_NAMES};
 use vip_sim::task::TaskKind;
 
-use crate::observe::{
-    action_vector, camera_key, f32s, sim_features, state_feature, target_boxes, STATE_FEATURES,
-};
+use crate::observe::sim_features;
+use crate::record::EpisodeRecorder;
 use crate::{CollectError, Result};
 
 /// What to collect.
@@ -128,22 +125,6 @@ pub struct CollectSummary {
     pub seconds: f64,
 }
 
-/// Per-frame recorder of one episode.
-#[derive(Default)]
-struct Recorder {
-    cols: BTreeMap<&'static str, Vec<f32>>,
-    ints: BTreeMap<&'static str, Vec<i64>>,
-    flags: BTreeMap<&'static str, Vec<bool>>,
-    cameras: Vec<Vec<u8>>,
-    frames: usize,
-}
-
-impl Recorder {
-    fn push(&mut self, key: &'static str, v: &[f32]) {
-        self.cols.entry(key).or_default().extend_from_slice(v);
-    }
-}
-
 /// Runs one expert episode with cameras, returning its record and whether it succeeded.
 fn record_episode(
     env: &mut TabletopEnv,
@@ -153,8 +134,7 @@ fn record_episode(
 ) -> Result<(EpisodeRecord, bool)> {
     let layout = env.reset(seed);
     let mut expert = Expert::new(env, seed);
-    let (w, h) = (rig.width(), rig.height());
-    let mut rec = Recorder { cameras: vec![Vec::new(); CAMERA_NAMES.len()], ..Default::default() };
+    let mut rec = EpisodeRecorder::new();
     let mut tail_left = tail_steps;
     loop {
         if env.done() {
@@ -166,71 +146,19 @@ fn record_episode(
         }
         let frames = rig.render(env)?;
         let action = expert.act(env);
-        let s = env.robot_state();
         let stage = expert.stage().min(layout.instruction.on_top.map_or(0, |_| 1));
-        let target = layout.instruction.object_at_stage(stage);
-        // Observation at t.
-        for (ci, cam) in frames.cameras.iter().enumerate() {
-            rec.cameras[ci].extend_from_slice(&cam.rgb);
-        }
-        for key in STATE_FEATURES {
-            rec.push(key, &state_feature(&s, key).expect("known feature"));
-        }
-        let bbox: Vec<f32> = target_boxes(env, &frames.cameras, w, h, target).concat();
-        rec.push("sim.target_bbox", &bbox);
-        rec.ints.entry("sim.stage").or_default().push(stage as i64);
-        rec.ints
-            .entry("sim.target_object")
-            .or_default()
-            .push(BoxColor::ALL.iter().position(|c| *c == target).unwrap_or(0) as i64);
-        let mut poses = vec![0.0f32; BoxColor::ALL.len() * 7];
-        for (k, c) in BoxColor::ALL.iter().enumerate() {
-            if env.cube_body_id(*c).is_some() {
-                let p = env.cube_pos(*c);
-                let q = env.cube_quat(*c);
-                poses[k * 7..k * 7 + 7]
-                    .copy_from_slice(&[p[0], p[1], p[2], q[0], q[1], q[2], q[3]].map(|v| v as f32));
-            }
-        }
-        rec.push("sim.object_poses", &poses);
-        let mut cams = Vec::with_capacity(28);
-        for ci in 0..CAMERA_NAMES.len() {
-            let m = camera_model(env, ci, w, h);
-            let q = quat_from_xmat(&m.rotation);
-            cams.extend(
-                [m.position[0], m.position[1], m.position[2], q.w, q.i, q.j, q.k].map(|v| v as f32),
-            );
-        }
-        rec.push("sim.camera_poses", &cams);
-        // Action executed from t, and its result.
-        let Action::EndEffector { gripper, .. } = action else {
-            unreachable!("the expert commands the end effector")
-        };
-        rec.push("action", &f32s(&action_vector(&action)));
-        let info = env.step(&action)?;
-        let mut aj = f32s(&env.joint_target());
-        aj.push(gripper as f32);
-        rec.push("action.joint", &aj);
-        rec.push("next.reward", &[info.reward as f32]);
-        rec.flags.entry("next.success").or_default().push(info.success);
-        rec.flags.entry("next.done").or_default().push(false);
-        rec.frames += 1;
+        rec.step(env, &frames, stage, &action)?;
     }
-    if let Some(last) = rec.flags.entry("next.done").or_default().last_mut() {
-        *last = true;
-    }
-    let mut columns: BTreeMap<String, ColumnData> = BTreeMap::new();
-    for (k, v) in rec.cols {
-        columns.insert(k.to_string(), ColumnData::F32(v));
-    }
-    for (k, v) in rec.ints {
-        columns.insert(k.to_string(), ColumnData::I64(v));
-    }
-    for (k, v) in rec.flags {
-        columns.insert(k.to_string(), ColumnData::Bool(v));
-    }
-    let cameras = CAMERA_NAMES.iter().zip(rec.cameras).map(|(n, v)| (camera_key(n), v)).collect();
-    Ok((EpisodeRecord { task: layout.text(), length: rec.frames, columns, cameras }, env.success()))
+    Ok((rec.finish(layout.text()), env.success()))
+}
+
+/// The settings of a simulator dataset of `task` at `w` x `h`: its features, rate, robot name
+/// and the simulator task in `meta/info.json` (what evaluation and flows read back).
+pub fn writer_options(task: TaskKind, w: usize, h: usize, storage: Storage) -> WriterOptions {
+    let mut options =
+        WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), storage);
+    options.extra_info.insert(SIM_TASK_KEY.into(), task.name().into());
+    options
 }
 
 /// Collects a dataset; `progress(done, total)` is called after each episode is written.
@@ -251,10 +179,7 @@ pub fn collect(cfg: &CollectConfig, progress: impl Fn(usize, usize)) -> Result<C
     if let Some(done) = already_collected(cfg, &settings) {
         return Ok(done);
     }
-    let mut options =
-        WriterOptions::new(CONTROL_HZ as u32, "vip_sim_panda", sim_features(w, h), cfg.storage);
-    options.extra_info.insert(SIM_TASK_KEY.into(), cfg.task.name().into());
-    let mut writer = DatasetWriter::create(&cfg.out, options)?;
+    let mut writer = DatasetWriter::create(&cfg.out, writer_options(cfg.task, w, h, cfg.storage))?;
     let workers = cfg.workers.clamp(1, cfg.episodes);
     let next = Arc::new(AtomicUsize::new(0));
     let abort = Arc::new(AtomicBool::new(false));

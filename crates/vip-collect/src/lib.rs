@@ -3,6 +3,8 @@
 //! - [`observe`]: the one mapping from simulator state to the features a policy sees (feature
 //!   names and schema, robot-state vectors, actions, the target's box in each camera), used by
 //!   collection and by evaluation alike;
+//! - [`record`]: one episode recorded step by step, the same features whoever acts (the
+//!   scripted expert, a person teleoperating);
 //! - [`collect`]: scripted-expert demonstrations from the simulator, written as a LeRobot v3.0
 //!   dataset through `vip_data`'s writer.
 //!
@@ -11,6 +13,7 @@
 
 pub mod collect;
 pub mod observe;
+pub mod record;
 
 vip_core::stage_error! {
     /// Everything that can go wrong collecting.

@@ -346,7 +346,31 @@ pub fn decode_frames(
     height: usize,
     on_frame: impl FnMut(&[u8]) -> Result<()>,
 ) -> Result<usize> {
-    decode_with(OsStr::new("ffmpeg"), path, width, height, None, on_frame)
+    decode_with(OsStr::new("ffmpeg"), path, width, height, None, None, on_frame)
+}
+
+/// Part of a video: `frames` frames from the one shown at `from_s` seconds, at `fps`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Segment {
+    /// Time of the first frame (s), e.g. an episode's `from_timestamp`.
+    pub from_s: f64,
+    /// Frames wanted.
+    pub frames: usize,
+    /// The video's frame rate.
+    pub fps: f64,
+}
+
+/// Decodes only `segment` of `path` (one episode of a file that holds many), like
+/// [`decode_frames`]: ffmpeg seeks to the nearest key frame before it, so the cost is the
+/// segment's, not the file's. Returns the frame count (less than asked at the end of the file).
+pub fn decode_segment(
+    path: &Path,
+    segment: Segment,
+    width: usize,
+    height: usize,
+    on_frame: impl FnMut(&[u8]) -> Result<()>,
+) -> Result<usize> {
+    decode_with(OsStr::new("ffmpeg"), path, width, height, None, Some(segment), on_frame)
 }
 
 fn decode_with(
@@ -355,14 +379,24 @@ fn decode_with(
     width: usize,
     height: usize,
     limit: Option<Duration>,
+    segment: Option<Segment>,
     mut on_frame: impl FnMut(&[u8]) -> Result<()>,
 ) -> Result<usize> {
     let frame_bytes = frame_size(path, width, height)?;
     let limit = limit_for(path, limit, 10)?;
     let mut cmd = Command::new(program);
-    cmd.args(["-v", "error", "-nostdin", "-threads", "1", "-i"])
-        .arg(path)
-        .args(["-map", "0:v:0", "-vsync", "passthrough", "-vf"])
+    cmd.args(["-v", "error", "-nostdin", "-threads", "1"]);
+    if let Some(seg) = segment {
+        // Half a frame early: the first frame kept is the one at `from_s` whatever the
+        // rounding of its timestamp.
+        let fps = if seg.fps > 0.0 { seg.fps } else { 30.0 };
+        cmd.arg("-ss").arg(format!("{:.6}", (seg.from_s - 0.5 / fps).max(0.0)));
+    }
+    cmd.arg("-i").arg(path).args(["-map", "0:v:0", "-vsync", "passthrough"]);
+    if let Some(seg) = segment {
+        cmd.arg("-frames:v").arg(seg.frames.to_string());
+    }
+    cmd.arg("-vf")
         .arg(format!("scale={width}:{height}:flags=area"))
         .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
         .stdin(Stdio::null())
@@ -473,8 +507,9 @@ pub(crate) mod tests {
         let e = probe_with(tool.as_os_str(), &video, limit).unwrap_err().to_string();
         assert!(e.contains("v.mp4") && e.contains("ffprobe was still running after 0.3 s"), "{e}");
         assert!(e.contains(TIMEOUT_ENV) && e.lines().count() == 1, "{e}");
-        let e =
-            decode_with(tool.as_os_str(), &video, 4, 4, limit, |_| Ok(())).unwrap_err().to_string();
+        let e = decode_with(tool.as_os_str(), &video, 4, 4, limit, None, |_| Ok(()))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("ffmpeg was still running after 0.3 s"), "{e}");
         assert!(start.elapsed() < Duration::from_secs(5), "{:?}", start.elapsed());
     }

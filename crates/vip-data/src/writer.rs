@@ -420,6 +420,17 @@ impl DatasetWriter {
         Ok(())
     }
 
+    /// Gives the dataset up: its partial folder is removed and nothing appears at the root
+    /// (`vip teleop` closed before any episode was saved).
+    pub fn abandon(self) -> Result<()> {
+        drop(self.data);
+        drop(self.videos);
+        if self.tmp.exists() {
+            std::fs::remove_dir_all(&self.tmp).map_err(|e| DataError::io(&self.tmp, e))?;
+        }
+        Ok(())
+    }
+
     /// Writes the metadata, closes every file and moves the dataset into place.
     pub fn finish(mut self) -> Result<PathBuf> {
         if self.episodes.is_empty() {

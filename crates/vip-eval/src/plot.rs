@@ -24,7 +24,7 @@ use text::{Canvas, Faces, FACES};
 
 pub use bar::{BarChart, BarSeries};
 pub use line::{LineChart, Series};
-pub use metrics::plot_metrics;
+pub use metrics::{plot_metrics, read_metrics, MetricsLine};
 
 /// The font every chart uses (Debian package `fonts-dejavu-core`).
 pub const FONT_PATH: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";

@@ -64,7 +64,8 @@ pub fn flows_dir(dataset: &Path) -> PathBuf {
     dataset.join("flows")
 }
 
-fn part_path(dataset: &Path, episode_index: i64) -> PathBuf {
+/// The flows part file of episode `episode_index` of `dataset`.
+pub fn part_path(dataset: &Path, episode_index: i64) -> PathBuf {
     flows_dir(dataset).join("parts").join(format!("episode-{episode_index:06}.parquet"))
 }
 
@@ -334,47 +335,9 @@ impl FlowSidecar {
             .filter(|p| p.extension().is_some_and(|e| e == "parquet"))
             .collect();
         files.sort();
-        let (b, s) = (meta.config.budget, meta.config.time_samples);
         let mut clips = BTreeMap::new();
         for f in files {
-            let (cols, _) = read_columns(&f)?;
-            let get = |n: &str| cols.iter().find(|(k, _)| k == n).map(|(_, c)| c);
-            let bad = || {
-                FlowError::Usage(format!(
-                    "{}: not a flows part (columns missing or mis-sized)",
-                    f.display()
-                ))
-            };
-            let (
-                Some(Column::I64(index)),
-                Some(Column::I64(camera)),
-                Some(Column::Bool(usable)),
-                Some(Column::I64(moving)),
-            ) = (get("index"), get("camera"), get("usable"), get("moving"))
-            else {
-                return Err(bad());
-            };
-            let (
-                Some(Column::F32 { dim: pd, values: points }),
-                Some(Column::F32 { dim: vd, values: valid }),
-            ) = (get("points"), get("valid"))
-            else {
-                return Err(bad());
-            };
-            if *pd != b * s * 3 || *vd != b {
-                return Err(bad());
-            }
-            for r in 0..index.len() {
-                clips.insert(
-                    (index[r] as usize, camera[r] as usize),
-                    ClipFlows {
-                        usable: usable[r],
-                        moving: moving[r] as usize,
-                        points: points[r * pd..(r + 1) * pd].to_vec(),
-                        valid: valid[r * vd..(r + 1) * vd].iter().map(|&v| v > 0.5).collect(),
-                    },
-                );
-            }
+            read_part(&f, &meta, &mut clips)?;
         }
         Ok(Self { meta, clips })
     }
@@ -386,6 +349,70 @@ impl FlowSidecar {
         rows.dedup();
         rows
     }
+}
+
+/// The flows of one episode (its part file), by (dataset row of frame t, camera); `None` when
+/// the episode has no part yet. What a viewer reads for the episode in view.
+pub fn load_episode_flows(
+    dataset: &Path,
+    meta: &FlowMeta,
+    episode_index: i64,
+) -> Result<Option<BTreeMap<(usize, usize), ClipFlows>>> {
+    let path = part_path(dataset, episode_index);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let mut clips = BTreeMap::new();
+    read_part(&path, meta, &mut clips)?;
+    Ok(Some(clips))
+}
+
+/// Adds the clips of the part file `f` to `clips`.
+fn read_part(
+    f: &Path,
+    meta: &FlowMeta,
+    clips: &mut BTreeMap<(usize, usize), ClipFlows>,
+) -> Result<()> {
+    let (b, s) = (meta.config.budget, meta.config.time_samples);
+    let (cols, _) = read_columns(f)?;
+    let get = |n: &str| cols.iter().find(|(k, _)| k == n).map(|(_, c)| c);
+    let bad = || {
+        FlowError::Usage(format!(
+            "{}: not a flows part (columns missing or mis-sized)",
+            f.display()
+        ))
+    };
+    let (
+        Some(Column::I64(index)),
+        Some(Column::I64(camera)),
+        Some(Column::Bool(usable)),
+        Some(Column::I64(moving)),
+    ) = (get("index"), get("camera"), get("usable"), get("moving"))
+    else {
+        return Err(bad());
+    };
+    let (
+        Some(Column::F32 { dim: pd, values: points }),
+        Some(Column::F32 { dim: vd, values: valid }),
+    ) = (get("points"), get("valid"))
+    else {
+        return Err(bad());
+    };
+    if *pd != b * s * 3 || *vd != b {
+        return Err(bad());
+    }
+    for r in 0..index.len() {
+        clips.insert(
+            (index[r] as usize, camera[r] as usize),
+            ClipFlows {
+                usable: usable[r],
+                moving: moving[r] as usize,
+                points: points[r * pd..(r + 1) * pd].to_vec(),
+                valid: valid[r * vd..(r + 1) * vd].iter().map(|&v| v > 0.5).collect(),
+            },
+        );
+    }
+    Ok(())
 }
 
 fn remove_file_if_any(path: &Path) -> Result<()> {

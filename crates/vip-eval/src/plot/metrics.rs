@@ -80,11 +80,12 @@ pub fn plot_metrics(run_dir: &Path, out: &Path, keys: &[&str]) -> Result<(), Plo
     })
 }
 
-/// One line of `metrics.jsonl`: the step and its other numeric fields.
-type MetricsLine = (i64, BTreeMap<String, f64>);
+/// One line of `metrics.jsonl`: its step and its numeric fields.
+pub type MetricsLine = (i64, BTreeMap<String, f64>);
 
-/// The lines of a metrics file that have a numeric `step` and at least one numeric field.
-fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
+/// The lines of a metrics file that have a numeric `step` and at least one numeric field (a
+/// malformed last line, a write in progress, is ignored).
+pub fn read_metrics(file: &Path) -> Result<Vec<MetricsLine>, PlotError> {
     let text = std::fs::read_to_string(file)
         .map_err(|error| PlotError::Io(vip_core::IoError::new(file, error)))?;
     let lines: Vec<(usize, &str)> =
