@@ -43,6 +43,10 @@ enum Command {
     Serve(commands::serve::ServeArgs),
     /// Drive the simulator through a running `vip serve`: success like `vip eval`, round-trip latency.
     Rollout(commands::rollout::RolloutArgs),
+    /// A web viewer for datasets, training runs (live), evaluations and experiment reports.
+    View(commands::view::ViewArgs),
+    /// Drive the simulator from the browser (keyboard, gamepad) and record demonstrations as a dataset.
+    Teleop(commands::teleop::TeleopArgs),
 }
 
 fn main() {
@@ -69,6 +73,8 @@ fn main() {
         Command::Bench(args) => commands::bench_model::run(args),
         Command::Serve(args) => commands::serve::run(args),
         Command::Rollout(args) => commands::rollout::run(args),
+        Command::View(args) => commands::view::run(args),
+        Command::Teleop(args) => commands::teleop::run(args),
     };
     if let Err(err) = result {
         // One line a user can act on: the outermost context, then its causes.

@@ -12,13 +12,34 @@ use vip_sim::task::TaskKind;
 
 use super::{default_workers, print_result, progress_bar};
 
-/// How cameras are stored.
+/// How cameras are stored (`vip collect`, `vip teleop`).
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum StorageArg {
+pub(crate) enum StorageArg {
     /// H.264 MP4 per camera, many episodes per file (LeRobot's default layout).
     Video,
     /// PNG bytes inside the data parquet.
     Image,
+}
+
+impl From<StorageArg> for Storage {
+    fn from(a: StorageArg) -> Self {
+        match a {
+            StorageArg::Video => Storage::Video(VideoCodec::H264),
+            StorageArg::Image => Storage::Image,
+        }
+    }
+}
+
+/// How the cameras are recorded: shared by `vip collect` and `vip teleop`, whose datasets are
+/// alike.
+#[derive(Args, Debug)]
+pub(crate) struct RecordingArgs {
+    /// Camera image size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "154x112", value_parser = |s: &str| parse_image_size(s).map_err(|e| e.to_string()))]
+    pub image_size: (usize, usize),
+    /// Camera storage.
+    #[arg(long, value_enum, default_value_t = StorageArg::Video)]
+    pub storage: StorageArg,
 }
 
 /// Arguments of `vip collect`.
@@ -37,12 +58,8 @@ pub struct CollectArgs {
     /// First seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Camera image size, WIDTHxHEIGHT.
-    #[arg(long, default_value = "154x112", value_parser = |s: &str| parse_image_size(s).map_err(|e| e.to_string()))]
-    image_size: (usize, usize),
-    /// Camera storage.
-    #[arg(long, value_enum, default_value_t = StorageArg::Video)]
-    storage: StorageArg,
+    #[command(flatten)]
+    recording: RecordingArgs,
     /// Parallel simulators (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
@@ -61,11 +78,8 @@ pub fn run(a: CollectArgs) -> Result<()> {
         task: a.task,
         episodes: a.episodes,
         seed: a.seed,
-        image_size: a.image_size,
-        storage: match a.storage {
-            StorageArg::Video => Storage::Video(VideoCodec::H264),
-            StorageArg::Image => Storage::Image,
-        },
+        image_size: a.recording.image_size,
+        storage: a.recording.storage.into(),
         workers: a.workers.unwrap_or_else(default_workers).max(1),
         out: a.out,
         tail_seconds: a.tail_seconds,

@@ -13,7 +13,9 @@ pub mod plot;
 pub mod rollout;
 pub mod serve;
 pub mod sim;
+pub mod teleop;
 pub mod train;
+pub mod view;
 
 /// An error and its causes on one line: `outer: cause: root`.
 pub fn one_line(err: &anyhow::Error) -> String {

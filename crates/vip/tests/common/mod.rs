@@ -2,6 +2,8 @@
 
 #![allow(dead_code)] // each test binary uses its own part
 
+pub mod browser;
+
 use std::path::Path;
 use std::process::Command;
 
