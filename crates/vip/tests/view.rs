@@ -185,6 +185,9 @@ fn drive_to(b: &mut Browser, goal: [f64; 4], tol: [f64; 4]) -> Value {
             return s;
         }
         assert!(t0.elapsed() < Duration::from_secs(20), "the target never reached {goal:?}: {s}");
+        // Look again in 20 ms, as a person would: polling flat out would load the two cores
+        // that the simulator and the browser share, and the latency measured with them.
+        std::thread::sleep(Duration::from_millis(20));
     }
 }
 
