@@ -4,6 +4,7 @@
     vip collect --task stack_boxes --episodes 3 --out /tmp/vip_video --storage video
     vip collect --task stack_boxes --episodes 3 --out /tmp/vip_image --storage image
     python tests/interop/lerobot_load.py /tmp/vip_video /tmp/vip_image
+    python tests/interop/lerobot_load.py DATASET        # one dataset, e.g. one `vip teleop` saved
 
 Checks, for both datasets: frame count and episodes, task strings (not integers), state and
 action values equal to the parquet, padding flags of an action chunk at an episode's end;
@@ -61,6 +62,14 @@ def check_one(root, backend):
 
 
 def main():
+    if len(sys.argv) == 2:
+        # One dataset (e.g. what `vip teleop` saved): the checks above with each video backend.
+        results = {}
+        for backend in ["pyav", "torchcodec"]:
+            _, results[f"video_{backend}"] = check_one(sys.argv[1], backend)
+        results["ok"] = True
+        print(json.dumps(results))
+        return
     video_root, image_root = sys.argv[1], sys.argv[2]
     results = {}
     for backend in ["pyav", "torchcodec"]:
