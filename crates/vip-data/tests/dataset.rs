@@ -4,12 +4,13 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+#[path = "support/droid.rs"]
+mod droid;
+
 use rand::{Rng, SeedableRng};
 use vip_data::arrow_io::{read_columns, write_columns, Column};
 use vip_data::check::check;
-use vip_data::droid::{
-    droid_features, successful_episodes, DROID_CAMERAS, DROID_FPS, SUCCESS_FLAG,
-};
+use vip_data::droid::{successful_episodes, DROID_CAMERAS};
 use vip_data::frames::FrameStore;
 use vip_data::info::{FeatureSpec, Features};
 use vip_data::media::VideoCodec;
@@ -302,41 +303,7 @@ fn droid_shaped_av1_dataset_filters_failures_and_rejects_duplicate_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("droid");
     let (h, w) = (36, 64); // DROID is 180x320; same aspect, tiny
-    let mut features = droid_features(h, w);
-    for c in DROID_CAMERAS {
-        features.insert(c, FeatureSpec::image(h, w));
-    }
-    let mut writer = DatasetWriter::create(
-        &root,
-        WriterOptions::new(DROID_FPS, "Franka", features, Storage::Video(VideoCodec::Av1)),
-    )
-    .unwrap();
-    for (k, success) in [true, false, true].into_iter().enumerate() {
-        let len = 8 + k;
-        let mut columns = BTreeMap::new();
-        columns.insert("observation.state".into(), ColumnData::F32(vec![k as f32; len * 8]));
-        columns.insert(
-            "observation.state.cartesian_position".into(),
-            ColumnData::F32(vec![0.5; len * 6]),
-        );
-        columns.insert("action".into(), ColumnData::F32(vec![k as f32 + 0.5; len * 8]));
-        columns.insert(SUCCESS_FLAG.into(), ColumnData::Bool(vec![success; len]));
-        columns
-            .insert("language_instruction".into(), ColumnData::Str(vec![format!("task {k}"); len]));
-        let cameras = DROID_CAMERAS
-            .iter()
-            .map(|c| (c.to_string(), vec![(40 * k) as u8; len * h * w * 3]))
-            .collect();
-        writer
-            .add_episode(&EpisodeRecord {
-                task: format!("task {k}"),
-                length: len,
-                columns,
-                cameras,
-            })
-            .unwrap();
-    }
-    writer.finish().unwrap();
+    droid::write_droid_shaped(&root, h, w);
     let probe = vip_data::video::probe(
         &root.join("videos/observation.images.wrist_left/chunk-000/file-000.mp4"),
     )
@@ -348,7 +315,7 @@ fn droid_shaped_av1_dataset_filters_failures_and_rejects_duplicate_episodes() {
     assert_eq!(successful_episodes(&ds).unwrap(), vec![0, 2]);
     let frames = FrameStore::build(&ds, &DROID_CAMERAS.map(String::from), w, h, None).unwrap();
     let last = ds.num_frames() - 1;
-    assert!((frames.frame(2, last)[0] as i32 - 80).abs() <= 3, "AV1 frame decoded");
+    assert!((frames.frame(2, last)[0] as i32 - (80 + 4 * 9)).abs() <= 3, "AV1 frame decoded");
 
     // Duplicate episode_index values are refused on load.
     let meta = root.join("meta/episodes/chunk-000/file-000.parquet");
