@@ -147,6 +147,15 @@ pub struct Mp4Writer {
     limit: Option<Duration>,
 }
 
+/// How [`Mp4Writer::spawn`] starts the encoder.
+#[derive(Debug, Clone, Copy, Default)]
+struct Spawn {
+    /// Replaces both watchdog limits (tests).
+    limit: Option<Duration>,
+    /// A process group of its own (see [`Mp4Writer::create_in_own_group`]).
+    own_group: bool,
+}
+
 impl Mp4Writer {
     /// Starts an H.264 encoder for `width` x `height` frames at `fps`. Odd sizes are padded
     /// by one pixel, as 4:2:0 chroma needs even sides.
@@ -162,7 +171,22 @@ impl Mp4Writer {
         fps: f64,
         codec: VideoCodec,
     ) -> Result<Self> {
-        Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, None)
+        Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, Spawn::default())
+    }
+
+    /// As [`Mp4Writer::create_with`], the encoder in a process group of its own: a terminal's
+    /// Ctrl+C then reaches only the program writing (which finishes the file), not ffmpeg.
+    /// For interactive sessions; a batch job wants the default, so that killing its group
+    /// leaves no encoder behind.
+    pub fn create_in_own_group(
+        path: &Path,
+        width: usize,
+        height: usize,
+        fps: f64,
+        codec: VideoCodec,
+    ) -> Result<Self> {
+        let spawn = Spawn { own_group: true, ..Spawn::default() };
+        Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, spawn)
     }
 
     fn spawn(
@@ -172,8 +196,9 @@ impl Mp4Writer {
         height: usize,
         fps: f64,
         codec: VideoCodec,
-        limit: Option<Duration>,
+        spawn: Spawn,
     ) -> Result<Self> {
+        let limit = spawn.limit;
         ensure_parent(path)?;
         // The temporary name does not end in .mp4: the container is named (`-f mp4`).
         let tmp = temp_sibling(path);
@@ -190,6 +215,9 @@ impl Mp4Writer {
             .arg(&tmp)
             .stdin(Stdio::piped())
             .stdout(Stdio::null());
+        if spawn.own_group {
+            std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+        }
         let (child, stdin, _) = Watched::spawn(&mut cmd, "ffmpeg", path)?;
         Ok(Self { child, stdin, path: path.to_path_buf(), tmp, width, height, frames: 0, limit })
     }
@@ -301,17 +329,32 @@ mod tests {
         let start = std::time::Instant::now();
         // A frame that fits the pipe is taken; finishing waits for the encoder: killed.
         let mp4 = dir.path().join("a.mp4");
-        let mut w =
-            Mp4Writer::spawn(tool.as_os_str(), &mp4, 6, 4, 30.0, VideoCodec::H264, limit).unwrap();
+        let mut w = Mp4Writer::spawn(
+            tool.as_os_str(),
+            &mp4,
+            6,
+            4,
+            30.0,
+            VideoCodec::H264,
+            Spawn { limit, own_group: false },
+        )
+        .unwrap();
         w.write_frame(&[0; 6 * 4 * 3]).unwrap();
         let e = w.finish().unwrap_err().to_string();
         assert!(e.contains("a.mp4") && e.contains("ffmpeg was still running after 0.3 s"), "{e}");
         // A frame larger than the pipe blocks the write: killed there.
         let mp4 = dir.path().join("b.mp4");
         let (width, height) = (256, 256);
-        let mut w =
-            Mp4Writer::spawn(tool.as_os_str(), &mp4, width, height, 30.0, VideoCodec::H264, limit)
-                .unwrap();
+        let mut w = Mp4Writer::spawn(
+            tool.as_os_str(),
+            &mp4,
+            width,
+            height,
+            30.0,
+            VideoCodec::H264,
+            Spawn { limit, own_group: false },
+        )
+        .unwrap();
         let e = w.write_frame(&vec![0; width * height * 3]).unwrap_err().to_string();
         assert!(e.contains("b.mp4") && e.contains("still running after 0.3 s"), "{e}");
         drop(w);

@@ -82,6 +82,10 @@ pub struct WriterOptions {
     pub chunks_size: usize,
     /// Extra keys for `meta/info.json` (e.g. the simulator task).
     pub extra_info: Map<String, Value>,
+    /// Video encoders in process groups of their own, so that Ctrl+C in a terminal reaches only
+    /// the program, which can then finish the dataset (interactive recording); off for batch
+    /// work, whose whole group a kill must stop.
+    pub encoders_in_own_group: bool,
 }
 
 impl WriterOptions {
@@ -96,6 +100,7 @@ impl WriterOptions {
             video_file_mb: DEFAULT_VIDEO_FILE_MB,
             chunks_size: DEFAULT_CHUNK_SIZE,
             extra_info: Map::new(),
+            encoders_in_own_group: false,
         }
     }
 }
@@ -371,7 +376,11 @@ impl DatasetWriter {
                 if self.videos[ci].is_none() {
                     let pos = self.next_video[ci];
                     let path = self.tmp.join(fill_template(VIDEO_PATH, key, pos.chunk, pos.file));
-                    let writer = Mp4Writer::create_with(&path, w, h, fps, codec)?;
+                    let writer = if self.options.encoders_in_own_group {
+                        Mp4Writer::create_in_own_group(&path, w, h, fps, codec)?
+                    } else {
+                        Mp4Writer::create_with(&path, w, h, fps, codec)?
+                    };
                     self.videos[ci] = Some(VideoFile { writer, pos });
                     self.next_video[ci] = pos.next(self.options.chunks_size);
                     self.frames_in_video[ci] = 0;

@@ -526,12 +526,21 @@ function startTeleop(status) {
   // The server stops the arm when commands stop coming: held keys are re-sent.
   setInterval(() => { if (T.held.size || T.padActive) sendCommand(true); }, 200);
   requestAnimationFrame(pollGamepad);
+  // Keys held when the page loses focus never see their key-up: let go of them all.
+  const release = () => {
+    if (!T.held.size && !T.slow) return;
+    T.held.clear(); T.slow = false; sendCommand(false);
+  };
+  window.addEventListener("blur", release);
+  document.addEventListener("visibilitychange", () => { if (document.hidden) release(); });
 }
 
 function showStatus(s) {
   const T = vip.teleop;
   if (!s) return;
   T.status = s;
+  // Outside an episode the session's gripper is the truth (a new layout opens it).
+  if (s.phase !== "running") T.close = s.close;
   $("#phase").textContent = s.phase;
   $("#phase").className = `phase ${s.phase}`;
   $("#instruction").textContent = s.instruction;

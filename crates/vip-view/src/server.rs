@@ -7,8 +7,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{header, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -152,7 +153,25 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/api/teleop/discard", post(|s: Shared| teleop_button(s, Button::Discard)))
         .route("/api/teleop/finish", post(|s: Shared| teleop_button(s, Button::Finish)))
         .fallback(|| async { Fail::not_found("no such page") })
+        .layer(middleware::from_fn(same_origin))
         .with_state(app)
+}
+
+/// A POST sent by another site's page (the browser names it in `Origin`) is refused: only
+/// this app's own page presses the buttons. Tools that send no `Origin` (curl) still may.
+async fn same_origin(req: Request, next: Next) -> Response {
+    if req.method() == Method::POST {
+        let header_str = |name| req.headers().get(name).and_then(|v: &HeaderValue| v.to_str().ok());
+        if let Some(origin) = header_str(header::ORIGIN) {
+            let host = header_str(header::HOST).unwrap_or("");
+            if origin.strip_prefix("http://") != Some(host) {
+                let msg =
+                    format!("a request from {origin} is refused: only this app's page may send it");
+                return Fail(StatusCode::FORBIDDEN, msg).into_response();
+            }
+        }
+    }
+    next.run(req).await
 }
 
 async fn info(State(app): Shared) -> Json<Value> {
@@ -267,7 +286,9 @@ async fn teleop_frame(State(app): Shared, Query(q): Query<After>) -> Reply {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(1);
     loop {
         let frame = frames.borrow_and_update().clone();
-        if frame.id > q.after && !frame.png.is_empty() {
+        // `after` past the newest frame: a page left open from an earlier session (whose ids
+        // went higher) gets this session's frame at once.
+        if frame.id != q.after && !frame.png.is_empty() {
             let id = HeaderValue::from(frame.id);
             return Ok((
                 [

@@ -131,6 +131,25 @@ fn the_viewer_steps_an_episode_and_its_images_and_curves_follow() {
         "the live update",
     );
     assert_eq!(b.eval("vip.lastError"), Value::Null);
+
+    // Another site's page may not press the buttons; the app's own page (and curl) may.
+    let post = |origin: Option<&str>| -> String {
+        use std::io::{Read, Write};
+        let addr = server.url.trim_start_matches("http://").trim_end_matches('/').to_string();
+        let mut c = std::net::TcpStream::connect(&addr).unwrap();
+        let origin = origin.map(|o| format!("Origin: {o}\r\n")).unwrap_or_default();
+        write!(c, "POST /api/teleop/finish HTTP/1.1\r\nHost: {addr}\r\n{origin}Content-Length: 0\r\nConnection: close\r\n\r\n").unwrap();
+        let mut reply = String::new();
+        c.read_to_string(&mut reply).unwrap();
+        reply.lines().next().unwrap_or("").to_string()
+    };
+    let own = server.url.trim_end_matches('/').to_string();
+    assert!(post(Some("http://evil.example")).contains("403"), "a cross-site POST is refused");
+    let (from_page, from_curl) = (post(Some(&own)), post(None));
+    // Both pass the check and are answered by the route (404: this is no teleop session).
+    for reply in [from_page, from_curl] {
+        assert!(reply.starts_with("HTTP/1.1 404"), "{reply}");
+    }
 }
 
 /// Moves the target to `goal` (x, y, z, yaw) by holding keys, reading the status as it goes;
@@ -287,7 +306,9 @@ fn teleoperation_by_keys_records_an_episode_the_dataset_tools_read() {
     b.wait_for("vip.teleop.status.phase === 'running'", LOAD, "the second episode");
     b.press("Backspace");
     b.wait_for("vip.teleop.status.discarded === 1", LOAD, "the discard");
-    b.eval("fetch('api/teleop/finish', { method: 'POST' }).then(r => r.status)");
+    // Ctrl+C in the terminal (to the whole group, ffmpeg's encoders included) writes what
+    // was saved, as Finish on the page does.
+    server.interrupt();
     let (status, rest) = server.wait(Duration::from_secs(60));
     assert!(status.success(), "vip teleop exited with {status}: {rest}");
     assert!(rest.contains("1 episodes") && rest.contains("(1 discarded)"), "{rest}");

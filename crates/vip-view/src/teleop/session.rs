@@ -9,7 +9,7 @@ use tokio::sync::watch;
 use vip_collect::collect::{writer_options, DEFAULT_TAIL_SECONDS};
 use vip_collect::record::EpisodeRecorder;
 use vip_data::media::RgbImage;
-use vip_data::DatasetWriter;
+use vip_data::{DatasetWriter, WriterOptions};
 use vip_sim::camera::{CameraRig, Frames, RenderOptions};
 use vip_sim::env::{Action, TabletopEnv, CONTROL_HZ};
 use vip_sim::expert::down_quat;
@@ -58,7 +58,13 @@ impl Session {
         // The target boxes need segmentation, as when collecting.
         let options = RenderOptions { depth: false, segmentation: true };
         let (mut env, mut rig) = CameraRig::with_scene(cfg.task, w, h, options)?;
-        let writer = DatasetWriter::create(&cfg.out, writer_options(cfg.task, w, h, cfg.storage))
+        // The encoders stay out of the terminal's Ctrl+C: vip teleop answers it by writing
+        // the episodes saved so far.
+        let dataset_options = WriterOptions {
+            encoders_in_own_group: true,
+            ..writer_options(cfg.task, w, h, cfg.storage)
+        };
+        let writer = DatasetWriter::create(&cfg.out, dataset_options)
             .map_err(vip_collect::CollectError::from)?;
         env.reset(cfg.seed);
         let frames = rig.render(&mut env)?;

@@ -221,9 +221,12 @@ pub struct Served {
 }
 
 impl Served {
-    /// Starts `cmd` (stdout piped) and waits for its address line.
+    /// Starts `cmd` (stdout piped) in a process group of its own, as a terminal starts a job,
+    /// and waits for its address line.
     pub fn start(mut cmd: Command) -> Served {
-        let mut child = cmd.stdout(Stdio::piped()).spawn().expect("the server starts");
+        use std::os::unix::process::CommandExt;
+        let mut child =
+            cmd.stdout(Stdio::piped()).process_group(0).spawn().expect("the server starts");
         let mut stdout = BufReader::new(child.stdout.take().unwrap());
         let mut line = String::new();
         stdout.read_line(&mut line).unwrap();
@@ -236,6 +239,13 @@ impl Served {
             })
             .to_string();
         Served { child, url, stdout }
+    }
+
+    /// Ctrl+C in its terminal: SIGINT to its whole process group (ffmpeg children included).
+    pub fn interrupt(&self) {
+        let group = format!("-{}", self.child.id());
+        let sent = Command::new("kill").args(["-INT", "--", &group]).status().unwrap();
+        assert!(sent.success(), "kill -INT {group}");
     }
 
     /// Waits up to `timeout` for the process to exit by itself; its status and the rest of
