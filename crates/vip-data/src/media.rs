@@ -152,7 +152,7 @@ pub struct Mp4Writer {
 struct Spawn {
     /// Replaces both watchdog limits (tests).
     limit: Option<Duration>,
-    /// A process group of its own (see [`Mp4Writer::create_in_own_group`]).
+    /// A process group of its own (see [`Mp4Writer::create_with`]).
     own_group: bool,
 }
 
@@ -160,32 +160,22 @@ impl Mp4Writer {
     /// Starts an H.264 encoder for `width` x `height` frames at `fps`. Odd sizes are padded
     /// by one pixel, as 4:2:0 chroma needs even sides.
     pub fn create(path: &Path, width: usize, height: usize, fps: f64) -> Result<Self> {
-        Self::create_with(path, width, height, fps, VideoCodec::H264)
+        Self::create_with(path, width, height, fps, VideoCodec::H264, false)
     }
 
-    /// As [`Mp4Writer::create`] with a chosen codec.
+    /// As [`Mp4Writer::create`] with a chosen codec; `own_group` starts the encoder in a
+    /// process group of its own, so that a terminal's Ctrl+C reaches only the program writing
+    /// (which finishes the file), not ffmpeg. For interactive sessions; a batch job wants
+    /// `false`, so that killing its group leaves no encoder behind.
     pub fn create_with(
         path: &Path,
         width: usize,
         height: usize,
         fps: f64,
         codec: VideoCodec,
+        own_group: bool,
     ) -> Result<Self> {
-        Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, Spawn::default())
-    }
-
-    /// As [`Mp4Writer::create_with`], the encoder in a process group of its own: a terminal's
-    /// Ctrl+C then reaches only the program writing (which finishes the file), not ffmpeg.
-    /// For interactive sessions; a batch job wants the default, so that killing its group
-    /// leaves no encoder behind.
-    pub fn create_in_own_group(
-        path: &Path,
-        width: usize,
-        height: usize,
-        fps: f64,
-        codec: VideoCodec,
-    ) -> Result<Self> {
-        let spawn = Spawn { own_group: true, ..Spawn::default() };
+        let spawn = Spawn { own_group, ..Spawn::default() };
         Self::spawn(OsStr::new("ffmpeg"), path, width, height, fps, codec, spawn)
     }
 

@@ -376,11 +376,8 @@ impl DatasetWriter {
                 if self.videos[ci].is_none() {
                     let pos = self.next_video[ci];
                     let path = self.tmp.join(fill_template(VIDEO_PATH, key, pos.chunk, pos.file));
-                    let writer = if self.options.encoders_in_own_group {
-                        Mp4Writer::create_in_own_group(&path, w, h, fps, codec)?
-                    } else {
-                        Mp4Writer::create_with(&path, w, h, fps, codec)?
-                    };
+                    let own_group = self.options.encoders_in_own_group;
+                    let writer = Mp4Writer::create_with(&path, w, h, fps, codec, own_group)?;
                     self.videos[ci] = Some(VideoFile { writer, pos });
                     self.next_video[ci] = pos.next(self.options.chunks_size);
                     self.frames_in_video[ci] = 0;

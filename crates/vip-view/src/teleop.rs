@@ -139,8 +139,8 @@ pub struct TeleopStatus {
 pub struct TeleopFrame {
     /// Increases by one per published frame.
     pub id: u64,
-    /// PNG bytes (empty before the first frame).
-    pub png: Vec<u8>,
+    /// PNG bytes (empty before the first frame); shared, not copied, by each reply.
+    pub png: axum::body::Bytes,
 }
 
 /// A button on the page.

@@ -40,6 +40,13 @@ fn dataset(dir: &Path) -> PathBuf {
     ds
 }
 
+/// `vip view PATHS` on a free port.
+fn view(paths: &[&Path]) -> Served {
+    let mut c = vip();
+    c.args(["view", "--port", "0"]).args(paths);
+    Served::start(c)
+}
+
 fn canvas(b: &mut Browser, selector: &str) -> String {
     b.eval(&format!("document.querySelector('{selector}').toDataURL()"))
         .as_str()
@@ -59,11 +66,7 @@ fn the_viewer_steps_an_episode_and_its_images_and_curves_follow() {
         "{\"step\":1,\"loss\":2.0}\n{\"step\":2,\"loss\":1.5}\n",
     )
     .unwrap();
-    let server = Served::start({
-        let mut c = vip();
-        c.args(["view", "--port", "0"]).arg(&ds).arg(&run);
-        c
-    });
+    let server = view(&[&ds, &run]);
     let mut b = Browser::open(&server.url, 1400, 1000);
     b.wait_for("vip.episode && vip.shownT === 0", LOAD, "episode 0 drawn");
     let length = b.eval("vip.length").as_u64().unwrap();
@@ -354,11 +357,7 @@ fn an_evaluation_shows_its_episodes_videos_and_an_experiment_its_report() {
         "# Report\n\n| arm | success |\n|---|---|\n| scratch | 0.40 |\n| VIP | 0.55 |\n\n![chart](chart.png)\n\n[x](javascript:alert(1))\n",
     )
     .unwrap();
-    let server = Served::start({
-        let mut c = vip();
-        c.args(["view", "--port", "0"]).arg(&ev).arg(&exp);
-        c
-    });
+    let server = view(&[&ev, &exp]);
     let mut b = Browser::open(&server.url, 1400, 1000);
     b.wait_for(
         "vip.source && vip.source.kind === 'eval' && vip.shownT === 0",

@@ -154,7 +154,7 @@ impl Session {
             .map_err(|e| ViewError::Usage(format!("encoding a frame: {e}")))?;
         self.frame_id += 1;
         *self.shared.lock().unwrap_or_else(|e| e.into_inner()) = self.status();
-        self.frame_tx.send_replace(Arc::new(TeleopFrame { id: self.frame_id, png }));
+        self.frame_tx.send_replace(Arc::new(TeleopFrame { id: self.frame_id, png: png.into() }));
         Ok(())
     }
 
