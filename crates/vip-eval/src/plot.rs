@@ -31,6 +31,21 @@ pub const FONT_PATH: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
 /// Its bold face, used for titles when present.
 const BOLD_FONT_PATH: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf";
 
+/// A picture's size in pixels; every chart is 1000×600 unless it says otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PictureSize {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+}
+
+impl Default for PictureSize {
+    fn default() -> Self {
+        Self { width: 1000, height: 600 }
+    }
+}
+
 /// The keys [`plot_metrics`] draws when given none: the loss with its components, and the
 /// learning rate.
 pub const DEFAULT_METRIC_KEYS: &[&str] = &["loss", "lr"];
@@ -76,13 +91,13 @@ pub enum PlotError {
 /// Draws `spec` as a PNG at `path` (parent folders are created).
 pub fn line_chart(path: &Path, spec: &LineChart) -> Result<(), PlotError> {
     let lines = line::usable_lines(spec)?;
-    render(path, spec.width, spec.height, |root| line::draw_lines(root, spec, &lines))
+    render(path, spec.size, |root| line::draw_lines(root, spec, &lines))
 }
 
 /// Draws `spec` as a PNG at `path` (parent folders are created).
 pub fn bar_chart(path: &Path, spec: &BarChart) -> Result<(), PlotError> {
     bar::check_bars(spec)?;
-    render(path, spec.width, spec.height, |root| bar::draw_bars(root, spec))
+    render(path, spec.size, |root| bar::draw_bars(root, spec))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -139,13 +154,13 @@ fn ensure_font() -> Result<(), PlotError> {
         .map_err(|reason| PlotError::Font { path: FONT_PATH.into(), reason })
 }
 
-/// Draws with `paint` on a white `width`×`height` canvas and writes it to `path` atomically.
+/// Draws with `paint` on a white canvas of `size` and writes it to `path` atomically.
 fn render(
     path: &Path,
-    width: u32,
-    height: u32,
+    size: PictureSize,
     paint: impl FnOnce(&Area) -> DrawResult,
 ) -> Result<(), PlotError> {
+    let PictureSize { width, height } = size;
     if !(64..=16384).contains(&width) || !(64..=16384).contains(&height) {
         return Err(PlotError::Invalid(format!("size {width}×{height} outside 64..=16384 pixels")));
     }

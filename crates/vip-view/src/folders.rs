@@ -210,14 +210,17 @@ mod tests {
         }
     }
 
+    /// A new folder holding one file.
+    fn folder_with(name: &str, contents: &str) -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(name), contents).unwrap();
+        dir
+    }
+
     #[test]
     fn report_images_point_at_the_source_and_raw_html_is_text() {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::write(
-            dir.path().join("report.md"),
-            "# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![chart](chart.png)\n\n<script>x()</script>\n",
-        )
-        .unwrap();
+        let report = "# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![chart](chart.png)\n\n<script>x()</script>\n";
+        let dir = folder_with("report.md", report);
         let html = report_html(dir.path(), "api/sources/3/file/").unwrap();
         assert!(html.contains("<table>"), "{html}");
         assert!(html.contains("src=\"api/sources/3/file/chart.png\""), "{html}");
@@ -226,12 +229,9 @@ mod tests {
 
     #[test]
     fn run_curves_keep_the_last_value_of_a_repeated_step() {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::write(
-            dir.path().join("metrics.jsonl"),
-            "{\"step\":1,\"loss\":2.0}\n{\"step\":2,\"loss\":1.5}\n{\"step\":2,\"loss\":1.0}\n{\"step\":3,",
-        )
-        .unwrap();
+        // The last line is cut off, as while a run is writing it.
+        let metrics = "{\"step\":1,\"loss\":2.0}\n{\"step\":2,\"loss\":1.5}\n{\"step\":2,\"loss\":1.0}\n{\"step\":3,";
+        let dir = folder_with("metrics.jsonl", metrics);
         let curves = run_curves(dir.path()).unwrap();
         assert_eq!(curves.fields["loss"], [(1, 2.0), (2, 1.0)]);
         assert!(curves.run.is_none());

@@ -129,29 +129,31 @@ fn asset(body: &'static str, mime: &'static str) -> Response {
     ([(header::CONTENT_TYPE, mime)], body).into_response()
 }
 
-/// The routes.
+/// The routes: the page, one group per shown folder (`/api/sources/{id}/…`), and the
+/// teleoperation session's (`/api/teleop/…`).
 pub fn router(app: Arc<App>) -> Router {
+    let sources = Router::new()
+        .route("/episodes", get(episodes))
+        .route("/episodes/{e}", get(episode))
+        .route("/episodes/{e}/frames/{cam}/{t}", get(frame))
+        .route("/episodes/{e}/flows/{t}", get(flows))
+        .route("/metrics", get(metrics))
+        .route("/eval", get(eval))
+        .route("/eval/{k}/frames/{t}", get(eval_frame))
+        .route("/report", get(report))
+        .route("/file/{*path}", get(file));
+    let teleop = Router::new()
+        .route("/state", get(teleop_state))
+        .route("/frame", get(teleop_frame))
+        .route("/command", post(teleop_command))
+        .route("/{button}", post(teleop_button));
     Router::new()
         .route("/", get(|| async { asset(INDEX_HTML, "text/html; charset=utf-8") }))
         .route("/app.js", get(|| async { asset(APP_JS, "text/javascript; charset=utf-8") }))
         .route("/style.css", get(|| async { asset(STYLE_CSS, "text/css; charset=utf-8") }))
         .route("/api/info", get(info))
-        .route("/api/sources/{id}/episodes", get(episodes))
-        .route("/api/sources/{id}/episodes/{e}", get(episode))
-        .route("/api/sources/{id}/episodes/{e}/frames/{cam}/{t}", get(frame))
-        .route("/api/sources/{id}/episodes/{e}/flows/{t}", get(flows))
-        .route("/api/sources/{id}/metrics", get(metrics))
-        .route("/api/sources/{id}/eval", get(eval))
-        .route("/api/sources/{id}/eval/{k}/frames/{t}", get(eval_frame))
-        .route("/api/sources/{id}/report", get(report))
-        .route("/api/sources/{id}/file/{*path}", get(file))
-        .route("/api/teleop/state", get(teleop_state))
-        .route("/api/teleop/frame", get(teleop_frame))
-        .route("/api/teleop/command", post(teleop_command))
-        .route("/api/teleop/start", post(|s: Shared| teleop_button(s, Button::Start)))
-        .route("/api/teleop/save", post(|s: Shared| teleop_button(s, Button::Save)))
-        .route("/api/teleop/discard", post(|s: Shared| teleop_button(s, Button::Discard)))
-        .route("/api/teleop/finish", post(|s: Shared| teleop_button(s, Button::Finish)))
+        .nest("/api/sources/{id}", sources)
+        .nest("/api/teleop", teleop)
         .fallback(|| async { Fail::not_found("no such page") })
         .layer(middleware::from_fn(same_origin))
         .with_state(app)
@@ -312,7 +314,8 @@ async fn teleop_command(State(app): Shared, Json(c): Json<Command>) -> Reply {
     Ok(Json(status).into_response())
 }
 
-async fn teleop_button(State(app): Shared, button: Button) -> Reply {
+/// `start`, `save`, `discard` or `finish`.
+async fn teleop_button(State(app): Shared, Path(button): Path<Button>) -> Reply {
     let status = teleop_of(&app)?.press(button).await.map_err(|e| Fail(StatusCode::CONFLICT, e))?;
     Ok(Json(status).into_response())
 }

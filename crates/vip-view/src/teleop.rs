@@ -143,8 +143,9 @@ pub struct TeleopFrame {
     pub png: axum::body::Bytes,
 }
 
-/// A button on the page.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// A button on the page (its route is the name in lower case: `POST /api/teleop/save`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Button {
     /// Start the laid-out episode.
     Start,

@@ -40,6 +40,14 @@ fn dataset(dir: &Path) -> PathBuf {
     ds
 }
 
+/// `parent/name`, a new folder holding one file.
+fn folder_with(parent: &Path, name: &str, file: &str, contents: &str) -> PathBuf {
+    let dir = parent.join(name);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join(file), contents).unwrap();
+    dir
+}
+
 /// `vip view PATHS` on a free port.
 fn view(paths: &[&Path]) -> Served {
     let mut c = vip();
@@ -59,13 +67,12 @@ fn the_viewer_steps_an_episode_and_its_images_and_curves_follow() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = dataset(tmp.path());
     // A run whose metrics grow while the page is open.
-    let run = tmp.path().join("run");
-    std::fs::create_dir_all(&run).unwrap();
-    std::fs::write(
-        run.join("metrics.jsonl"),
+    let run = folder_with(
+        tmp.path(),
+        "run",
+        "metrics.jsonl",
         "{\"step\":1,\"loss\":2.0}\n{\"step\":2,\"loss\":1.5}\n",
-    )
-    .unwrap();
+    );
     let server = view(&[&ds, &run]);
     let mut b = Browser::open(&server.url, 1400, 1000);
     b.wait_for("vip.episode && vip.shownT === 0", LOAD, "episode 0 drawn");
@@ -349,14 +356,9 @@ fn an_evaluation_shows_its_episodes_videos_and_an_experiment_its_report() {
             .arg(&ev),
     );
     // An experiment's report: a table, a chart next to it, and a script link that must not run.
-    let exp = tmp.path().join("exp");
-    std::fs::create_dir_all(&exp).unwrap();
+    let report = "# Report\n\n| arm | success |\n|---|---|\n| scratch | 0.40 |\n| VIP | 0.55 |\n\n![chart](chart.png)\n\n[x](javascript:alert(1))\n";
+    let exp = folder_with(tmp.path(), "exp", "report.md", report);
     run_ok(vip().arg("plot").arg(&run).arg("--out").arg(exp.join("chart.png")));
-    std::fs::write(
-        exp.join("report.md"),
-        "# Report\n\n| arm | success |\n|---|---|\n| scratch | 0.40 |\n| VIP | 0.55 |\n\n![chart](chart.png)\n\n[x](javascript:alert(1))\n",
-    )
-    .unwrap();
     let server = view(&[&ev, &exp]);
     let mut b = Browser::open(&server.url, 1400, 1000);
     b.wait_for(

@@ -27,7 +27,7 @@ impl BarSeries {
 }
 
 /// Grouped bars: groups along x (e.g. tasks), one bar per series in each group.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct BarChart {
     /// Title above the chart; empty for none.
     pub title: String,
@@ -40,24 +40,8 @@ pub struct BarChart {
     pub groups: Vec<String>,
     /// The series, one colour each, in legend order.
     pub series: Vec<BarSeries>,
-    /// Picture width in pixels (default 1000).
-    pub width: u32,
-    /// Picture height in pixels (default 600).
-    pub height: u32,
-}
-
-impl Default for BarChart {
-    fn default() -> Self {
-        Self {
-            title: String::new(),
-            y_label: String::new(),
-            y_max: None,
-            groups: Vec::new(),
-            series: Vec::new(),
-            width: 1000,
-            height: 600,
-        }
-    }
+    /// Picture size.
+    pub size: PictureSize,
 }
 
 impl BarChart {

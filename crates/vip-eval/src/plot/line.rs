@@ -24,7 +24,7 @@ impl Series {
 }
 
 /// A chart of lines over a shared x axis, e.g. loss components over training steps.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct LineChart {
     /// Title above the chart; empty for none.
     pub title: String,
@@ -36,24 +36,8 @@ pub struct LineChart {
     pub log_y: bool,
     /// The lines, one colour each, in legend order.
     pub series: Vec<Series>,
-    /// Picture width in pixels (default 1000).
-    pub width: u32,
-    /// Picture height in pixels (default 600).
-    pub height: u32,
-}
-
-impl Default for LineChart {
-    fn default() -> Self {
-        Self {
-            title: String::new(),
-            x_label: String::new(),
-            y_label: String::new(),
-            log_y: false,
-            series: Vec::new(),
-            width: 1000,
-            height: 600,
-        }
-    }
+    /// Picture size.
+    pub size: PictureSize,
 }
 
 impl LineChart {

@@ -6,6 +6,9 @@ use std::path::Path;
 use super::line::{draw_lines, usable_lines};
 use super::*;
 
+/// Height of one metric's panel; the picture stacks the panels.
+const PANEL_HEIGHT: u32 = 380;
+
 /// Draws the curves of `run_dir/metrics.jsonl` into one PNG at `out`: one panel per key,
 /// stacked top to bottom, over `step`.
 ///
@@ -58,8 +61,7 @@ pub fn plot_metrics(run_dir: &Path, out: &Path, keys: &[&str]) -> Result<(), Plo
             y_label: key.to_string(),
             log_y,
             series,
-            width: 1000,
-            height: 380,
+            size: PictureSize { width: 1000, height: PANEL_HEIGHT },
         });
     }
     let mut lines = Vec::with_capacity(panels.len());
@@ -69,8 +71,8 @@ pub fn plot_metrics(run_dir: &Path, out: &Path, keys: &[&str]) -> Result<(), Plo
                 .map_err(|e| PlotError::Metrics { path: file.clone(), reason: e.to_string() })?,
         );
     }
-    let height = 380 * panels.len() as u32;
-    render(out, 1000, height, |root| {
+    let size = PictureSize { width: 1000, height: PANEL_HEIGHT * panels.len() as u32 };
+    render(out, size, |root| {
         for ((area, panel), panel_lines) in
             root.split_evenly((panels.len(), 1)).iter().zip(&panels).zip(&lines)
         {

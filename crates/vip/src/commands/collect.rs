@@ -30,10 +30,14 @@ impl From<StorageArg> for Storage {
     }
 }
 
-/// How the cameras are recorded: shared by `vip collect` and `vip teleop`, whose datasets are
-/// alike.
+/// Which layouts and how the cameras are recorded: shared by `vip collect` and `vip teleop`,
+/// whose datasets are alike.
 #[derive(Args, Debug)]
 pub(crate) struct RecordingArgs {
+    /// Seed of the first episode's layout; each next episode (for teleop: each saved or
+    /// discarded one) takes the next seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Camera image size, WIDTHxHEIGHT.
     #[arg(long, default_value = "154x112", value_parser = |s: &str| parse_image_size(s).map_err(|e| e.to_string()))]
     pub image_size: (usize, usize),
@@ -55,9 +59,6 @@ pub struct CollectArgs {
     /// same command again on the finished folder has nothing to do (other settings are refused).
     #[arg(long)]
     out: PathBuf,
-    /// First seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     #[command(flatten)]
     recording: RecordingArgs,
     /// Parallel simulators (default: all cores).
@@ -77,7 +78,7 @@ pub fn run(a: CollectArgs) -> Result<()> {
     let cfg = CollectConfig {
         task: a.task,
         episodes: a.episodes,
-        seed: a.seed,
+        seed: a.recording.seed,
         image_size: a.recording.image_size,
         storage: a.recording.storage.into(),
         workers: a.workers.unwrap_or_else(default_workers).max(1),

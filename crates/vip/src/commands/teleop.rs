@@ -23,9 +23,6 @@ pub struct TeleopArgs {
     /// Finish button, or Ctrl+C here) with the episodes saved; nothing is written if none was.
     #[arg(long)]
     out: PathBuf,
-    /// Seed of the first layout; each episode saved or discarded moves to the next seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     #[command(flatten)]
     recording: RecordingArgs,
     /// Port on 127.0.0.1 (0: any free port). The address is printed first.
@@ -39,7 +36,7 @@ pub fn run(a: TeleopArgs) -> Result<()> {
         task: a.task,
         out: a.out,
         image_size: a.recording.image_size,
-        seed: a.seed,
+        seed: a.recording.seed,
         storage: a.recording.storage.into(),
     })?);
     let served = serve(App::teleop(teleop.clone()), a.port, |addr| {
