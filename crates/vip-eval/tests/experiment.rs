@@ -1,6 +1,7 @@
-//! The shipped experiment specs parse and name presets for every policy and size; training
-//! seeds parse (one seed when absent); a report is written with our numbers beside the paper's,
-//! VIP − scratch with its interval, and a chart.
+//! The shipped experiment specs parse and name presets for every policy and size, and together
+//! set a paper number beside every simulated cell they cover; training seeds parse (one seed
+//! when absent); rows (variants) are checked; a report is written with our numbers beside the
+//! paper's, VIP − scratch with its interval, and a chart.
 
 use std::path::PathBuf;
 
@@ -8,15 +9,8 @@ use vip_eval::experiment::{paper_success, write_report, CellResult, ExperimentSp
 use vip_eval::stats::{newcombe_interval, wilson_interval};
 
 fn specs() -> Vec<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+    ExperimentSpec::files_in(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments"))
         .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
-        .collect();
-    v.sort();
-    v
 }
 
 #[test]
@@ -27,6 +21,7 @@ fn shipped_specs_parse_and_are_complete() {
         let spec =
             ExperimentSpec::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert!(spec.sizes.contains_key("cpu"), "{}: no cpu size", path.display());
+        assert!(spec.sizes.contains_key("smoke"), "{}: no smoke size", path.display());
         if spec.name != "demo" {
             assert!(spec.sizes.contains_key("paper"), "{}: no paper size", path.display());
         }
@@ -45,15 +40,90 @@ fn shipped_specs_parse_and_are_complete() {
         for t in &spec.tasks {
             t.parse::<vip_sim::task::TaskKind>().unwrap();
         }
-        // A spec that compares pre-training on and off can see a difference at the cpu size:
-        // at least three training seeds and 200 episodes per arm and task.
-        if spec.pretrain.contains(&true) && spec.pretrain.contains(&false) {
+        // A spec with a row that compares pre-training on and off can see a difference at the
+        // cpu size: at least three training seeds and 200 episodes per arm and task.
+        let compares = spec.rows().iter().any(|v| {
+            spec.pretrain.iter().any(|&p| v.runs_arm(p)) && v.runs_arm(true) && v.runs_arm(false)
+        });
+        if spec.pretrain.contains(&true) && spec.pretrain.contains(&false) && compares {
             let cpu = &spec.sizes["cpu"];
             assert!(cpu.seeds.len() >= 3, "{}: seeds {:?}", path.display(), cpu.seeds);
             let per_arm = cpu.seeds.len() * cpu.eval_episodes;
             assert!(per_arm >= 200, "{}: {per_arm} episodes per arm", path.display());
         }
     }
+}
+
+/// The paper's simulated cells the shipped specs set a number beside, by table: Table 1 (4
+/// policies x 2 arms x 3 tasks), Table 2 (the F, S and F+S rows of its 5; no text or world-model
+/// instruction yet), Table 3 (its 4 rows), Table 4 (its 6 rows), Table 5 (4 perturbations,
+/// none included). 75 of the paper's 81.
+#[test]
+fn the_shipped_specs_cover_the_papers_simulated_cells() {
+    let mut per_spec = std::collections::BTreeMap::new();
+    for path in specs() {
+        let spec = ExperimentSpec::from_file(&path).unwrap();
+        let cells = spec.paper_cells();
+        // Every paper number is the table's: none is set twice within a spec.
+        for (i, a) in cells.iter().enumerate() {
+            for b in &cells[i + 1..] {
+                let key = |c: &vip_eval::experiment::PaperCell| {
+                    (
+                        c.policy.clone(),
+                        c.pretrained,
+                        c.variant.clone(),
+                        c.task.clone(),
+                        c.instruction.clone(),
+                        c.perturbation.clone(),
+                    )
+                };
+                assert_ne!(key(a), key(b), "{}", path.display());
+            }
+        }
+        per_spec.insert(spec.name.clone(), cells);
+    }
+    let count = |name: &str| per_spec[name].len();
+    assert_eq!(count("baselines"), 24, "Table 1");
+    assert_eq!(count("instructions"), 9, "Table 2");
+    assert_eq!(count("ablation"), 12, "Table 3");
+    assert_eq!(count("scaling"), 18, "Table 4");
+    assert_eq!(count("robustness"), 12, "Table 5");
+    let noise =
+        per_spec["robustness"].iter().find(|c| c.perturbation == "noise" && c.task == "move_box");
+    assert_eq!(noise.map(|c| c.paper), Some(0.75));
+    let fine10 = per_spec["scaling"]
+        .iter()
+        .find(|c| c.variant == "pre100-fine10" && c.task == "stack_boxes")
+        .unwrap();
+    assert_eq!((fine10.paper, fine10.pretrained), (0.06, true));
+    let scratch = per_spec["scaling"].iter().find(|c| !c.pretrained).unwrap();
+    assert_eq!(scratch.variant, "pre0-fine100");
+    // The oracle future frame is not the paper's world-model future: no number beside it.
+    assert!(per_spec["instructions"].iter().all(|c| c.instruction == "crop"));
+}
+
+#[test]
+fn rows_are_checked_and_train_only_their_arm() {
+    let row = |body: &str| format!("{HEAD}[[variants]]\n{body}\n[sizes.cpu]\n{SIZE}");
+    let spec =
+        spec_from(&row("name = \"a+b\"\npretrain = true\npaper = { move_box = 0.5 }")).unwrap();
+    let cells = spec.paper_cells();
+    assert_eq!(cells.len(), 2, "virt and act, the one task: {cells:?}");
+    assert!(cells.iter().all(|c| c.variant == "a+b" && c.paper == 0.5 && c.pretrained));
+    for (bad, says) in [
+        ("name = \"../x\"", "variant name"),
+        ("name = \"\"", "variant name"),
+        ("name = \"a\"\npretrain = false", "arm"),
+        ("name = \"a\"\npaper = { move_box = 0.5 }", "set `pretrain`"),
+        ("name = \"a\"\npretrain = true\npaper = { stack_boxes = 0.5 }", "stack_boxes"),
+    ] {
+        let e = spec_from(&row(bad)).unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains(says), "{bad}: {e}");
+    }
+    let twice = format!(
+        "{HEAD}[[variants]]\nname = \"a\"\n[[variants]]\nname = \"a\"\n[sizes.cpu]\n{SIZE}"
+    );
+    assert!(spec_from(&twice).unwrap_err().to_string().contains("twice"));
 }
 
 const SIZE: &str = r#"presets = { act = "act-tiny" }
@@ -151,6 +221,7 @@ fn cell(pretrained: bool, task: &str, training_seed: u64, successes: usize) -> C
         policy: "virt".into(),
         pretrained,
         task: task.into(),
+        variant: String::new(),
         instruction: "crop".into(),
         perturbation: "none".into(),
         training_seed,
@@ -160,7 +231,7 @@ fn cell(pretrained: bool, task: &str, training_seed: u64, successes: usize) -> C
         success_rate: successes as f64 / 50.0,
         ci95: wilson_interval(successes, 50),
         inference_hz: 100.0,
-        paper: paper_success("virt", pretrained, task),
+        paper: paper_success("virt", pretrained, task, "none"),
     }
 }
 
@@ -180,16 +251,20 @@ fn report_puts_our_numbers_beside_the_papers() {
     write_report(dir.path(), &spec, "cpu", &results).unwrap();
     let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     // An arm pooled over its training seeds, each seed's rate beside it.
-    assert!(md.contains("| virt | VIP | move_box | crop | none | 0.31 | "), "{md}");
+    assert!(md.contains("| virt | VIP | – | move_box | crop | none | 0.31 | "), "{md}");
     assert!(md.contains("| 31/100 | 0: 0.30, 1: 0.32 | 0.92 |"), "{md}");
     assert!(md.contains("| 14/100 | 0: 0.10, 1: 0.18 | 0.87 |"), "{md}");
     assert!(md.contains("| 0/50 | 0: 0.00 | 0.68 |"), "{md}");
     let (lo, hi) = newcombe_interval(31, 100, 14, 100);
-    let row = format!("| virt | move_box | crop | none | 31/100 | 14/100 | +0.17 | {lo:+.2} to {hi:+.2} | +0.05 | yes, above |");
+    let row = format!("| virt | – | move_box | crop | none | 31/100 | 14/100 | +0.17 | {lo:+.2} to {hi:+.2} | +0.05 | yes, above |");
     assert!(md.contains("## VIP − scratch") && md.contains(&row), "{row}\n{md}");
-    assert!(!md.contains("| virt | stack_boxes | crop |"), "no scratch arm, no difference: {md}");
+    assert!(
+        !md.contains("| virt | – | stack_boxes | crop |"),
+        "no scratch arm, no difference: {md}"
+    );
     assert!(dir.path().join("success_crop_none.png").exists());
-    assert_eq!(paper_success("act", false, "move_box"), None);
+    assert_eq!(paper_success("act", false, "move_box", "none"), Some(0.84));
+    assert_eq!(paper_success("act", true, "move_box", "noise"), None, "Table 5 is VIRT's");
 
     // results.json: every (cell, training seed) with its counts, and the differences apart.
     let json: serde_json::Value =

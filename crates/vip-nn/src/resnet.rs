@@ -58,6 +58,14 @@ impl ResNetConfig {
         self.widths[3]
     }
 
+    /// Size `(h, w)` of the output feature map for a `height` x `width` image: the 7x7 stride-2
+    /// stem, the stride-2 max-pool and three stride-2 stages, each `⌊(n − 1) / 2⌋ + 1` with
+    /// their padding.
+    pub fn feature_size(&self, height: usize, width: usize) -> (usize, usize) {
+        let down = |n: usize| (0..5).fold(n, |n, _| n.saturating_sub(1) / 2 + 1);
+        (down(height), down(width))
+    }
+
     /// Builds the backbone.
     pub fn init(&self, device: &Device) -> ResNet {
         let w = self.widths;

@@ -25,6 +25,37 @@ fn setup(name: &str) -> (tempfile::TempDir, PolicyConfig, std::path::PathBuf, Ba
     (tmp, config, path, batch, pred)
 }
 
+#[test]
+fn a_virt_with_a_resnet_encoder_round_trips_without_a_vit() {
+    use vip_nn::resnet::{NormKind, ResNetConfig};
+    let tmp = tmpdir("resnet");
+    let d = Device::flex();
+    d.seed(22);
+    let config = PolicyConfig::Virt(
+        VirtConfig::tiny().with_resnet(Some(ResNetConfig::tiny(NormKind::Batch))),
+    );
+    let policy = config.init(&d).unwrap();
+    let batch = Batch::random(config.io(), 2, 3, 0, &d);
+    let pred = policy.predict_chunk(&batch.observation, &batch.instruction);
+    let path = tmp.path().join("virt.safetensors");
+    checkpoint::save(&path, &policy, &config, &NormStats::identity(4, 6)).unwrap();
+    let ck = checkpoint::load(&path, &Device::flex()).unwrap();
+    assert_eq!(ck.config, config);
+    let again = ck.policy.predict_chunk(&batch.observation, &batch.instruction);
+    assert_eq!((again - pred).abs().max().into_scalar::<f32>(), 0.0);
+    let tensors = read_safetensors_bytes(&std::fs::read(&path).unwrap()).unwrap();
+    assert!(tensors.contains_key("resnet.conv1.weight"));
+    assert!(!tensors.keys().any(|k| k.starts_with("encoder.")), "no ViT");
+    // Its camera tokens are the positions of the last feature map.
+    let PolicyConfig::Virt(v) = &config else { unreachable!() };
+    let (h, w) =
+        ResNetConfig::tiny(NormKind::Batch).feature_size(v.io.image_height, v.io.image_width);
+    assert_eq!(tensors["camera_pos"].shape, vec![h * w, v.d_model]);
+    // ViT weights cannot go into it.
+    let e = ck.policy.load_encoder(&path, None).unwrap_err().to_string();
+    assert!(e.contains("ResNet18"), "{e}");
+}
+
 /// Why loading `path` fails.
 fn refusal(path: &std::path::Path) -> String {
     checkpoint::load(path, &Device::flex()).unwrap_err().to_string()

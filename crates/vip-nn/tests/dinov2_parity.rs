@@ -166,7 +166,7 @@ fn a_virt_policy_loads_encoder_weights_and_its_encoder_gives_the_fixtures_tokens
     assert_eq!(format, VitFormat::HuggingFace);
     let vip_nn::policies::AnyPolicy::Virt(virt) = policy else { unreachable!() };
     let io = io();
-    let got = virt.encoder.forward(to_tensor4(&io["input_a"], &d));
+    let got = virt.encoder.as_ref().expect("a ViT").forward(to_tensor4(&io["input_a"], &d));
     let err = rel_err(&got.into_data().try_into_vec::<f32>().unwrap(), &io["hf_a"].data);
     assert!(err < 1e-4, "relative error {err}");
     // The baselines have ResNets: refused with one line.

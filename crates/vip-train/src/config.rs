@@ -101,6 +101,12 @@ pub struct TrainConfig {
     pub stage_key: String,
     /// Use the point flows in pre-training (false: future frame only — the "F" ablation).
     pub use_flows: bool,
+    /// Use the future frame t+K as the instruction in pre-training (false: the point flows
+    /// alone, no instruction image — the "S" ablation).
+    pub use_future: bool,
+    /// Train on the first ⌈f · E⌉ of each dataset's E episodes (the data-scaling study); the
+    /// normalisation statistics stay those of the whole first dataset.
+    pub episode_fraction: f64,
     /// Predict end-effector positions relative to the current one (`action[0..3] −
     /// observation.ee_pose[0..3]` at t); needs `observation.ee_pose` among the state features.
     pub relative_actions: bool,
@@ -154,6 +160,8 @@ impl Default for TrainConfig {
             boxes: Vec::new(),
             stage_key: "sim.stage".into(),
             use_flows: true,
+            use_future: true,
+            episode_fraction: 1.0,
             flow_mask_rate: 1.25,
             relative_actions: false,
             proprio_noise: 0.0,
@@ -254,6 +262,16 @@ impl TrainConfig {
         real("crop_expand", self.crop_expand, 1.0, 100.0, false)?;
         at_least("proprio_noise", self.proprio_noise, 0.0)?;
         at_least("flow_mask_rate", self.flow_mask_rate, 0.0)?;
+        if !(self.episode_fraction > 0.0 && self.episode_fraction <= 1.0) {
+            return bad("episode_fraction", self.episode_fraction, "a number in (0, 1]");
+        }
+        if self.stage == Stage::Pretrain && !self.use_flows && !self.use_future {
+            return bad(
+                "use_future",
+                false,
+                "true when use_flows is false: pre-training needs the future frame, the flows or both",
+            );
+        }
         Ok(())
     }
 

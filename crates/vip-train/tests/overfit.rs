@@ -1,4 +1,4 @@
-//! VIRT, ACT and ConvMLP drive their error down ≥ 10x on a tiny fixed batch, trained with
+//! VIRT (with its ViT, and with a ResNet18 in its place), ACT and ConvMLP drive their error down ≥ 10x on a tiny fixed batch, trained with
 //! the step training runs ([`vip_train::optim::step`]: global-norm clipping, AdamW).
 //!
 //! The criterion is the L1 error of `predict_chunk` (inference mode: no pixel masking, z = 0
@@ -53,6 +53,8 @@ fn overfit(config: &PolicyConfig, steps: usize, lr: f64, stages: usize, clip: f3
 #[test]
 fn policies_overfit_tiny_batches() {
     use vip_nn::policies::{ActConfig, ConvMlpConfig, VirtConfig};
+    use vip_nn::resnet::{NormKind, ResNetConfig};
+    use vip_nn::tokens::PixelMaskKind;
     let cases = [
         // Laplace NLL (paper Eq. 1), pixel masking off
         (
@@ -69,6 +71,20 @@ fn policies_overfit_tiny_batches() {
             PolicyConfig::Virt(VirtConfig::tiny().with_use_uncertainty(false)),
             800,
             3e-3,
+            3,
+            1.0,
+        ),
+        // a ResNet18 in the ViT's place (the ablation without DINOv2), plain L1
+        (
+            "virt resnet",
+            PolicyConfig::Virt(
+                VirtConfig::tiny()
+                    .with_resnet(Some(ResNetConfig::tiny(NormKind::Batch)))
+                    .with_use_uncertainty(false)
+                    .with_pixel_mask(PixelMaskKind::None),
+            ),
+            500,
+            1e-3,
             3,
             1.0,
         ),

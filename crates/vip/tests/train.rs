@@ -347,6 +347,78 @@ fn skip_idle_leaves_out_exactly_the_rows_where_the_demonstrator_holds_still() {
     assert!(dropped > 0 && dropped * 5 < all.len(), "{dropped} of {} rows idle", all.len());
 }
 
+#[test]
+fn an_episode_fraction_trains_on_the_first_episodes_only() {
+    use vip_train::data::TrainData;
+    use vip_train::TrainConfig;
+    let io = vip_nn::policies::preset("virt-tiny").unwrap().io().clone();
+    let open = |episode_fraction: f64| {
+        let c = TrainConfig { episode_fraction, ..Default::default() };
+        TrainData::open(&[dataset().to_path_buf()], &c, &io, 3, None).unwrap()
+    };
+    let d = vip_data::LeRobotDataset::open(dataset()).unwrap();
+    let episodes = |t: &TrainData| {
+        let mut e: Vec<usize> = t.items.iter().map(|&(_, r)| d.episode_of(r)).collect();
+        e.dedup();
+        e
+    };
+    assert_eq!(episodes(&open(1.0)), [0, 1, 2]);
+    // ⌈0.5 · 3⌉ = 2 episodes, every row of them.
+    let half = open(0.5);
+    assert_eq!(episodes(&half), [0, 1]);
+    assert_eq!(half.items.len(), d.episodes[0].length + d.episodes[1].length);
+    assert_eq!(episodes(&open(0.01)), [0], "at least one episode");
+}
+
+#[test]
+fn pretraining_on_flows_alone_has_no_instruction_image_and_virt_flags_apply() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("s");
+    run_ok(
+        vip()
+            .args(["pretrain", "--preset", "virt-tiny", "--steps", "2", "--no-future"])
+            .args(["--no-uncertainty", "--pixel-mask", "random", "--pixel-mask-ratio", "0.25"])
+            .args(["--episode-fraction", "0.5", "--dataset"])
+            .arg(dataset())
+            .arg("--out")
+            .arg(&run),
+    );
+    let run_json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    let text = run_json.to_string();
+    let train = &run_json["train"];
+    assert_eq!(
+        (train["use_future"].as_bool(), train["episode_fraction"].as_f64()),
+        (Some(false), Some(0.5)),
+        "{text}"
+    );
+    let path = vip_train::run::resolve_checkpoint(&run).unwrap();
+    let ck = checkpoint::load(&path, &burn::prelude::Device::flex()).unwrap();
+    assert_eq!(ck.spec.map(|s| s.instruction), Some(checkpoint::InstructionMode::None));
+    let vip_nn::policies::PolicyConfig::Virt(v) = &ck.config else { panic!("a VIRT") };
+    assert!(!v.use_uncertainty && v.pixel_mask_ratio == 0.25, "{v:?}");
+    assert_eq!(v.pixel_mask, vip_nn::tokens::PixelMaskKind::Random);
+    // The refusals.
+    let out = tmp.path().join("x");
+    let run_arg = run.display().to_string();
+    let pretrain = ["pretrain", "--steps", "1"];
+    let finetune = ["finetune", "--steps", "1", "--from", &run_arg];
+    for (command, extra, needle) in [
+        (&pretrain[..], &["--preset", "act-tiny", "--no-uncertainty"][..], "VIRT settings"),
+        (&pretrain[..], &["--no-flows", "--no-future"][..], "cannot be used with"),
+        (&pretrain[..], &["--episode-fraction", "0"][..], "episode_fraction"),
+        (&finetune[..], &["--resnet-encoder"][..], "--resnet-encoder builds a new encoder"),
+    ] {
+        let mut cmd = vip();
+        cmd.args(command).args(extra).arg("--dataset").arg(dataset()).arg("--out").arg(&out);
+        let o = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        // The first line says it (clap adds its usage below its own errors).
+        let first = err.lines().next().unwrap_or("");
+        assert!(!o.status.success() && first.contains(needle), "{extra:?}: {err}");
+    }
+}
+
 /// The tiny DINOv2 of crates/vip-nn/tests/fixtures (gen_dinov2.py): 24 wide, 2 blocks, 2 heads,
 /// patch 14, trained grid 4x4, Hugging Face layout.
 fn tiny_dinov2() -> PathBuf {

@@ -12,8 +12,8 @@ use crate::plot::{bar_chart, BarChart, BarSeries};
 use crate::stats::{newcombe_interval, wilson_interval};
 use crate::write_whole;
 
-/// One evaluated cell of the grid: (policy, pre-training, task, instruction, perturbation,
-/// training seed).
+/// One evaluated cell of the grid: (policy, pre-training, task, row, instruction,
+/// perturbation, training seed).
 #[derive(Debug, Clone, Serialize)]
 pub struct CellResult {
     /// Policy kind.
@@ -22,6 +22,9 @@ pub struct CellResult {
     pub pretrained: bool,
     /// Task.
     pub task: String,
+    /// The spec's row ([`super::Variant`]) the cell was trained for; empty for a spec without
+    /// rows.
+    pub variant: String,
     /// Instruction at inference.
     pub instruction: String,
     /// Perturbation.
@@ -46,10 +49,11 @@ pub struct CellResult {
 
 impl CellResult {
     /// Which cell this is, in the order reports list it: policy, pre-training (the word
-    /// `with` when pre-trained, else `without`), task, instruction, perturbation.
-    pub fn cell(&self, [with, without]: [&'static str; 2]) -> [&str; 5] {
+    /// `with` when pre-trained, else `without`), row, task, instruction, perturbation.
+    pub fn cell(&self, [with, without]: [&'static str; 2]) -> [&str; 6] {
         let pretraining = if self.pretrained { with } else { without };
-        [&self.policy, pretraining, &self.task, &self.instruction, &self.perturbation]
+        let row = if self.variant.is_empty() { "–" } else { &self.variant };
+        [&self.policy, pretraining, row, &self.task, &self.instruction, &self.perturbation]
     }
 
     fn same_arm(&self, o: &CellResult) -> bool {
@@ -57,12 +61,12 @@ impl CellResult {
     }
 
     fn same_comparison(&self, o: &CellResult) -> bool {
-        (&self.policy, &self.task, &self.instruction, &self.perturbation)
-            == (&o.policy, &o.task, &o.instruction, &o.perturbation)
+        (&self.policy, &self.task, &self.variant, &self.instruction, &self.perturbation)
+            == (&o.policy, &o.task, &o.variant, &o.instruction, &o.perturbation)
     }
 }
 
-/// One arm of the grid, (policy, pre-training, task, instruction, perturbation): its cells of
+/// One arm of the grid, (policy, pre-training, task, row, instruction, perturbation): its cells of
 /// every training seed, pooled.
 struct Arm<'a> {
     /// The cells, one per training seed, in the grid's order.
@@ -101,14 +105,16 @@ impl<'a> Arm<'a> {
     }
 }
 
-/// VIP − scratch for one (policy, task, instruction, perturbation), each arm's successes and
-/// episodes summed over its training seeds.
+/// VIP − scratch for one (policy, task, row, instruction, perturbation), each arm's successes
+/// and episodes summed over its training seeds.
 #[derive(Debug, Clone, Serialize)]
 pub struct Difference {
     /// Policy kind.
     pub policy: String,
     /// Task.
     pub task: String,
+    /// The spec's row; empty for a spec without rows.
+    pub variant: String,
     /// Instruction at inference.
     pub instruction: String,
     /// Perturbation.
@@ -129,9 +135,11 @@ pub struct Difference {
     pub paper: Option<f64>,
 }
 
-/// The paper's VIP − scratch for (policy, task), to its two decimals.
+/// The paper's VIP − scratch for (policy, task), to its two decimals (Table 1: the crop
+/// instruction, no perturbation).
 fn paper_difference(policy: &str, task: &str) -> Option<f64> {
-    let d = paper_success(policy, true, task)? - paper_success(policy, false, task)?;
+    let d =
+        paper_success(policy, true, task, "none")? - paper_success(policy, false, task, "none")?;
     Some((d * 100.0).round() / 100.0)
 }
 
@@ -149,6 +157,7 @@ pub fn differences(results: &[CellResult]) -> Vec<Difference> {
         out.push(Difference {
             policy: c.policy.clone(),
             task: c.task.clone(),
+            variant: c.variant.clone(),
             instruction: c.instruction.clone(),
             perturbation: c.perturbation.clone(),
             vip_successes: vip.successes,
@@ -162,9 +171,11 @@ pub fn differences(results: &[CellResult]) -> Vec<Difference> {
                 scratch.successes,
                 scratch.episodes,
             ),
-            // The paper's rates are for the crop instruction without perturbation: the cells
-            // that carry one.
-            paper: c.paper.and_then(|_| paper_difference(&c.policy, &c.task)),
+            // Table 1 has both arms, for the crop instruction without perturbation and the
+            // policies as they are (no row).
+            paper: (c.variant.is_empty() && c.instruction == "crop" && c.perturbation == "none")
+                .then(|| paper_difference(&c.policy, &c.task))
+                .flatten(),
         });
     }
     out
@@ -173,9 +184,10 @@ pub fn differences(results: &[CellResult]) -> Vec<Difference> {
 /// `results.json`.
 #[derive(Serialize)]
 struct ResultsFile<'a> {
-    /// One per (policy, pre-training, task, instruction, perturbation, training seed).
+    /// One per (policy, pre-training, task, row, instruction, perturbation, training seed).
     cells: &'a [CellResult],
-    /// VIP − scratch per (policy, task, instruction, perturbation), pooled over training seeds.
+    /// VIP − scratch per (policy, task, row, instruction, perturbation), pooled over training
+    /// seeds.
     differences: Vec<Difference>,
 }
 
@@ -194,16 +206,16 @@ pub fn write_report(
         "# {}\n\nSpec `{}`, size `{size}`. Success rates over seeded episodes, pooled over the training seeds of each arm (95 % Wilson interval; the rate of each training seed beside it); the paper's numbers are over 100 trials on its own simulator (Isaac Gym) at full model size.\n\n",
         spec.title, spec.name
     );
-    md += "| policy | pre-training | task | instruction | perturbation | ours | 95 % CI | successes | per training seed | paper | inference Hz |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "| policy | pre-training | row | task | instruction | perturbation | ours | 95 % CI | successes | per training seed | paper | inference Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     for a in &arms {
-        let [policy, pretraining, task, instruction, perturbation] =
+        let [policy, pretraining, row, task, instruction, perturbation] =
             a.first().cell(["VIP", "none"]);
         let (lo, hi) = a.ci95();
         let per_seed: Vec<String> =
             a.cells.iter().map(|c| format!("{}: {:.2}", c.training_seed, c.success_rate)).collect();
         let hz = a.cells.iter().map(|c| c.inference_hz).sum::<f64>() / a.cells.len() as f64;
         md += &format!(
-            "| {policy} | {pretraining} | {task} | {instruction} | {perturbation} | {:.2} | {lo:.2}–{hi:.2} | {}/{} | {} | {} | {hz:.0} |\n",
+            "| {policy} | {pretraining} | {row} | {task} | {instruction} | {perturbation} | {:.2} | {lo:.2}–{hi:.2} | {}/{} | {} | {} | {hz:.0} |\n",
             a.rate(),
             a.successes,
             a.episodes,
@@ -213,7 +225,7 @@ pub fn write_report(
     }
     if !diffs.is_empty() {
         md += "\n## VIP − scratch\n\nPooled success rates (all training seeds of each arm), their difference with a 95 % interval by Newcombe's hybrid score method (from the two Wilson intervals; the pooled episodes count as independent trials, so variation between training seeds beyond that is not in it: see the per-seed rates above), and the paper's difference.\n\n";
-        md += "| policy | task | instruction | perturbation | VIP | scratch | VIP − scratch | 95 % CI | paper | CI excludes 0 |\n|---|---|---|---|---|---|---|---|---|---|\n";
+        md += "| policy | row | task | instruction | perturbation | VIP | scratch | VIP − scratch | 95 % CI | paper | CI excludes 0 |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
         for d in &diffs {
             let (lo, hi) = d.ci95;
             let excludes = if lo > 0.0 {
@@ -224,8 +236,9 @@ pub fn write_report(
                 "no"
             };
             md += &format!(
-                "| {} | {} | {} | {} | {}/{} | {}/{} | {:+.2} | {lo:+.2} to {hi:+.2} | {} | {excludes} |\n",
+                "| {} | {} | {} | {} | {} | {}/{} | {}/{} | {:+.2} | {lo:+.2} to {hi:+.2} | {} | {excludes} |\n",
                 d.policy,
+                if d.variant.is_empty() { "–" } else { &d.variant },
                 d.task,
                 d.instruction,
                 d.perturbation,
@@ -250,32 +263,34 @@ pub fn write_report(
             .filter(|a| a.first().instruction == ins && a.first().perturbation == per)
             .collect();
         let mut series = Vec::new();
-        // One series per (policy, pre-training), in first-seen order: arms come task by task,
-        // so the same key recurs non-adjacently (dedup alone left one series per arm).
-        let mut keys: Vec<(&str, bool)> = Vec::new();
+        // One series per (policy, pre-training, row), in first-seen order: arms come task by
+        // task, so the same key recurs non-adjacently (dedup alone left one series per arm).
+        let mut keys: Vec<(&str, bool, &str)> = Vec::new();
         for a in &cells {
-            let k = (&*a.first().policy, a.first().pretrained);
+            let c = a.first();
+            let k = (&*c.policy, c.pretrained, &*c.variant);
             if !keys.contains(&k) {
                 keys.push(k);
             }
         }
-        for (policy, pt) in keys {
-            let label = format!("{policy} {}", if pt { "VIP" } else { "scratch" });
+        for (policy, pt, row) in keys {
+            let mut label = format!("{policy} {}", if pt { "VIP" } else { "scratch" });
+            if !row.is_empty() {
+                label = format!("{label} {row}");
+            }
             let find = |t: &str| {
                 cells.iter().find(|a| {
                     let c = a.first();
-                    c.task == *t && c.policy == policy && c.pretrained == pt
+                    c.task == *t && c.policy == policy && c.pretrained == pt && c.variant == row
                 })
             };
             let values = spec.tasks.iter().map(|t| find(t).map(|a| a.rate())).collect();
             let errors = spec.tasks.iter().map(|t| find(t).map(|a| a.ci95())).collect();
             series.push(BarSeries { name: format!("ours: {label}"), values, errors });
-            if ins == "crop"
-                && per == "none"
-                && spec.tasks.iter().any(|t| paper_success(policy, pt, t).is_some())
-            {
-                let values = spec.tasks.iter().map(|t| paper_success(policy, pt, t)).collect();
-                series.push(BarSeries::new(format!("paper: {label}"), values));
+            let paper: Vec<Option<f64>> =
+                spec.tasks.iter().map(|t| find(t).and_then(|a| a.first().paper)).collect();
+            if paper.iter().any(Option::is_some) {
+                series.push(BarSeries::new(format!("paper: {label}"), paper));
             }
         }
         let mut chart = BarChart::new(

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use super::report::{write_report, CellResult};
-use super::spec::PRETRAIN_DATA_SEED;
-use super::{paper_success, ExperimentSpec, SizePreset};
+use super::spec::{replace_flags, without_flags, PRETRAIN_DATA_SEED};
+use super::{paper_number, ExperimentSpec, SizePreset, Variant};
 use crate::error::{EvalError, Result};
 
 impl SizePreset {
@@ -141,8 +141,13 @@ pub fn run_experiment(
         ])?;
         Ok(dir)
     };
-    let mut pretrained_runs: BTreeMap<(&str, u64), PathBuf> = BTreeMap::new();
-    if spec.pretrain.contains(&true) {
+    let rows = spec.rows();
+    // Pre-training runs by (policy, seed, the row's pre-training arguments and the flags it
+    // leaves out): rows that pre-train alike share them.
+    type Key<'a> = (&'a str, u64, Vec<String>, Vec<String>);
+    let pretraining = |v: &Variant| (v.pretrain_args.clone(), v.without_args.clone());
+    let mut pretrained_runs: BTreeMap<Key, PathBuf> = BTreeMap::new();
+    if spec.pretrain.contains(&true) && rows.iter().any(|v| v.runs_arm(true)) {
         // Pre-training corpus: its own seeds, far from the fine-tuning ones.
         let ds = collect(&mut r, &z.pretrain_task, z.pretrain_episodes, PRETRAIN_DATA_SEED)?;
         // `vip flows` writes this marker last, once every episode has its flows (it skips the
@@ -158,52 +163,87 @@ pub fn run_experiment(
         }
         for policy in &spec.policies {
             let preset = z.preset_for(size, policy)?;
-            for &seed in &z.seeds {
-                let run = out.join("runs").join(seeded(format!("pretrain-{policy}"), seed));
-                let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
-                args.extend([s("--preset"), preset.clone()]);
-                let extra = z.train_args.clone();
-                args.extend(z.training_flags(z.pretrain_steps, seed, &w, &run, extra));
-                train(&mut r, &run, z.pretrain_steps, args)?;
-                pretrained_runs.insert((policy.as_str(), seed), run);
+            for v in rows.iter().filter(|v| v.runs_arm(true)) {
+                for &seed in &z.seeds {
+                    let (args, without) = pretraining(v);
+                    let key = (policy.as_str(), seed, args, without);
+                    if pretrained_runs.contains_key(&key) {
+                        continue;
+                    }
+                    // The first row with these arguments names the run; none: the plain name.
+                    let name = if key.2.is_empty() && key.3.is_empty() {
+                        format!("pretrain-{policy}")
+                    } else {
+                        format!("pretrain-{policy}-{}", v.name)
+                    };
+                    let run = out.join("runs").join(seeded(name, seed));
+                    let mut args = vec![s("pretrain"), s("--dataset"), s(ds.display())];
+                    args.extend([s("--preset"), preset.clone()]);
+                    let base = without_flags(&z.train_args, &v.without_args);
+                    let extra = replace_flags(&base, &v.pretrain_args);
+                    args.extend(z.training_flags(z.pretrain_steps, seed, &w, &run, extra));
+                    train(&mut r, &run, z.pretrain_steps, args)?;
+                    pretrained_runs.insert(key, run);
+                }
             }
         }
     }
-    // Both arms of every policy, and every (instruction, perturbation) of a fine-tuned run.
+    // Both arms of every policy and row, and every (instruction, perturbation) of a fine-tuned
+    // run.
     let arms: Vec<(&str, bool)> = spec
         .policies
         .iter()
         .flat_map(|p| spec.pretrain.iter().map(move |&pt| (&**p, pt)))
         .collect();
-    let conditions: Vec<(&str, &str)> = spec
-        .instructions
-        .iter()
-        .flat_map(|i| spec.perturbations.iter().map(move |p| (&**i, &**p)))
-        .collect();
     let mut results = Vec::new();
     for task in &spec.tasks {
         let ds = collect(&mut r, task, z.finetune_episodes_for(task), 0)?;
         let steps = z.finetune_steps_for(task);
-        for &(policy, pt) in &arms {
-            for &seed in &z.seeds {
-                let arm = if pt { "vip" } else { "scratch" };
-                let tag = seeded(format!("{policy}-{arm}-{task}"), seed);
-                let run = out.join("runs").join(&tag);
-                let mut args = vec![s("finetune"), s("--dataset"), s(ds.display())];
-                if pt {
-                    args.extend([s("--from"), s(pretrained_runs[&(policy, seed)].display())]);
-                } else {
-                    let preset = z.preset_for(size, policy)?;
-                    args.extend([s("--from-scratch"), s("--preset"), preset]);
-                }
-                args.extend(z.training_flags(steps, seed, &w, &run, z.finetune_args_for(task)));
-                train(&mut r, &run, steps, args)?;
-                let _ = r.run(&[s("plot"), s(run.display())]);
-                for &(instruction, perturbation) in &conditions {
-                    let cell =
-                        Cell { policy, pretrained: pt, task, instruction, perturbation, seed };
-                    let dir = out.join("evals").join(format!("{tag}-{instruction}-{perturbation}"));
-                    results.push(evaluate(&mut r, z, &cell, &run, &dir, &w)?);
+        for v in &rows {
+            let instructions = v.instructions(spec);
+            for &(policy, pt) in arms.iter().filter(|(_, pt)| v.runs_arm(*pt)) {
+                for &seed in &z.seeds {
+                    let arm = if pt { "vip" } else { "scratch" };
+                    let mut tag = format!("{policy}-{arm}-{task}");
+                    if !v.name.is_empty() {
+                        tag = format!("{tag}-{}", v.name);
+                    }
+                    let tag = seeded(tag, seed);
+                    let run = out.join("runs").join(&tag);
+                    let mut args = vec![s("finetune"), s("--dataset"), s(ds.display())];
+                    if pt {
+                        let (pre, without) = pretraining(v);
+                        let key = (policy, seed, pre, without);
+                        args.extend([s("--from"), s(pretrained_runs[&key].display())]);
+                    } else {
+                        let preset = z.preset_for(size, policy)?;
+                        args.extend([s("--from-scratch"), s("--preset"), preset]);
+                    }
+                    let base = without_flags(&z.finetune_args_for(task), &v.without_args);
+                    let mut extra = replace_flags(&base, &v.finetune_args);
+                    if let Some(i) = &v.instruction {
+                        extra = replace_flags(&extra, &[s("--instruction"), i.clone()]);
+                    }
+                    args.extend(z.training_flags(steps, seed, &w, &run, extra));
+                    train(&mut r, &run, steps, args)?;
+                    let _ = r.run(&[s("plot"), s(run.display())]);
+                    for &instruction in &instructions {
+                        for perturbation in &spec.perturbations {
+                            let cell = Cell {
+                                policy,
+                                pretrained: pt,
+                                task,
+                                variant: v,
+                                instruction,
+                                perturbation,
+                                seed,
+                            };
+                            let dir = out
+                                .join("evals")
+                                .join(format!("{tag}-{instruction}-{perturbation}"));
+                            results.push(evaluate(&mut r, z, &cell, &run, &dir, &w)?);
+                        }
+                    }
                 }
             }
         }
@@ -228,6 +268,7 @@ struct Cell<'a> {
     policy: &'a str,
     pretrained: bool,
     task: &'a str,
+    variant: &'a Variant,
     instruction: &'a str,
     perturbation: &'a str,
     seed: u64,
@@ -269,6 +310,7 @@ fn evaluate(
         policy: s(c.policy),
         pretrained: c.pretrained,
         task: s(c.task),
+        variant: c.variant.name.clone(),
         instruction: s(c.instruction),
         perturbation: s(c.perturbation),
         training_seed: c.seed,
@@ -278,8 +320,13 @@ fn evaluate(
         success_rate: v["success_rate"].as_f64().unwrap_or(f64::NAN),
         ci95: (ci[0].as_f64().unwrap_or(0.0), ci[1].as_f64().unwrap_or(1.0)),
         inference_hz: v["inference_hz"].as_f64().unwrap_or(f64::NAN),
-        paper: (c.instruction == "crop" && c.perturbation == "none")
-            .then(|| paper_success(c.policy, c.pretrained, c.task))
-            .flatten(),
+        paper: paper_number(
+            c.policy,
+            c.pretrained,
+            c.task,
+            c.variant,
+            c.instruction,
+            c.perturbation,
+        ),
     })
 }

@@ -70,6 +70,70 @@ pub struct TaskSettings {
     pub train_args: Vec<String>,
 }
 
+/// One row of a paper table that the spec trains for itself (e.g. Table 3's "no
+/// uncertainty", Table 4's "10 % of the pre-training data"): its training flags, optionally one
+/// arm only, an instruction of its own, and the paper's numbers for the row.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Variant {
+    /// Row name: part of the run and evaluation folder names (letters, digits, `-`, `_`, `.`, `+`).
+    pub name: String,
+    /// Extra arguments of this row's `vip pretrain` (a flag named here replaces the size's).
+    /// Rows with the same pre-training arguments share their pre-training runs.
+    #[serde(default)]
+    pub pretrain_args: Vec<String>,
+    /// Extra arguments of this row's `vip finetune` (a flag named here replaces the size's and
+    /// the task's).
+    #[serde(default)]
+    pub finetune_args: Vec<String>,
+    /// Flags of the size's and task's arguments this row leaves out, with their values (e.g.
+    /// `--encoder-weights` for a row without DINOv2).
+    #[serde(default)]
+    pub without_args: Vec<String>,
+    /// Only this arm (true: pre-trained, false: from scratch); default: the spec's `pretrain`.
+    pub pretrain: Option<bool>,
+    /// Instruction this row fine-tunes and evaluates with, instead of the spec's
+    /// `instructions` (which then are the inference instructions of the other rows).
+    pub instruction: Option<String>,
+    /// The paper's success rate of this row by task, where it reports one.
+    #[serde(default)]
+    pub paper: BTreeMap<String, f64>,
+}
+
+impl Variant {
+    /// Whether this row trains the arm `pretrained`, given the spec's arms.
+    pub fn runs_arm(&self, pretrained: bool) -> bool {
+        self.pretrain.is_none_or(|p| p == pretrained)
+    }
+
+    /// The instructions this row's runs are evaluated with: its own, or the spec's.
+    pub fn instructions<'a>(&'a self, spec: &'a ExperimentSpec) -> Vec<&'a str> {
+        match &self.instruction {
+            Some(i) => vec![i.as_str()],
+            None => spec.instructions.iter().map(|i| i.as_str()).collect(),
+        }
+    }
+}
+
+/// An evaluation cell of a spec's grid that has a paper number (training seeds aside).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PaperCell {
+    /// Policy kind.
+    pub policy: String,
+    /// Pre-trained arm.
+    pub pretrained: bool,
+    /// Row name (empty: none).
+    pub variant: String,
+    /// Task.
+    pub task: String,
+    /// Instruction at inference.
+    pub instruction: String,
+    /// Perturbation.
+    pub perturbation: String,
+    /// The paper's success rate.
+    pub paper: f64,
+}
+
 /// An experiment spec (`experiments/<name>.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -90,7 +154,11 @@ pub struct ExperimentSpec {
     /// Perturbations (`none`, `brightness`, `noise`, `blur`).
     #[serde(default = "default_perturbations")]
     pub perturbations: Vec<String>,
-    /// Size presets by name (`cpu`, `paper`).
+    /// Rows of a paper table, each trained for itself (empty: one row, the policies as they
+    /// are).
+    #[serde(default)]
+    pub variants: Vec<Variant>,
+    /// Size presets by name (`smoke`, `cpu`, `paper`).
     pub sizes: BTreeMap<String, SizePreset>,
 }
 
@@ -109,6 +177,18 @@ fn default_seeds() -> Vec<u64> {
 pub(super) const PRETRAIN_DATA_SEED: u64 = 500_000;
 
 impl ExperimentSpec {
+    /// The spec files (`*.toml`) in `dir`, sorted by name.
+    pub fn files_in(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+        let mut v: Vec<_> = fs::read_dir(dir)
+            .map_err(|e| EvalError::io(dir, e))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+            .collect();
+        v.sort();
+        Ok(v)
+    }
+
     /// Reads a spec file.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
@@ -120,6 +200,7 @@ impl ExperimentSpec {
                 path.display()
             )));
         }
+        spec.check_variants().map_err(|e| EvalError::Usage(format!("{}: {e}", path.display())))?;
         for (name, size) in &spec.sizes {
             let in_size =
                 |e: String| EvalError::Usage(format!("{}: size `{name}`: {e}", path.display()));
@@ -132,6 +213,88 @@ impl ExperimentSpec {
             }
         }
         Ok(spec)
+    }
+}
+
+impl ExperimentSpec {
+    /// The rows the grid trains: the spec's variants, or one unnamed row.
+    pub fn rows(&self) -> Vec<Variant> {
+        if self.variants.is_empty() {
+            vec![Variant::default()]
+        } else {
+            self.variants.clone()
+        }
+    }
+
+    /// The cells of the grid that carry a paper number, in the grid's order (what the report
+    /// will set beside the paper).
+    pub fn paper_cells(&self) -> Vec<PaperCell> {
+        let mut out = Vec::new();
+        for task in &self.tasks {
+            for v in &self.rows() {
+                for policy in &self.policies {
+                    for &pt in self.pretrain.iter().filter(|&&p| v.runs_arm(p)) {
+                        for ins in v.instructions(self) {
+                            for per in &self.perturbations {
+                                let Some(paper) =
+                                    super::paper_number(policy, pt, task, v, ins, per)
+                                else {
+                                    continue;
+                                };
+                                out.push(PaperCell {
+                                    policy: policy.clone(),
+                                    pretrained: pt,
+                                    variant: v.name.clone(),
+                                    task: task.clone(),
+                                    instruction: ins.to_string(),
+                                    perturbation: per.clone(),
+                                    paper,
+                                });
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Variant names usable as folder names and given once; each row trains an arm the spec
+    /// has; paper numbers only for tasks the spec runs.
+    fn check_variants(&self) -> std::result::Result<(), String> {
+        let mut seen = Vec::new();
+        for v in &self.variants {
+            let ok = |c: char| c.is_ascii_alphanumeric() || "-_.+".contains(c);
+            if v.name.is_empty() || !v.name.chars().all(ok) || v.name.starts_with('.') {
+                return Err(format!(
+                    "variant name `{}`: use letters, digits, `-`, `_`, `.` and `+`",
+                    v.name
+                ));
+            }
+            if seen.contains(&&v.name) {
+                return Err(format!("variant `{}` is given twice", v.name));
+            }
+            seen.push(&v.name);
+            if !self.pretrain.iter().any(|&p| v.runs_arm(p)) {
+                return Err(format!(
+                    "variant `{}` trains pretrain = {:?}, an arm `pretrain` {:?} does not have",
+                    v.name, v.pretrain, self.pretrain
+                ));
+            }
+            if !v.paper.is_empty() && v.pretrain.is_none() {
+                return Err(format!(
+                    "variant `{}` has paper numbers: set `pretrain` to the arm they are for",
+                    v.name
+                ));
+            }
+            if let Some(task) = v.paper.keys().find(|t| !self.tasks.contains(t)) {
+                return Err(format!(
+                    "variant `{}` has a paper number for `{task}`, a task the spec does not run",
+                    v.name
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -229,20 +392,30 @@ impl SizePreset {
 /// `base` with every flag that `over` names left out (with its values: the arguments up to the
 /// next `--flag`), then `over`.
 pub fn replace_flags(base: &[String], over: &[String]) -> Vec<String> {
-    let name = |a: &str| a.starts_with("--").then(|| a.split('=').next().unwrap_or(a).to_string());
-    let replaced: Vec<String> = over.iter().filter_map(|a| name(a)).collect();
+    let replaced: Vec<String> = over.iter().filter_map(|a| flag_name(a)).collect();
+    let mut out = without_flags(base, &replaced);
+    out.extend(over.iter().cloned());
+    out
+}
+
+/// `base` without the flags named in `flags` (`--name`), each with its values.
+pub fn without_flags(base: &[String], flags: &[String]) -> Vec<String> {
     let mut out = Vec::new();
     let mut skipping = false;
     for a in base {
-        if let Some(flag) = name(a) {
-            skipping = replaced.contains(&flag);
+        if let Some(flag) = flag_name(a) {
+            skipping = flags.contains(&flag);
         }
         if !skipping {
             out.push(a.clone());
         }
     }
-    out.extend(over.iter().cloned());
     out
+}
+
+/// `--name` of an argument `--name` or `--name=value`; `None` for a value.
+fn flag_name(a: &str) -> Option<String> {
+    a.starts_with("--").then(|| a.split('=').next().unwrap_or(a).to_string())
 }
 
 #[cfg(test)]

@@ -223,8 +223,14 @@ impl AnyPolicy {
     ) -> Result<(Self, crate::import::VitFormat)> {
         match self {
             AnyPolicy::Virt(mut v) => {
-                let (encoder, format) = crate::import::load_vit(v.encoder, path, format)?;
-                v.encoder = encoder;
+                let Some(vit) = v.encoder.take() else {
+                    return Err(NnError::Config(
+                        "encoder weights are ViT weights: this VIRT encodes with a ResNet18 (model.resnet)"
+                            .into(),
+                    ));
+                };
+                let (encoder, format) = crate::import::load_vit(vit, path, format)?;
+                v.encoder = Some(encoder);
                 Ok((AnyPolicy::Virt(v), format))
             }
             _ => Err(NnError::Config(

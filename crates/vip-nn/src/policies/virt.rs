@@ -6,6 +6,9 @@
 //! tokens too. These tokens are the memory of a DETR decoder (no encoder layers) whose T
 //! learned queries give one action, one log σ each, per decoder layer; the loss (paper Eq. 1)
 //! is summed over the layers. A stage head optionally predicts the current sub-task.
+//!
+//! For the paper's ablation without DINOv2 (Table 3's first row), `resnet` puts a ResNet18 in
+//! the encoder's place: each position of its last feature map is a token.
 
 use burn::module::Param;
 use burn::nn::loss::CrossEntropyLossConfig;
@@ -14,6 +17,7 @@ use burn::prelude::*;
 
 use crate::loss::{laplace_nll, masked_l1, LOG_SIGMA_CLAMP};
 use crate::policy::{Batch, Instruction, LossOutput, Observation, Policy, PolicyIo, Prediction};
+use crate::resnet::{ResNet, ResNetConfig};
 use crate::tokens::{pixel_keep_mask, BoxEmbed, FlowEncoder, FlowEncoderConfig, PixelMaskKind};
 use crate::transformer::{decode_queries, DecoderLayer, TransformerLayerConfig};
 use crate::vit::{Vit, VitConfig};
@@ -26,6 +30,10 @@ pub struct VirtConfig {
     pub io: PolicyIo,
     /// Image encoder (DINOv2 ViT-S/14 in the paper).
     pub encoder: VitConfig,
+    /// Encode the images with this ResNet18 instead (the ablation without DINOv2; `encoder`
+    /// is then unused): each position of its last feature map is a token.
+    #[config(default = "None")]
+    pub resnet: Option<ResNetConfig>,
     /// Decoder width.
     #[config(default = 512)]
     pub d_model: usize,
@@ -126,6 +134,9 @@ impl VirtConfig {
         at_least("model.stage_weight", self.stage_weight, 0.0)?;
         real("model.pixel_mask_ratio", self.pixel_mask_ratio, 0.0, 1.0, false)?;
         count("model.grid_mask_cell", self.grid_mask_cell, 1..=MAX_IMAGE_SIDE)?;
+        if let Some(r) = &self.resnet {
+            return r.validate_at("model.resnet");
+        }
         let p = self.encoder.patch_size;
         if self.io.image_height < p
             || self.io.image_width < p
@@ -143,7 +154,21 @@ impl VirtConfig {
     /// input projection and the decoder (docs/architecture.md, *Models*); heads, queries, token embeddings and
     /// the flow, box and proprioception projections start fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
-        &["encoder.", "input_proj.", "decoder."]
+        &["encoder.", "resnet.", "input_proj.", "decoder."]
+    }
+
+    /// Tokens per image of `height` x `width` (with the ViT: the class token and the patches).
+    fn tokens_for(&self, height: usize, width: usize) -> usize {
+        match &self.resnet {
+            Some(r) => {
+                let (h, w) = r.feature_size(height, width);
+                h * w
+            }
+            None => {
+                let (gh, gw) = self.encoder.grid_for(height, width);
+                1 + gh * gw
+            }
+        }
     }
 
     /// Parameter prefixes of the output heads: the action, log σ and stage heads. `Transfer::AllButHeads` loads everything
@@ -155,17 +180,20 @@ impl VirtConfig {
     /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
     pub fn init(&self, device: &Device) -> Virt {
         let d = self.d_model;
-        let (gh, gw) = self.encoder.grid_for(self.io.image_height, self.io.image_width);
-        let (ih, iw) = self.encoder.grid_for(self.io.instruction_height, self.io.instruction_width);
+        let camera_tokens = self.tokens_for(self.io.image_height, self.io.image_width);
+        let instruction_tokens =
+            self.tokens_for(self.io.instruction_height, self.io.instruction_width);
+        let width = self.resnet.as_ref().map_or(self.encoder.embed_dim, |r| r.out_channels());
         let small = Initializer::Normal { mean: 0.0, std: 0.02 };
         let layer =
             TransformerLayerConfig::new(d, self.n_heads, self.d_ffn).with_dropout(self.dropout);
         Virt {
-            encoder: self.encoder.init(device),
-            input_proj: LinearConfig::new(self.encoder.embed_dim, d).init(device),
-            camera_pos: small.init([1 + gh * gw, d], device),
+            encoder: self.resnet.is_none().then(|| self.encoder.init(device)),
+            resnet: self.resnet.as_ref().map(|r| r.init(device)),
+            input_proj: LinearConfig::new(width, d).init(device),
+            camera_pos: small.init([camera_tokens, d], device),
             camera_embed: small.init([self.io.cameras, d], device),
-            instruction_pos: small.init([1 + ih * iw, d], device),
+            instruction_pos: small.init([instruction_tokens, d], device),
             type_embed: small.init([5, d], device),
             box_embed: BoxEmbed::new(d, device),
             flow_encoder: FlowEncoderConfig::new(self.io.flow_frames, d).init(device),
@@ -229,15 +257,17 @@ pub(crate) fn mask_kind(i: usize) -> PixelMaskKind {
 /// VIRT. Build with [`VirtConfig::init`].
 #[derive(Module, Debug)]
 pub struct Virt {
-    /// Shared DINOv2 encoder (cameras and instruction).
-    pub encoder: Vit,
+    /// Shared DINOv2 encoder (cameras and instruction); `None` with a ResNet18.
+    pub encoder: Option<Vit>,
+    /// The ResNet18 in the encoder's place (the ablation without DINOv2).
+    pub resnet: Option<ResNet>,
     /// Encoder width → decoder width.
     pub input_proj: Linear,
-    /// Learned position of each token within a camera, `[1 + patches, d]`.
+    /// Learned position of each token within a camera, `[tokens, d]`.
     pub camera_pos: Param<Tensor<2>>,
     /// Learned camera identity, `[cameras, d]`.
     pub camera_embed: Param<Tensor<2>>,
-    /// Learned position of each instruction token, `[1 + patches, d]`.
+    /// Learned position of each instruction token, `[tokens, d]`.
     pub instruction_pos: Param<Tensor<2>>,
     /// Token-type embedding (camera, instruction, box, flow, proprio), `[5, d]`.
     pub type_embed: Param<Tensor<2>>,
@@ -277,6 +307,22 @@ pub struct VirtOutput {
 }
 
 impl Virt {
+    /// The image tokens of the encoder (or the ResNet).
+    ///
+    /// # Shapes
+    /// - `images`: `[n, 3, H, W]` → `[n, tokens, width]`.
+    fn encode(&self, images: Tensor<4>) -> Tensor<3> {
+        match (&self.resnet, &self.encoder) {
+            (Some(r), _) => {
+                let f = r.forward(images);
+                let [n, c, h, w] = f.dims();
+                f.reshape([n, c, h * w]).swap_dims(1, 2)
+            }
+            (None, Some(vit)) => vit.forward(images),
+            (None, None) => unreachable!("VirtConfig::init builds one of them"),
+        }
+    }
+
     fn type_token(&self, kind: usize) -> Tensor<3> {
         self.type_embed.val().narrow(0, kind, 1).unsqueeze_dim(0) // [1, 1, d]
     }
@@ -297,7 +343,7 @@ impl Virt {
         if let Some(keep) = keep {
             images = images * keep;
         }
-        let cam = self.input_proj.forward(self.encoder.forward(images)); // [b*c, n, d]
+        let cam = self.input_proj.forward(self.encode(images)); // [b*c, n, d]
         let [_, n, d] = cam.dims();
         let cam = cam.reshape([b, c * n, d]);
         let cam_pos = (self.camera_pos.val().unsqueeze_dim::<3>(0) // [1, n, d]
@@ -305,7 +351,7 @@ impl Virt {
         .reshape([1, c * n, d])
             + self.type_token(TYPE_CAMERA);
 
-        let ins_tokens = self.input_proj.forward(self.encoder.forward(ins.image.clone()));
+        let ins_tokens = self.input_proj.forward(self.encode(ins.image.clone()));
         let [_, ni, _] = ins_tokens.dims();
         let ins_pos =
             self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);

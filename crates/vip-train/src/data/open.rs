@@ -192,7 +192,8 @@ fn data_spec(
         })?
     };
     let instruction = match config.stage {
-        Stage::Pretrain => InstructionMode::Future,
+        Stage::Pretrain if config.use_future => InstructionMode::Future,
+        Stage::Pretrain => InstructionMode::None,
         Stage::Finetune => config.instruction,
     };
     Ok(DataSpec {
@@ -320,6 +321,8 @@ fn training_rows(
     };
     let config = plan.config;
     let rows = if config.skip_idle { drop_idle_rows(ds, &config.action_key, rows) } else { rows };
+    let kept = kept_episodes(ds.episodes.len(), config.episode_fraction);
+    let rows: Vec<usize> = rows.into_iter().filter(|&r| ds.episode_of(r) < kept).collect();
     if rows.is_empty() {
         return Err(TrainError::Usage(format!(
             "{}: no usable training rows (every flow clip of the policy cameras is static or unusable)",
@@ -327,6 +330,12 @@ fn training_rows(
         )));
     }
     Ok(rows)
+}
+
+/// How many of a dataset's `episodes` a run with `episode_fraction` trains on: ⌈f · E⌉, at
+/// least one (a product that misses an integer by rounding, like 0.1 · 70, counts as it).
+fn kept_episodes(episodes: usize, fraction: f64) -> usize {
+    ((fraction * episodes as f64 - 1e-9).ceil() as usize).clamp(1, episodes.max(1))
 }
 
 /// Fine-tuning on crops: the target boxes of dataset `i` from its box file, when one is given;
@@ -475,4 +484,19 @@ fn relative_stats(ds: &LeRobotDataset, window: &WindowConfig, stats: &mut NormSt
         stats.action_std[d] = if std > 1e-6 { std as f32 } else { 1.0 };
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::kept_episodes;
+
+    #[test]
+    fn a_fraction_keeps_the_first_ceil_of_the_episodes() {
+        assert_eq!(kept_episodes(50, 0.1), 5);
+        assert_eq!(kept_episodes(70, 0.1), 7);
+        assert_eq!(kept_episodes(100, 0.5), 50);
+        assert_eq!(kept_episodes(3, 0.5), 2);
+        assert_eq!(kept_episodes(3, 0.01), 1);
+        assert_eq!(kept_episodes(3, 1.0), 3);
+    }
 }

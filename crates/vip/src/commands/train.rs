@@ -4,10 +4,12 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use vip_nn::checkpoint::{self, InstructionMode};
 use vip_nn::import::VitFormat;
 use vip_nn::policies::{paper_preset, PolicyConfig, Transfer};
+use vip_nn::resnet::ResNetConfig;
+use vip_nn::tokens::PixelMaskKind;
 use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
@@ -91,6 +93,24 @@ pub struct CommonArgs {
     /// lasted.
     #[arg(long)]
     skip_idle: bool,
+    /// Train on the first ⌈F · E⌉ of each dataset's E episodes (0 < F <= 1; the data-scaling
+    /// study); the normalisation statistics stay the whole dataset's.
+    #[arg(long)]
+    episode_fraction: Option<f64>,
+    /// VIRT: encode the images with a ResNet18 (torchvision's widths, BatchNorm) instead of the
+    /// ViT, each position of its last feature map a token: the ablation without DINOv2 (paper
+    /// Table 3's first row). Set when the policy is built (pre-training or --from-scratch).
+    #[arg(long)]
+    resnet_encoder: bool,
+    /// VIRT: train with a plain L1 loss instead of the Laplacian uncertainty (the ablation).
+    #[arg(long)]
+    no_uncertainty: bool,
+    /// VIRT: how training camera images are masked (the paper's: random pixels, ratio 0.5).
+    #[arg(long, value_enum)]
+    pixel_mask: Option<PixelMaskArg>,
+    /// VIRT: fraction τ of the pixels --pixel-mask hides.
+    #[arg(long)]
+    pixel_mask_ratio: Option<f64>,
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
@@ -120,6 +140,33 @@ pub struct PretrainArgs {
     /// Train on the future frame alone (the "F" ablation): no point flows.
     #[arg(long)]
     no_flows: bool,
+    /// Train on the point flows alone (the "S" ablation): no future frame as instruction.
+    #[arg(long, conflicts_with = "no_flows")]
+    no_future: bool,
+}
+
+/// How VIRT masks its training images (`--pixel-mask`).
+#[derive(ValueEnum, Clone, Copy, Debug)]
+enum PixelMaskArg {
+    /// No masking.
+    None,
+    /// Independent pixels (the paper's).
+    Random,
+    /// GridMask squares.
+    Grid,
+    /// Whole 14x14 patches.
+    Patch,
+}
+
+impl From<PixelMaskArg> for PixelMaskKind {
+    fn from(a: PixelMaskArg) -> Self {
+        match a {
+            PixelMaskArg::None => PixelMaskKind::None,
+            PixelMaskArg::Random => PixelMaskKind::Random,
+            PixelMaskArg::Grid => PixelMaskKind::Grid,
+            PixelMaskArg::Patch => PixelMaskKind::Patch,
+        }
+    }
 }
 
 /// Arguments of `vip finetune`.
@@ -157,8 +204,34 @@ pub struct FinetuneArgs {
     boxes: Vec<PathBuf>,
 }
 
-/// Applies --chunk / --image-size / --instruction-size to a policy config.
+/// Applies --chunk / --image-size / --instruction-size and VIRT's loss and masking flags to a
+/// policy config.
 fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
+    let virt_only = a.no_uncertainty
+        || a.pixel_mask.is_some()
+        || a.pixel_mask_ratio.is_some()
+        || a.resnet_encoder;
+    match &mut config {
+        PolicyConfig::Virt(v) => {
+            if a.resnet_encoder {
+                v.resnet = Some(ResNetConfig::new());
+            }
+            if a.no_uncertainty {
+                v.use_uncertainty = false;
+            }
+            if let Some(m) = a.pixel_mask {
+                v.pixel_mask = m.into();
+            }
+            if let Some(r) = a.pixel_mask_ratio {
+                v.pixel_mask_ratio = r;
+            }
+        }
+        other if virt_only => bail!(
+            "--resnet-encoder, --no-uncertainty, --pixel-mask and --pixel-mask-ratio are VIRT settings; this policy is {}",
+            other.kind()
+        ),
+        _ => {}
+    }
     let io = config.io_mut();
     if let Some(t) = a.chunk {
         io.chunk = t;
@@ -218,7 +291,8 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
         checkpoint_every,
         log_every,
         workers,
-        cameras
+        cameras,
+        episode_fraction
     );
     c.validate()?;
     Ok(c)
@@ -232,6 +306,9 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
     let mut train = train_config(&a.common, Stage::Pretrain)?;
     if a.no_flows {
         train.use_flows = false;
+    }
+    if a.no_future {
+        train.use_future = false;
     }
     let plan = TrainPlan {
         datasets: a.common.datasets.clone(),
@@ -251,6 +328,9 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
 pub fn finetune(a: FinetuneArgs) -> Result<()> {
     if a.common.resume {
         return resume(&a.common);
+    }
+    if a.common.resnet_encoder && a.from.is_some() {
+        bail!("--resnet-encoder builds a new encoder: set it when pre-training, or with --from-scratch");
     }
     let mut train = train_config(&a.common, Stage::Finetune)?;
     train.instruction = a.instruction;
