@@ -5,7 +5,8 @@
 use std::path::PathBuf;
 
 use burn::prelude::*;
-use vip_nn::policies::{paper_preset, preset, PolicyConfig, PAPER_PRESETS, PRESETS};
+use vip_nn::policies::{paper_preset, preset, PolicyConfig, VirtConfig, PAPER_PRESETS, PRESETS};
+use vip_nn::resnet::{NormKind, ResNetConfig};
 
 fn configs_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs")
@@ -43,8 +44,17 @@ fn init_prefixes_name_the_pretrained_parts_of_every_kind() {
         ("diffusion-tiny", &["net.backbone.", "net.unet.", "ema.backbone.", "ema.unet."]),
         ("convmlp-tiny", &["backbone."]),
     ];
-    for (name, prefixes) in want {
-        let config = preset(name).unwrap();
+    // A VIRT with a ResNet18 in the ViT's place hands on the ResNet.
+    let resnet = PolicyConfig::Virt(
+        VirtConfig::tiny().with_resnet(Some(ResNetConfig::tiny(NormKind::Batch))),
+    );
+    let configs =
+        want.iter().map(|&(name, prefixes)| (name, preset(name).unwrap(), prefixes)).chain([(
+            "virt-tiny with a ResNet18",
+            resnet,
+            &["resnet.", "input_proj.", "decoder."][..],
+        )]);
+    for (name, config, prefixes) in configs {
         let got = config.pretrained_prefixes();
         assert_eq!(got, prefixes, "{name}");
         let names: Vec<String> =

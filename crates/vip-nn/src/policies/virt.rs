@@ -154,7 +154,11 @@ impl VirtConfig {
     /// input projection and the decoder (docs/architecture.md, *Models*); heads, queries, token embeddings and
     /// the flow, box and proprioception projections start fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
-        &["encoder.", "resnet.", "input_proj.", "decoder."]
+        if self.resnet.is_some() {
+            &["resnet.", "input_proj.", "decoder."]
+        } else {
+            &["encoder.", "input_proj.", "decoder."]
+        }
     }
 
     /// Tokens per image of `height` x `width` (with the ViT: the class token and the patches).
