@@ -79,7 +79,9 @@ pub struct Variant {
     /// Row name: part of the run and evaluation folder names (letters, digits, `-`, `_`, `.`, `+`).
     pub name: String,
     /// Extra arguments of this row's `vip pretrain` (a flag named here replaces the size's).
-    /// Rows with the same pre-training arguments share their pre-training runs.
+    /// Rows with the same pre-training arguments share their pre-training runs. Fine-tuning
+    /// from it inherits the policy settings (e.g. `--resnet-encoder`); a from-scratch arm of
+    /// the row gets only `finetune_args`.
     #[serde(default)]
     pub pretrain_args: Vec<String>,
     /// Extra arguments of this row's `vip finetune` (a flag named here replaces the size's and
