@@ -57,7 +57,7 @@ pub fn paper_number(
         return None;
     }
     if !row.name.is_empty() {
-        let own = row.pretrain.is_none_or(|p| p == pretrained) && perturbation == "none";
+        let own = row.runs_arm(pretrained) && perturbation == "none";
         return own.then(|| row.paper.get(task).copied()).flatten();
     }
     paper_success(policy, pretrained, task, perturbation)

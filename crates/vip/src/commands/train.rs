@@ -206,7 +206,7 @@ pub struct FinetuneArgs {
 
 /// Applies --chunk / --image-size / --instruction-size and VIRT's loss and masking flags to a
 /// policy config.
-fn override_io(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
+fn override_policy(mut config: PolicyConfig, a: &CommonArgs) -> Result<PolicyConfig> {
     let virt_only = a.no_uncertainty
         || a.pixel_mask.is_some()
         || a.pixel_mask_ratio.is_some()
@@ -312,7 +312,7 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
     }
     let plan = TrainPlan {
         datasets: a.common.datasets.clone(),
-        policy: override_io(policy_config(&a.common, None)?, &a.common)?,
+        policy: override_policy(policy_config(&a.common, None)?, &a.common)?,
         train,
         out: a.common.out.clone(),
         init_from: None,
@@ -350,7 +350,7 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
     train.validate()?;
     let plan = TrainPlan {
         datasets: a.common.datasets.clone(),
-        policy: override_io(policy_config(&a.common, a.from.as_ref())?, &a.common)?,
+        policy: override_policy(policy_config(&a.common, a.from.as_ref())?, &a.common)?,
         train,
         out: a.common.out.clone(),
         init_from: a.from.clone(),
