@@ -41,13 +41,16 @@ pub enum InstructionMode {
     Future,
     /// No instruction (a blank image with a zero box).
     None,
+    /// The task's sentence (per stage: the task string split at ", then "), as an
+    /// all-MiniLM-L6-v2 embedding ([`crate::text`]); VIRT only (the paper's Table 2 "Text").
+    Text,
 }
 
 impl std::str::FromStr for InstructionMode {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         <Self as clap::ValueEnum>::from_str(s, false)
-            .map_err(|_| format!("unknown instruction mode `{s}` (crop, future or none)"))
+            .map_err(|_| format!("unknown instruction mode `{s}` (crop, future, none or text)"))
     }
 }
 
@@ -57,6 +60,7 @@ impl std::fmt::Display for InstructionMode {
             Self::Crop => "crop",
             Self::Future => "future",
             Self::None => "none",
+            Self::Text => "text",
         })
     }
 }
@@ -92,6 +96,10 @@ pub struct DataSpec {
     /// absolute actions.
     #[serde(default)]
     pub relative_position_offset: Option<usize>,
+    /// sha256 of the sentence encoder's weights a text-instructed policy was trained with
+    /// ([`crate::text::SentenceEncoder::sha256`]); runners refuse another.
+    #[serde(default)]
+    pub text_encoder: Option<String>,
 }
 
 impl DataSpec {
@@ -112,6 +120,7 @@ impl DataSpec {
             future_offset: 30,
             source_size: None,
             relative_position_offset: None,
+            text_encoder: None,
         }
     }
 

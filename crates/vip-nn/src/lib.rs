@@ -5,6 +5,7 @@
 //! - [`policy`]: the one interface trainers and evaluators use; [`policies`]: VIRT and the
 //!   ACT, Diffusion Policy and ConvMLP baselines.
 //! - [`checkpoint`]: safetensors weights + JSON config + normalisation stats + data spec.
+//! - [`text`]: the all-MiniLM-L6-v2 sentence encoder of text instructions.
 //! - [`preprocess`]: raw images / boxes / proprio → input tensors; [`runner`]: a loaded policy
 //!   answering raw requests in robot units (evaluation, serving).
 //!
@@ -24,6 +25,7 @@ pub mod policy;
 pub mod preprocess;
 pub mod resnet;
 pub mod runner;
+pub mod text;
 pub mod tokens;
 pub mod transformer;
 pub mod unet1d;

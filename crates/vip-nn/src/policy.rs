@@ -33,6 +33,9 @@ pub struct Instruction {
     pub flows: Option<Tensor<4>>,
     /// 1 for a real flow, 0 for padding or a flow dropped by the masking schedule, `[batch, points]`.
     pub flow_valid: Option<Tensor<2>>,
+    /// Sentence embedding of a text instruction (`crate::text`), `[batch, dim]`; text-instructed
+    /// policies read it instead of the image and box, which are then blank.
+    pub text: Option<Tensor<2>>,
 }
 
 /// One training batch.
@@ -225,6 +228,14 @@ impl PolicyIo {
                 instruction.boxes.dims()
             )));
         }
+        if let Some(t) = &instruction.text {
+            if t.dims()[0] != b {
+                return Err(NnError::Shape(format!(
+                    "instruction.text is {:?}, expected [{b}, dim]",
+                    t.dims()
+                )));
+            }
+        }
         match (&instruction.flows, &instruction.flow_valid) {
             (None, None) => {}
             (Some(f), Some(m)) => {
@@ -318,6 +329,7 @@ impl Batch {
                 flow_valid: (flows > 0).then(|| {
                     Tensor::from_data(TensorData::new(flow_valid, [batch, flows]), device)
                 }),
+                text: None,
             },
             actions: Tensor::random([batch, s.chunk, s.action_dim], Normal(0.0, 1.0), device),
             action_valid: Tensor::from_data(TensorData::new(valid, [batch, s.chunk]), device),

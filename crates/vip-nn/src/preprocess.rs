@@ -126,6 +126,12 @@ pub enum InstructionInput<'a> {
     },
     /// No instruction: a mid-grey image (zero after normalisation) and a zero box.
     Blank,
+    /// A text instruction: its sentence embedding ([`crate::text::SentenceEncoder::embed`]),
+    /// with a blank image and a zero box. Every sample of a batch has one, or none has.
+    Text(&'a [f32]),
+    /// A text instruction as words; [`crate::runner::PolicyRunner`] embeds it into [`Self::Text`]
+    /// with the policy's sentence encoder (an [`InputBatch`] cannot: it has none).
+    Prompt(&'a str),
 }
 
 /// Samples being gathered into one batch of policy inputs (host memory, normalised f32).
@@ -140,6 +146,8 @@ pub struct InputBatch {
     flows: Vec<f32>,
     flow_valid: Vec<f32>,
     flow_points: Option<usize>,
+    text: Vec<f32>,
+    text_dim: Option<usize>,
 }
 
 impl InputBatch {
@@ -155,6 +163,8 @@ impl InputBatch {
             flows: Vec::new(),
             flow_valid: Vec::new(),
             flow_points: None,
+            text: Vec::new(),
+            text_dim: None,
         }
     }
 
@@ -194,6 +204,30 @@ impl InputBatch {
                 io.proprio_dim
             )));
         }
+        if let InstructionInput::Prompt(p) = instruction {
+            return Err(NnError::Shape(format!(
+                "the prompt {p:?} must be embedded first (PolicyRunner does it for text policies)"
+            )));
+        }
+        if let InstructionInput::Text(t) = instruction {
+            match self.text_dim {
+                Some(d) if d != t.len() => {
+                    return Err(NnError::Shape(format!(
+                        "a {}-value text embedding in a batch of {d}-value ones",
+                        t.len()
+                    )))
+                }
+                Some(_) => {}
+                None if self.len > 0 => {
+                    return Err(NnError::Shape(
+                        "a text instruction in a batch of samples without one".into(),
+                    ))
+                }
+                None => self.text_dim = Some(t.len()),
+            }
+        } else if self.text_dim.is_some() {
+            return Err(NnError::Shape("a sample without text in a text-instructed batch".into()));
+        }
         for cam in cameras {
             push_image(&mut self.images, *cam, io.image_width, io.image_height);
         }
@@ -214,6 +248,12 @@ impl InputBatch {
                 self.instruction.extend(std::iter::repeat_n(0.0, 3 * iw * ih));
                 [0.0; 4]
             }
+            InstructionInput::Text(t) => {
+                self.instruction.extend(std::iter::repeat_n(0.0, 3 * iw * ih));
+                self.text.extend_from_slice(t);
+                [0.0; 4]
+            }
+            InstructionInput::Prompt(_) => unreachable!("refused above"),
         };
         self.boxes.extend_from_slice(&bbox);
         self.len += 1;
@@ -292,6 +332,9 @@ impl InputBatch {
             }),
             flow_valid: flows
                 .map(|n| Tensor::from_data(TensorData::new(self.flow_valid, [b, n]), device)),
+            text: self
+                .text_dim
+                .map(|d| Tensor::from_data(TensorData::new(self.text, [b, d]), device)),
         };
         Ok((observation, instruction))
     }
@@ -362,5 +405,25 @@ mod tests {
         assert_eq!(ins.image.dims(), [2, 3, 28, 28]);
         assert!(ins.flows.is_none());
         io.check_inputs(&obs, &ins).unwrap();
+    }
+
+    #[test]
+    fn text_batches_are_all_text_of_one_width() {
+        let io = PolicyIo::tiny();
+        let frame = vec![128u8; 42 * 28 * 3];
+        let img = ImageRef::new(&frame, 42, 28).unwrap();
+        let proprio = vec![0.0; io.history * io.proprio_dim];
+        let mut batch = InputBatch::new(&io);
+        batch.push(&[img, img], &proprio, InstructionInput::Text(&[0.5; 6])).unwrap();
+        let err = |b: &mut InputBatch, i| b.push(&[img, img], &proprio, i).unwrap_err().to_string();
+        assert!(err(&mut batch, InstructionInput::Text(&[0.5; 5])).contains("5-value"));
+        assert!(err(&mut batch, InstructionInput::Blank).contains("without text"));
+        assert!(err(&mut batch, InstructionInput::Prompt("red")).contains("embedded first"));
+        batch.push(&[img, img], &proprio, InstructionInput::Text(&[0.25; 6])).unwrap();
+        let (_, ins) = batch.to_tensors(&Device::flex()).unwrap();
+        assert_eq!(ins.text.map(|t| t.dims()), Some([2, 6]));
+        let mut vision = InputBatch::new(&io);
+        vision.push(&[img, img], &proprio, InstructionInput::Blank).unwrap();
+        assert!(err(&mut vision, InstructionInput::Text(&[0.5; 6])).contains("without one"));
     }
 }

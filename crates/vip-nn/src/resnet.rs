@@ -62,8 +62,7 @@ impl ResNetConfig {
     /// stem, the stride-2 max-pool and three stride-2 stages, each `⌊(n − 1) / 2⌋ + 1` with
     /// their padding.
     pub fn feature_size(&self, height: usize, width: usize) -> (usize, usize) {
-        let down = |n: usize| (0..5).fold(n, |n, _| n.saturating_sub(1) / 2 + 1);
-        (down(height), down(width))
+        feature_size(height, width)
     }
 
     /// Builds the backbone.
@@ -273,6 +272,13 @@ impl SpatialSoftmax {
         let grid = Tensor::<2>::from_data(TensorData::new(grid, [h * w, 2]), &device);
         attn.matmul(grid.unsqueeze_dim::<3>(0)).reshape([b, 2 * k])
     }
+}
+
+/// Height and width of ResNet18's last feature map for an image of `height` x `width`
+/// (five stride-2 stages, each `(n - 1) / 2 + 1`).
+pub fn feature_size(height: usize, width: usize) -> (usize, usize) {
+    let down = |n: usize| (0..5).fold(n, |n, _| n.saturating_sub(1) / 2 + 1);
+    (down(height), down(width))
 }
 
 #[cfg(test)]

@@ -6,10 +6,11 @@ use std::path::Path;
 
 use burn::prelude::*;
 
-use crate::checkpoint::{self, Checkpoint, DataSpec, NormStats};
+use crate::checkpoint::{self, Checkpoint, DataSpec, InstructionMode, NormStats};
 use crate::error::{NnError, Result};
-use crate::policy::{Policy, PolicyIo};
+use crate::policy::{Instruction, Observation, Policy, PolicyIo};
 use crate::preprocess::{ImageRef, InputBatch, InstructionInput};
+use crate::text::SentenceEncoder;
 
 /// One request: what the robot sees and what it should do.
 #[derive(Debug, Clone)]
@@ -61,6 +62,8 @@ pub enum OwnedInstruction {
     },
     /// No instruction.
     Blank,
+    /// A text instruction (text-instructed policies): the runner embeds it.
+    Prompt(String),
 }
 
 /// A [`RunnerInput`] that owns its data, so it can cross threads or wait in a batch queue
@@ -88,6 +91,7 @@ impl OwnedRunnerInput {
                 InstructionInput::Image { image: image.image_ref(), bbox: *bbox }
             }
             OwnedInstruction::Blank => InstructionInput::Blank,
+            OwnedInstruction::Prompt(p) => InstructionInput::Prompt(p),
         };
         RunnerInput {
             cameras: self.cameras.iter().map(OwnedImage::image_ref).collect(),
@@ -197,6 +201,8 @@ impl<B: PolicyBackend, S: Send + Sync> PolicyBackend for Intercept<B, S> {
 pub struct PolicyRunner {
     /// The checkpoint (config, stats, spec, weights).
     pub checkpoint: Checkpoint,
+    /// The sentence encoder of a text-instructed policy.
+    text: Option<SentenceEncoder>,
     device: Device,
 }
 
@@ -214,7 +220,16 @@ impl PolicyRunner {
                 "checkpoint has no data spec (cameras, state features); write it with `vip pretrain` or `vip finetune`".into(),
             ));
         }
-        Ok(Self { checkpoint, device })
+        let spec = checkpoint.spec.as_ref().expect("checked above");
+        let text = match spec.instruction {
+            InstructionMode::Text => {
+                let enc = SentenceEncoder::open(&SentenceEncoder::default_dir(), &device)?;
+                check_text_encoder(spec, checkpoint.config.text_dim(), &enc)?;
+                Some(enc)
+            }
+            _ => None,
+        };
+        Ok(Self { checkpoint, text, device })
     }
 
     /// Normalisation statistics.
@@ -229,14 +244,7 @@ impl PolicyRunner {
         }
         let io = self.checkpoint.config.io().clone();
         let stats = &self.checkpoint.stats;
-        let mut batch = InputBatch::new(&io);
-        let mut boxes = Vec::with_capacity(inputs.len());
-        for input in inputs {
-            let mut proprio = input.proprio.clone();
-            stats.normalize_proprio(&mut proprio)?;
-            boxes.push(batch.push(&input.cameras, &proprio, input.instruction)?);
-        }
-        let (observation, instruction) = batch.into_tensors(&self.device)?;
+        let (observation, instruction, boxes) = self.tensors(inputs)?;
         let pred = self.checkpoint.policy.predict(&observation, &instruction);
         let actions = stats.denormalize_actions(pred.actions);
         let actions = host_vec(actions.into_data())?;
@@ -265,6 +273,76 @@ impl PolicyRunner {
             })
             .collect())
     }
+
+    /// Where a VIRT's action queries look for one request ([`crate::policies::Virt::camera_attention`]):
+    /// per policy camera, its grid of attention shares, `(values, [cameras, grid_h, grid_w])`;
+    /// an error for the baselines, which have no such attention.
+    pub fn camera_attention(&self, input: &RunnerInput) -> Result<(Vec<f32>, [usize; 3])> {
+        let crate::policies::AnyPolicy::Virt(virt) = &self.checkpoint.policy else {
+            return Err(NnError::Config(format!(
+                "attention maps are VIRT's decoder cross-attention; this is a {} policy",
+                self.checkpoint.config.kind()
+            )));
+        };
+        let (observation, instruction, _) = self.tensors(std::slice::from_ref(input))?;
+        let map = virt.camera_attention(&observation, &instruction);
+        let [_, c, h, w] = map.dims();
+        Ok((host_vec(map.into_data())?, [c, h, w]))
+    }
+
+    /// The requests as normalised input tensors, with the instruction box of each.
+    fn tensors(&self, inputs: &[RunnerInput]) -> Result<(Observation, Instruction, Vec<[f32; 4]>)> {
+        let io = self.checkpoint.config.io().clone();
+        let stats = &self.checkpoint.stats;
+        let mut batch = InputBatch::new(&io);
+        let mut boxes = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let mut proprio = input.proprio.clone();
+            stats.normalize_proprio(&mut proprio)?;
+            let embedding;
+            let instruction = match (input.instruction, &self.text) {
+                (InstructionInput::Prompt(p), Some(enc)) => {
+                    embedding = enc.embed(&[p])?.remove(0);
+                    InstructionInput::Text(&embedding)
+                }
+                (InstructionInput::Prompt(_), None) => {
+                    return Err(NnError::Shape(
+                        "a text prompt was given to a vision-instructed policy".into(),
+                    ))
+                }
+                (_, Some(_)) => {
+                    return Err(NnError::Shape(
+                        "this policy is text-instructed: send the task's words (a prompt)".into(),
+                    ))
+                }
+                (other, None) => other,
+            };
+            boxes.push(batch.push(&input.cameras, &proprio, instruction)?);
+        }
+        let (observation, instruction) = batch.into_tensors(&self.device)?;
+        Ok((observation, instruction, boxes))
+    }
+}
+
+/// The encoder a text-instructed policy was trained with, and the width it takes: an error
+/// naming both checksums when another encoder is at hand.
+pub fn check_text_encoder(spec: &DataSpec, text_dim: usize, enc: &SentenceEncoder) -> Result<()> {
+    if let Some(want) = &spec.text_encoder {
+        if want != enc.sha256() {
+            return Err(NnError::Config(format!(
+                "the policy was trained with the sentence encoder of sha256 {want}; this one has {} \
+                 (set VIP_TEXT_ENCODER to the folder of the one it was trained with)",
+                enc.sha256()
+            )));
+        }
+    }
+    if text_dim != enc.dim() {
+        return Err(NnError::Config(format!(
+            "the policy takes {text_dim}-value sentence embeddings; the encoder gives {}",
+            enc.dim()
+        )));
+    }
+    Ok(())
 }
 
 fn host_vec<T: burn::tensor::Element>(data: TensorData) -> Result<Vec<T>> {

@@ -85,7 +85,8 @@ impl DecoderLayer {
     /// - `tgt`, `query_pos`: `[batch, queries, d]`
     /// - `memory`, `memory_pos`: `[batch, tokens, d]`
     /// - `memory_pad`: `[batch, tokens]`, true where a token is padding
-    /// - returns `[batch, queries, d]`
+    /// - returns `[batch, queries, d]`, and the cross-attention weights of the queries over
+    ///   the memory tokens, `[batch, heads, queries, tokens]`
     pub fn forward(
         &self,
         tgt: Tensor<3>,
@@ -93,7 +94,7 @@ impl DecoderLayer {
         memory: Tensor<3>,
         memory_pos: Tensor<3>,
         memory_pad: Option<Tensor<2, Bool>>,
-    ) -> Tensor<3> {
+    ) -> (Tensor<3>, Tensor<4>) {
         let q = tgt.clone() + query_pos.clone();
         let attn = self.self_attn.forward(MhaInput::new(q.clone(), q, tgt.clone())).context;
         let tgt = self.norm1.forward(tgt + self.dropout.forward(attn));
@@ -101,17 +102,18 @@ impl DecoderLayer {
         if let Some(pad) = memory_pad {
             input = input.mask_pad(pad);
         }
-        let attn = self.cross_attn.forward(input).context;
-        let tgt = self.norm2.forward(tgt + self.dropout.forward(attn));
+        let cross = self.cross_attn.forward(input);
+        let tgt = self.norm2.forward(tgt + self.dropout.forward(cross.context));
         let ffn =
             self.linear2.forward(self.dropout.forward(relu(self.linear1.forward(tgt.clone()))));
-        self.norm3.forward(tgt + self.dropout.forward(ffn))
+        (self.norm3.forward(tgt + self.dropout.forward(ffn)), cross.weights)
     }
 }
 
 /// The DETR decoder over `layers`: learned `queries` (`[queries, d]`, also their positions)
-/// attend to the memory, starting from zeros; `each` sees every layer's output, and the last
-/// layer's is returned.
+/// attend to the memory, starting from zeros; `each` sees every layer's output and its
+/// cross-attention weights (`[batch, heads, queries, tokens]`), and the last layer's output is
+/// returned.
 ///
 /// # Shapes
 /// - `memory`, `memory_pos`: `[batch, tokens, d]`; `memory_pad`: `[batch, tokens]`, true where
@@ -122,21 +124,22 @@ pub fn decode_queries(
     memory: Tensor<3>,
     memory_pos: Tensor<3>,
     memory_pad: Tensor<2, Bool>,
-    mut each: impl FnMut(&Tensor<3>),
+    mut each: impl FnMut(&Tensor<3>, Tensor<4>),
 ) -> Tensor<3> {
     let [b, _, d] = memory.dims();
     let t = queries.dims()[0];
     let query_pos = queries.unsqueeze_dim::<3>(0).expand([b, t, d]);
     let mut tgt = Tensor::<3>::zeros([b, t, d], &memory.device());
     for layer in layers {
-        tgt = layer.forward(
+        let weights;
+        (tgt, weights) = layer.forward(
             tgt,
             query_pos.clone(),
             memory.clone(),
             memory_pos.clone(),
             Some(memory_pad.clone()),
         );
-        each(&tgt);
+        each(&tgt, weights);
     }
     tgt
 }

@@ -112,7 +112,7 @@ fn detr_decoder_layer_gradients() {
     )
     .greater_elem(0.5);
     let f = |l: &vip_nn::transformer::DecoderLayer, mem: Tensor<3>| {
-        l.forward(tgt.clone(), qpos.clone(), mem, mpos.clone(), Some(pad.clone()))
+        l.forward(tgt.clone(), qpos.clone(), mem, mpos.clone(), Some(pad.clone())).0
     };
     check_block("memory ", &layer, mem, f, [13, 14, 15]);
 }

@@ -79,3 +79,48 @@ fn paper_config_grid_is_11_by_8() {
         (512, 8, 3200, 3, 20)
     );
 }
+
+#[test]
+fn a_text_instructed_virt_reads_the_embedding_not_the_image() {
+    use burn::tensor::Distribution::Normal;
+    let d = Device::flex();
+    d.seed(5);
+    let c = VirtConfig::tiny().with_text_dim(Some(8));
+    c.validate().unwrap();
+    let virt = c.init(&d);
+    let mut batch = Batch::random(&c.io, 2, 0, 0, &d);
+    batch.instruction.text = Some(Tensor::random([2, 8], Normal(0.0, 1.0), &d));
+    let base = virt.predict_chunk(&batch.observation, &batch.instruction);
+    // The instruction image and box are not looked at ...
+    let mut ins = batch.instruction.clone();
+    ins.image = ins.image.clone() * 0.0 + 3.0;
+    ins.boxes = ins.boxes.clone() * 0.0;
+    assert!(max_abs_diff(base.clone(), virt.predict_chunk(&batch.observation, &ins)) < 1e-6);
+    // ... the sentence is.
+    ins.text = Some(Tensor::random([2, 8], Normal(0.0, 1.0), &d));
+    assert!(max_abs_diff(base, virt.predict_chunk(&batch.observation, &ins)) > 1e-4);
+    // It trains: the loss has a gradient through the text projection.
+    let loss = virt.loss(&batch).total;
+    assert!(loss.into_scalar::<f32>().is_finite());
+    // A vision VIRT has no text projection; old checkpoints (no `text_dim`) read as vision.
+    assert!(VirtConfig::tiny().init(&d).text_proj.is_none());
+    let mut json: serde_json::Value = serde_json::to_value(VirtConfig::tiny()).unwrap();
+    json.as_object_mut().unwrap().remove("text_dim").unwrap();
+    let old: VirtConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old.text_dim, None);
+}
+
+#[test]
+fn camera_attention_is_a_share_per_patch_of_each_camera() {
+    let d = Device::flex();
+    d.seed(9);
+    let (c, virt, batch) = tiny(&d, 2, 3);
+    let map = virt.camera_attention(&batch.observation, &batch.instruction);
+    let (gh, gw) = c.encoder.grid_for(c.io.image_height, c.io.image_width);
+    assert_eq!(map.dims(), [2, c.io.cameras, gh, gw]);
+    let values = map.clone().into_data().try_to_vec::<f32>().unwrap();
+    assert!(values.iter().all(|v| *v > 0.0));
+    // Each sample's camera patches take part of the attention, never more than all of it.
+    let per_sample = map.sum_dim(3).sum_dim(2).sum_dim(1).into_data().try_to_vec::<f32>().unwrap();
+    assert!(per_sample.iter().all(|s| *s > 0.0 && *s < 1.0), "{per_sample:?}");
+}

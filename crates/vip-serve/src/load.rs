@@ -102,6 +102,7 @@ pub fn sample_request(
         frames.iter().map(|f| ImageRef::new(f, w, h)).collect::<vip_nn::Result<Vec<_>>>()?;
     let instruction = match info.spec.instruction {
         InstructionMode::None => InstructionInput::Blank,
+        InstructionMode::Text => InstructionInput::Prompt("put the red box in the container"),
         _ => InstructionInput::Crop {
             image: cameras[info.spec.crop_camera],
             bbox: [0.4, 0.4, 0.6, 0.6],

@@ -52,6 +52,10 @@ pub const IMAGE_KEY: &str = "instruction.image";
 pub const IMAGE_BOX_KEY: &str = "instruction.image_box";
 /// Key that asks for no instruction.
 pub const BLANK_KEY: &str = "instruction.blank";
+/// Key of a text instruction (openpi's `prompt`), for text-instructed policies.
+pub const PROMPT_KEY: &str = "prompt";
+/// Longest prompt taken, in bytes.
+pub const MAX_PROMPT_BYTES: usize = 4096;
 /// Version of this message layout, in the metadata under `protocol`.
 pub const PROTOCOL: &str = "vip-serve/1 (openpi websocket, msgpack-numpy)";
 /// Largest image accepted (camera frame or instruction image), in pixels: 4096 x 4096.
@@ -98,10 +102,16 @@ pub fn metadata(info: &PolicyInfo) -> Value {
         .push((STATE_KEY, shape_entry(&[io.history as i64, io.proprio_dim as i64], "float32")));
     let forms: Vec<&str> = match spec.instruction {
         InstructionMode::None => vec![],
+        InstructionMode::Text => vec!["prompt"],
         _ => vec!["box", "image", "blank"],
     };
     let mut keys: Vec<(&str, Value)> = Vec::new();
-    if spec.instruction != InstructionMode::None {
+    if spec.instruction == InstructionMode::Text {
+        keys.push((
+            PROMPT_KEY,
+            map(vec![("shape", Value::Array(vec![])), ("dtype", "str".into())]),
+        ));
+    } else if spec.instruction != InstructionMode::None {
         keys.push((BOX_KEY, shape_entry(&[4], "float32")));
         keys.push((
             CAMERA_KEY,
@@ -317,6 +327,8 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
     let (mut state, mut bbox, mut expand, mut instr_image, mut image_box, mut blank) =
         (None, None, None, None, None, false);
     let mut box_camera = None;
+    let mut prompt = None;
+    let text = spec.instruction == InstructionMode::Text;
     let allow_instruction = spec.instruction != InstructionMode::None;
     for (k, v) in entries {
         let key = text_of(k).ok_or_else(|| bad("observation keys must be strings".into()))?;
@@ -326,6 +338,26 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
         }
         match key {
             STATE_KEY => state = Some(numbers_at_most(v, key, io.history * io.proprio_dim)?),
+            PROMPT_KEY if !text => {
+                return Err(bad(format!(
+                    "unknown key `{key}`: this policy is vision-instructed (mode {}); send the target as `{BOX_KEY}` or `{IMAGE_KEY}`, not words",
+                    spec.instruction
+                )));
+            }
+            PROMPT_KEY => {
+                let words = text_of(v)
+                    .ok_or_else(|| bad(format!("`{key}` must be a string (the task's words)")))?;
+                if words.len() > MAX_PROMPT_BYTES {
+                    return Err(bad(format!(
+                        "`{key}` has {} bytes; at most {MAX_PROMPT_BYTES}",
+                        words.len()
+                    )));
+                }
+                prompt = Some(words.to_string());
+            }
+            BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY if text => {
+                return Err(bad(format!("`{key}`: this policy is text-instructed; send `{PROMPT_KEY}` (the task's words) instead")));
+            }
             BOX_KEY | CAMERA_KEY | EXPAND_KEY | IMAGE_KEY | IMAGE_BOX_KEY | BLANK_KEY
                 if !allow_instruction =>
             {
@@ -394,6 +426,18 @@ pub fn parse_request(bytes: &[u8], io: &PolicyIo, spec: &DataSpec) -> Result<Own
         }
     };
     in_range(&proprio, STATE_KEY)?;
+    if text {
+        let words = prompt.ok_or_else(|| {
+            bad(format!(
+                "missing `{PROMPT_KEY}`: this policy is text-instructed (a string naming the task)"
+            ))
+        })?;
+        return Ok(OwnedRunnerInput {
+            cameras,
+            proprio,
+            instruction: OwnedInstruction::Prompt(words),
+        });
+    }
     let given = [bbox.is_some(), instr_image.is_some(), blank].iter().filter(|&&b| b).count();
     if given > 1 {
         return Err(bad(format!(
@@ -581,6 +625,12 @@ pub fn encode_request(input: &RunnerInput, io: &PolicyIo, spec: &DataSpec) -> Re
         }
         InstructionInput::Blank if spec.instruction == InstructionMode::None => {}
         InstructionInput::Blank => entries.push((BLANK_KEY, Value::Boolean(true))),
+        InstructionInput::Prompt(words) => entries.push((PROMPT_KEY, Value::from(words))),
+        InstructionInput::Text(_) => {
+            return Err(ServeError::Request(
+                "a sentence embedding cannot be sent: send the prompt's words".into(),
+            ))
+        }
     }
     Ok(msgpack::encode(&map(entries)))
 }

@@ -364,6 +364,66 @@ fn bad_input_gets_an_error_and_the_server_keeps_serving() {
 }
 
 #[test]
+fn a_text_policy_takes_openpis_prompt_and_nothing_else() {
+    let runner = text_runner();
+    let io = runner.io().clone();
+    let server = serve(runner.clone(), ServerConfig::default());
+    let remote = RemoteBackend::connect(&server.url(), None).unwrap();
+    let (front, hand) = (frame(64, 48, 1), frame(42, 28, 2));
+    let (f, h) = (ImageRef::new(&front, 64, 48).unwrap(), ImageRef::new(&hand, 42, 28).unwrap());
+    let ask = |words| RunnerInput {
+        cameras: vec![f, h],
+        proprio: proprio(&io, 0.0),
+        instruction: InstructionInput::Prompt(words),
+    };
+    let batch = [ask("put the red box in the container"), ask("put the blue box in the container")];
+    let got = remote.infer(&batch).unwrap();
+    for (input, got) in batch.iter().zip(&got) {
+        assert_close(got, &runner.infer(std::slice::from_ref(input)).unwrap()[0]);
+    }
+    assert_ne!(got[0].actions, got[1].actions, "the words change the actions");
+    let mut c = Connection::open(&server.url(), None).unwrap();
+    let message = |extra: Vec<(&str, Value)>| {
+        let mut entries = vec![
+            ("observation.images.front", u8_array(&[28, 42, 3], &frame(42, 28, 1))),
+            ("observation.images.hand", u8_array(&[28, 42, 3], &frame(42, 28, 2))),
+            ("state", f32_array(&[io.history, io.proprio_dim], &proprio(&io, 0.0))),
+        ];
+        entries.extend(extra);
+        msgpack::encode(&map(entries))
+    };
+    expect_error(&mut c, message(vec![]), "missing `prompt`");
+    expect_error(
+        &mut c,
+        message(vec![("instruction.box", f32_array(&[4], &[0.2, 0.2, 0.5, 0.5]))]),
+        "this policy is text-instructed; send `prompt`",
+    );
+    expect_error(&mut c, message(vec![("prompt", Value::from(3))]), "`prompt` must be a string");
+    let reply =
+        c.call_raw(message(vec![("prompt", Value::from("put the red box in the container"))]));
+    assert!(reply.is_ok(), "a prompt alone is a whole request");
+    let long =
+        "put the red box in the container, carefully, without touching the others ".repeat(3);
+    assert!(long.len() > 200);
+    assert!(
+        c.call_raw(message(vec![("prompt", Value::from(long.as_str()))])).is_ok(),
+        "a long prompt"
+    );
+    let too_long = "x".repeat(vip_serve::protocol::MAX_PROMPT_BYTES + 1);
+    expect_error(&mut c, message(vec![("prompt", Value::from(too_long.as_str()))]), "at most 4096");
+    // A vision policy's runner refuses words, and a text policy's refuses a box.
+    let vision = common::runner();
+    let err = vision.infer(&[ask("put the red box in the container")]).unwrap_err().to_string();
+    assert!(err.contains("vision-instructed"), "{err}");
+    let boxed = RunnerInput {
+        instruction: InstructionInput::Crop { image: f, bbox: [0.2, 0.2, 0.5, 0.5], expand: 1.5 },
+        ..ask("")
+    };
+    let err = runner.infer(&[boxed]).unwrap_err().to_string();
+    assert!(err.contains("text-instructed"), "{err}");
+}
+
+#[test]
 fn a_token_is_required_when_set() {
     let runner = runner();
     let server = serve(

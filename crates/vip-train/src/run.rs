@@ -111,21 +111,9 @@ impl EncoderWeights {
     }
 }
 
-/// sha256 of a file's bytes, lower-case hex, read in blocks.
+/// sha256 of a file's bytes, lower-case hex ([`vip_core::fs::sha256_file`]).
 pub fn sha256_file(path: &Path) -> Result<String> {
-    use sha2::Digest;
-    use std::io::Read;
-    let mut file = File::open(path).map_err(io_err(path))?;
-    let mut hasher = sha2::Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = file.read(&mut buf).map_err(io_err(path))?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    vip_core::fs::sha256_file(path).map_err(io_err(path))
 }
 
 /// `training_state/state.json`.

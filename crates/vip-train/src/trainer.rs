@@ -27,6 +27,7 @@ use crate::run::{
     resolve_checkpoint, CheckpointContent, EncoderWeights, RunDir, RunMeta, TrainingState, FRESH,
     FROM_CHECKPOINT, FROM_ENCODER_WEIGHTS, MODEL_FILE, RUN_FORMAT,
 };
+use vip_nn::checkpoint::InstructionMode;
 
 /// A new training run.
 #[derive(Debug, Clone)]
@@ -133,6 +134,9 @@ pub fn train(
     // Settings and shapes first: nothing is read, built or started on a bad number.
     plan.train.validate()?;
     plan.policy.validate()?;
+    if plan.train.stage == Stage::Finetune && plan.train.instruction == InstructionMode::Text {
+        plan.policy.clone().with_text_dim(1)?; // only VIRT reads text: say so before any data
+    }
     let stages = plan.policy.stages();
     let data = TrainData::open(
         &plan.datasets,
@@ -141,7 +145,8 @@ pub fn train(
         stages,
         plan.cache_dir.as_deref(),
     )?;
-    let mut policy_config = plan.policy.clone();
+    // The data decides the policy's shapes and whether it reads text.
+    let mut policy_config = plan.policy.clone().with_text_dim(data.text_dim())?;
     *policy_config.io_mut() = data.io.clone();
     policy_config.validate()?;
     let (load, keep_fresh) = policy_config.transfer_prefixes(plan.transfer);
@@ -294,6 +299,11 @@ pub fn resume(
         Some((state, last)) => {
             let device = Device::flex().autodiff();
             let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
+            if let (Some(spec), Some(enc)) = (&loaded.spec, &data.text) {
+                // The encoder at hand must be the one the run was trained with.
+                vip_nn::runner::check_text_encoder(spec, meta.policy.text_dim(), enc)
+                    .map_err(|e| TrainError::Usage(format!("{}: {e}", root.display())))?;
+            }
             let policy = with_param_ids(loaded.policy, &state.param_ids)?;
             let opt_path = last.join("training_state/optimizer.bpk");
             let optim = adamw(&meta.train)

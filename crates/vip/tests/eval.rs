@@ -64,6 +64,66 @@ fn eval_is_deterministic_for_a_seed_and_checkpoint() {
 }
 
 #[test]
+fn attention_maps_of_a_text_and_a_crop_policy_side_by_side() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = checkpoint().parent().unwrap().join("ds");
+    let text = tmp.path().join("text");
+    let tiny = ["--batch-size", "4", "--history", "1", "--chunk", "16", "--instruction", "text"];
+    run_ok(&mut finetune_tiny(&ds, 3, &text, &tiny));
+    // The text policy's episode runs through `vip eval` too.
+    let json = run_ok(
+        vip()
+            .arg("eval")
+            .arg("--checkpoint")
+            .arg(&text)
+            .args(["--episodes", "1", "--json"])
+            .arg("--out")
+            .arg(tmp.path().join("eval")),
+    );
+    assert_eq!(episodes(&json).as_array().unwrap().len(), 1);
+    let png = tmp.path().join("attention.png");
+    let out = run_ok(
+        vip()
+            .args(["viz", "attention", "--seed", "3", "--scale", "2", "--checkpoint"])
+            .arg(&text)
+            .arg("--checkpoint")
+            .arg(checkpoint())
+            .arg("--out")
+            .arg(&png),
+    );
+    assert!(
+        out.contains("row 1:") && out.contains("text: \"put the red box in the container\""),
+        "{out}"
+    );
+    assert!(out.contains("row 2:") && out.contains("(crop;"), "{out}");
+    // Two rows of two 64x48 cameras over their heat maps, at scale 2, 4 px apart.
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
+    let info = decoder.read_info().unwrap().info().clone();
+    assert_eq!((info.width, info.height), (2 * 64 * 2, 2 * (2 * 48 * 2) + 4));
+    // Words for a crop policy (or a crop for a text policy) are refused before any episode.
+    let out = vip()
+        .arg("eval")
+        .arg("--checkpoint")
+        .arg(checkpoint())
+        .args(["--episodes", "1", "--instruction", "text"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("trained with `crop`"), "{err}");
+    // A path that holds no checkpoint is one line naming it.
+    let out = vip()
+        .args(["viz", "attention", "--checkpoint", "/nonexistent", "--out"])
+        .arg(tmp.path().join("x.png"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("/nonexistent") && err.lines().count() == 1,
+        "{err}"
+    );
+}
+
+#[test]
 fn a_checkpoint_for_another_task_or_camera_set_is_refused() {
     let out = vip()
         .arg("eval")

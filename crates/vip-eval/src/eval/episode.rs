@@ -10,6 +10,7 @@ use vip_collect::observe::action_vector;
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::preprocess::expand_box;
 use vip_nn::runner::{OwnedInstruction, PolicyBackend};
+use vip_nn::text::stage_text;
 use vip_sim::camera::CameraRig;
 use vip_sim::env::{Action, TabletopEnv};
 use vip_sim::expert::Expert;
@@ -80,6 +81,10 @@ impl EpisodeRunner<'_> {
                             p.whole_image(f[(t + p.future_offset).min(f.len() - 1)].clone())
                         }
                         InstructionMode::None => OwnedInstruction::Blank,
+                        InstructionMode::Text => {
+                            let task = layout.instruction.text();
+                            OwnedInstruction::Prompt(stage_text(&task, stage.stage()).to_string())
+                        }
                     };
                     if let OwnedInstruction::Crop { bbox, expand, .. } = &instruction {
                         last_box = expand_box(*bbox, *expand);

@@ -20,6 +20,7 @@
 //!
 //! Everything public is re-exported here: the paths are `vip_eval::eval::*`.
 
+mod attention;
 mod config;
 mod episode;
 mod gripper;
@@ -29,6 +30,7 @@ mod stage;
 mod video;
 mod workers;
 
+pub use attention::{attention_map, AttentionMap};
 pub use config::{EvalConfig, DEFAULT_EVAL_SEED};
 pub use episode::open_loop_error;
 pub use gripper::{

@@ -85,6 +85,15 @@ pub(super) fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<
             io.action_dim
         )));
     }
+    let text = |m: InstructionMode| m == InstructionMode::Text;
+    if let Some(asked) = cfg.instruction {
+        if text(asked) != text(spec.instruction) {
+            return Err(EvalError::Usage(format!(
+                "--instruction {asked}: the policy was trained with `{}`; a policy reads text only if it was fine-tuned on text (--instruction text), and only text then",
+                spec.instruction
+            )));
+        }
+    }
     if cfg.stage_source == StageSource::Head && backend.stages() == 0 {
         return Err(EvalError::Usage(
             "--stage-source head: this policy has no stage head (its config has stages = 0); use --stage-source rule".into(),

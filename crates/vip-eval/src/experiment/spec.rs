@@ -150,7 +150,8 @@ pub struct ExperimentSpec {
     pub pretrain: Vec<bool>,
     /// Tasks.
     pub tasks: Vec<String>,
-    /// Inference instructions (`crop`, `future`, `none`).
+    /// Inference instructions (`crop`, `future`, `none`; `text` belongs to a row that
+    /// fine-tunes on text, as its own `instruction`).
     #[serde(default = "default_instructions")]
     pub instructions: Vec<String>,
     /// Perturbations (`none`, `brightness`, `noise`, `blur`).

@@ -278,7 +278,7 @@ impl Act {
             memory = layer.forward(memory, memory_pos.clone(), Some(pad.clone()));
         }
         let queries = self.query_embed.val();
-        let tgt = decode_queries(&self.decoder, queries, memory, memory_pos, pad, |_| {});
+        let tgt = decode_queries(&self.decoder, queries, memory, memory_pos, pad, |_, _| {});
         self.action_head.forward(tgt)
     }
 }

@@ -140,6 +140,31 @@ impl PolicyConfig {
         }
     }
 
+    /// Width of the sentence embeddings the policy takes as its instruction (0: it is
+    /// vision-instructed). Only VIRT can be text-instructed.
+    pub fn text_dim(&self) -> usize {
+        match self {
+            PolicyConfig::Virt(c) => c.text_dim.unwrap_or(0),
+            _ => 0,
+        }
+    }
+
+    /// The same policy taking `dim`-value sentence embeddings as its instruction (0: images);
+    /// an error for a policy that cannot (the baselines).
+    pub fn with_text_dim(mut self, dim: usize) -> Result<Self> {
+        match &mut self {
+            PolicyConfig::Virt(c) => c.text_dim = (dim > 0).then_some(dim),
+            other if dim > 0 => {
+                return Err(NnError::Config(format!(
+                    "text instructions are for VIRT (the paper's Table 2); `{}` takes images",
+                    other.kind()
+                )))
+            }
+            _ => {}
+        }
+        Ok(self)
+    }
+
     /// Parameter-name prefixes fine-tuning takes from a pre-trained checkpoint of this policy
     /// (its encoder and decoder, docs/architecture.md, *Models*); the rest starts fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {

@@ -67,6 +67,12 @@ pub struct VirtConfig {
     /// Grid-mask cell in pixels.
     #[config(default = 16)]
     pub grid_mask_cell: usize,
+    /// Width of the sentence embeddings of a text-instructed VIRT (the paper's Table 2 "Text"
+    /// row: 384, all-MiniLM-L6-v2); `None` for a vision-instructed one. A text-instructed
+    /// VIRT takes one instruction token, the projected embedding, in place of the instruction
+    /// image's tokens and its box token.
+    #[config(default = "None")]
+    pub text_dim: Option<usize>,
 }
 
 const TYPE_CAMERA: usize = 0;
@@ -134,6 +140,9 @@ impl VirtConfig {
         at_least("model.stage_weight", self.stage_weight, 0.0)?;
         real("model.pixel_mask_ratio", self.pixel_mask_ratio, 0.0, 1.0, false)?;
         count("model.grid_mask_cell", self.grid_mask_cell, 1..=MAX_IMAGE_SIDE)?;
+        if let Some(t) = self.text_dim {
+            count("model.text_dim", t, 1..=MAX_WIDTH)?;
+        }
         if let Some(r) = &self.resnet {
             return r.validate_at("model.resnet");
         }
@@ -152,7 +161,7 @@ impl VirtConfig {
 
     /// Parameter prefixes fine-tuning takes from a pre-trained VIRT: the DINOv2 encoder, the
     /// input projection and the decoder (docs/architecture.md, *Models*); heads, queries, token embeddings and
-    /// the flow, box and proprioception projections start fresh.
+    /// the flow, box, text and proprioception projections start fresh.
     pub fn pretrained_prefixes(&self) -> &'static [&'static str] {
         if self.resnet.is_some() {
             &["resnet.", "input_proj.", "decoder."]
@@ -175,10 +184,11 @@ impl VirtConfig {
         }
     }
 
-    /// Parameter prefixes of the output heads: the action, log σ and stage heads. `Transfer::AllButHeads` loads everything
-    /// else.
+    /// Parameter prefixes of the output heads: the action, log σ and stage heads, and the text
+    /// projection (a crop-instructed checkpoint has none to give). `Transfer::AllButHeads`
+    /// loads everything else.
     pub fn head_prefixes(&self) -> &'static [&'static str] {
-        &["action_head.", "log_sigma_head.", "stage_head."]
+        &["action_head.", "log_sigma_head.", "stage_head.", "text_proj."]
     }
 
     /// Builds VIRT with fresh weights (load the encoder with [`crate::import::load_vit`]).
@@ -209,6 +219,7 @@ impl VirtConfig {
             action_head: LinearConfig::new(d, self.io.action_dim).init(device),
             log_sigma_head: LinearConfig::new(d, 1).init(device),
             stage_head: (self.stages > 0).then(|| LinearConfig::new(d, self.stages).init(device)),
+            text_proj: self.text_dim.map(|t| LinearConfig::new(t, d).init(device)),
             shapes: VirtShapes::from(self),
         }
     }
@@ -295,6 +306,8 @@ pub struct Virt {
     pub log_sigma_head: Linear,
     /// Sub-task stage head.
     pub stage_head: Option<Linear>,
+    /// Sentence embedding → the one instruction token of a text-instructed VIRT.
+    pub text_proj: Option<Linear>,
     /// Constants.
     pub shapes: VirtShapes,
 }
@@ -355,25 +368,16 @@ impl Virt {
         .reshape([1, c * n, d])
             + self.type_token(TYPE_CAMERA);
 
-        let ins_tokens = self.input_proj.forward(self.encode(ins.image.clone()));
-        let [_, ni, _] = ins_tokens.dims();
-        let ins_pos =
-            self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);
-        let box_token = self.box_embed.forward(ins.boxes.clone());
-        let box_pos = self.type_token(TYPE_BOX);
+        let (ins_tokens, ins_pos) = self.instruction_tokens(ins, b, d, &device);
+        let ni = ins_tokens.dims()[1];
 
         let prop = self.proprio_proj.forward(obs.proprio.clone());
         let [_, hist, _] = prop.dims();
         let prop_pos = self.proprio_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_PROPRIO);
 
-        let mut tokens = vec![cam, ins_tokens, box_token, prop];
-        let mut pos = vec![
-            cam_pos.expand([b, c * n, d]),
-            ins_pos.expand([b, ni, d]),
-            box_pos.expand([b, 1, d]),
-            prop_pos.expand([b, hist, d]),
-        ];
-        let fixed = c * n + ni + 1 + hist;
+        let mut tokens = vec![cam, ins_tokens, prop];
+        let mut pos = vec![cam_pos.expand([b, c * n, d]), ins_pos, prop_pos.expand([b, hist, d])];
+        let fixed = c * n + ni + hist;
         let mut pad = vec![Tensor::<2, Bool>::full([b, fixed], false, &device)];
         if let Some((flow_tokens, flow_pad)) = self.flow_encoder.tokens(&ins.flows, &ins.flow_valid)
         {
@@ -383,6 +387,39 @@ impl Virt {
             pad.push(flow_pad);
         }
         (Tensor::cat(tokens, 1), Tensor::cat(pos, 1), Tensor::cat(pad, 1))
+    }
+
+    /// The instruction's tokens and their positions, `[batch, n, d]` each: the instruction
+    /// image's tokens and the box token, or (text-instructed) the one projected sentence
+    /// embedding. A text-instructed VIRT called with no text (a direct model call: the runner
+    /// refuses it) sees a zero embedding.
+    fn instruction_tokens(
+        &self,
+        ins: &Instruction,
+        b: usize,
+        d: usize,
+        device: &Device,
+    ) -> (Tensor<3>, Tensor<3>) {
+        if let Some(proj) = &self.text_proj {
+            let dim = proj.weight.dims()[0];
+            let text = match &ins.text {
+                Some(t) => t.clone(),
+                None => Tensor::zeros([b, dim], device),
+            };
+            let token = proj.forward(text).unsqueeze_dim::<3>(1);
+            return (token, self.type_token(TYPE_INSTRUCTION).expand([b, 1, d]));
+        }
+        let image = self.input_proj.forward(self.encode(ins.image.clone()));
+        let ni = image.dims()[1];
+        let image_pos =
+            self.instruction_pos.val().unsqueeze_dim::<3>(0) + self.type_token(TYPE_INSTRUCTION);
+        let box_token = self.box_embed.forward(ins.boxes.clone());
+        let tokens = Tensor::cat(vec![image, box_token], 1);
+        let pos = Tensor::cat(
+            vec![image_pos.expand([b, ni, d]), self.type_token(TYPE_BOX).expand([b, 1, d])],
+            1,
+        );
+        (tokens, pos)
     }
 
     /// Runs the decoder and heads.
@@ -400,7 +437,7 @@ impl Virt {
         let mut out = VirtOutput { actions: vec![], log_sigma: vec![], stage_logits: None };
         let mut last = None;
         let queries = self.query_embed.val();
-        decode_queries(&self.decoder, queries, memory, memory_pos, pad, |tgt| {
+        decode_queries(&self.decoder, queries, memory, memory_pos, pad, |tgt, _| {
             let h = self.decoder_norm.forward(tgt.clone());
             out.actions.push(self.action_head.forward(h.clone()));
             let ls = self.log_sigma_head.forward(h.clone()).squeeze_dim::<2>(2);
@@ -411,6 +448,38 @@ impl Virt {
             out.stage_logits = Some(head.forward(h.mean_dim(1).squeeze_dim::<2>(1)));
         }
         out
+    }
+
+    /// Where the action queries look (the paper's Fig. 1): the last decoder layer's
+    /// cross-attention, averaged over heads and queries, on each camera's tokens laid out on
+    /// its grid (the ViT's patches, without the class token; the ResNet's feature map). Each
+    /// value is that token's share of all the attention (instruction, flow and proprioception
+    /// tokens take the rest).
+    ///
+    /// # Shapes
+    /// - returns `[batch, cameras, grid_h, grid_w]`.
+    pub fn camera_attention(&self, obs: &Observation, ins: &Instruction) -> Tensor<4> {
+        let [b, c, _, h, w] = obs.images.dims();
+        let (memory, memory_pos, pad) = self.memory(obs, ins, None);
+        let mut last = None;
+        let queries = self.query_embed.val();
+        decode_queries(&self.decoder, queries, memory, memory_pos, pad, |_, weights| {
+            last = Some(weights);
+        });
+        let weights = last.expect("at least one decoder layer"); // [b, heads, q, tokens]
+        let tokens = weights.dims()[3];
+        let per_token = weights.mean_dim(1).mean_dim(2).reshape([b, tokens]);
+        let ((gh, gw), skip) = match (&self.resnet, &self.encoder) {
+            (Some(_), _) => (crate::resnet::feature_size(h, w), 0),
+            (None, Some(vit)) => ((h / vit.patch_size, w / vit.patch_size), 1),
+            (None, None) => unreachable!("VirtConfig::init builds one of them"),
+        };
+        let n = skip + gh * gw;
+        per_token
+            .narrow(1, 0, c * n)
+            .reshape([b, c, n])
+            .narrow(2, skip, gh * gw)
+            .reshape([b, c, gh, gw])
     }
 
     /// The training keep-mask for a batch (τ of the pixels hidden), if masking is on.

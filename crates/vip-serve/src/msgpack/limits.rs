@@ -73,7 +73,13 @@ impl DecodeLimits {
             max_depth: 4,
             max_values: 2 * (numbers + io.history + 24 * (cameras + 4)),
             max_items: numbers.max(2 * keys),
-            max_str: longest_name + 64,
+            // A text policy's prompt is the longest string a message may hold.
+            max_str: match spec.instruction {
+                vip_nn::checkpoint::InstructionMode::Text => {
+                    (longest_name + 64).max(crate::protocol::MAX_PROMPT_BYTES)
+                }
+                _ => longest_name + 64,
+            },
             max_bin: frame,
             max_bytes: (cameras + 1).saturating_mul(frame).saturating_add(1 << 20),
             allow_ext: false,

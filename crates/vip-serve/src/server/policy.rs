@@ -31,6 +31,9 @@ pub(super) fn warm_up_request(info: &PolicyInfo) -> OwnedRunnerInput {
         proprio: vec![0.0; io.history * io.proprio_dim],
         instruction: match info.spec.instruction {
             InstructionMode::None => OwnedInstruction::Blank,
+            InstructionMode::Text => {
+                OwnedInstruction::Prompt("put the red box in the container".into())
+            }
             _ => OwnedInstruction::Crop {
                 camera: info.spec.crop_camera,
                 bbox: [0.25, 0.25, 0.75, 0.75],

@@ -23,7 +23,22 @@ pub fn spec() -> DataSpec {
 
 /// Saves and loads a randomly initialised virt-tiny with non-trivial statistics.
 pub fn runner() -> Arc<PolicyRunner> {
-    let config = preset("virt-tiny").expect("preset");
+    runner_with(preset("virt-tiny").expect("preset"), spec())
+}
+
+/// A text-instructed virt-tiny (384-value all-MiniLM-L6-v2 embeddings; needs `make setup`'s
+/// sentence encoder).
+pub fn text_runner() -> Arc<PolicyRunner> {
+    let config = preset("virt-tiny").expect("preset").with_text_dim(384).expect("virt");
+    let spec = DataSpec {
+        instruction: vip_nn::checkpoint::InstructionMode::Text,
+        text_encoder: Some(vip_nn::text::MINILM_SHA256.into()),
+        ..spec()
+    };
+    runner_with(config, spec)
+}
+
+fn runner_with(config: vip_nn::policies::PolicyConfig, spec: DataSpec) -> Arc<PolicyRunner> {
     let device = Device::flex();
     device.seed(7);
     let policy = config.init(&device).expect("init");
@@ -36,7 +51,7 @@ pub fn runner() -> Arc<PolicyRunner> {
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("tiny.safetensors");
-    save_with_spec(&path, &policy, &config, &stats, Some(&spec())).expect("save");
+    save_with_spec(&path, &policy, &config, &stats, Some(&spec)).expect("save");
     Arc::new(PolicyRunner::load(&path, &device).expect("load"))
 }
 

@@ -109,6 +109,11 @@ impl TrainData {
                 InstructionMode::None => {
                     inputs.push(&cameras, &proprio, InstructionInput::Blank)?;
                 }
+                InstructionMode::Text => {
+                    let enc = self.text.as_ref().expect("TrainData::open opens it for text");
+                    let embedding = enc.embed(&[self.sentence(set, row)?])?.remove(0);
+                    inputs.push(&cameras, &proprio, InstructionInput::Text(&embedding))?;
+                }
             }
             for (t, pad) in w.action_pad.iter().enumerate() {
                 let mut a = w.actions[t * io.action_dim..(t + 1) * io.action_dim].to_vec();
@@ -122,8 +127,7 @@ impl TrainData {
                 action_valid.push(if *pad { 0.0 } else { 1.0 });
             }
             if let Some(stages) = stage.as_mut() {
-                let s = src.ds.ints(&self.config.stage_key).map(|v| v[row]).unwrap_or(0);
-                stages.push(s.clamp(0, self.stages as i64 - 1));
+                stages.push(self.stage_of(set, row).clamp(0, self.stages as i64 - 1));
             }
         }
         Ok(HostBatch { inputs, actions, action_valid, stage, flows_kept })

@@ -7,7 +7,7 @@
 //! sees exactly the batches an uninterrupted one would.
 //!
 //! - [`TrainData::open`] (`open.rs`): datasets, policy cameras, normalisation, the data spec,
-//!   the training rows;
+//!   the training rows, the sentences of a text-instructed fine-tuning;
 //! - [`TrainData::assemble`] (`batch.rs`): the host batch of one step;
 //! - [`Loader`] (`loader.rs`): background threads and the seeded epoch shuffles.
 
@@ -18,6 +18,7 @@ use vip_flow::store::FlowSidecar;
 use vip_nn::checkpoint::{DataSpec, NormStats};
 use vip_nn::policy::PolicyIo;
 use vip_nn::preprocess::InputBatch;
+use vip_nn::text::SentenceEncoder;
 
 use crate::config::TrainConfig;
 use vip_flow::boxes::BoxTable;
@@ -27,6 +28,13 @@ mod loader;
 mod open;
 
 pub use loader::Loader;
+
+impl TrainData {
+    /// Width of the sentence embeddings the policy must take (0: not text-instructed).
+    pub fn text_dim(&self) -> usize {
+        self.text.as_ref().map_or(0, SentenceEncoder::dim)
+    }
+}
 
 /// One dataset of the training mix with its decoded frames and (pre-training) flows.
 pub struct SourceDataset {
@@ -58,6 +66,9 @@ pub struct TrainData {
     pub stats: NormStats,
     /// Stages of the policy's stage head (0: none).
     pub stages: usize,
+    /// The sentence encoder of a text-instructed fine-tuning (its cache holds every row's
+    /// sentence after [`TrainData::open`]).
+    pub text: Option<SentenceEncoder>,
     config: TrainConfig,
     window: WindowConfig,
 }

@@ -10,6 +10,7 @@ use vip_data::LeRobotDataset;
 use vip_flow::store::{missing_episodes, FlowSidecar};
 use vip_nn::checkpoint::{DataSpec, InstructionMode, NormStats};
 use vip_nn::policy::PolicyIo;
+use vip_nn::text::SentenceEncoder;
 
 use super::{SourceDataset, TrainData};
 use crate::config::{Stage, TrainConfig, IDLE_LOOKAHEAD, IDLE_TOLERANCE};
@@ -83,7 +84,53 @@ impl TrainData {
         if let Some(k) = flow_frames {
             io.flow_frames = k;
         }
-        Ok(Self { sets, items, io, spec, stats, stages, config: config.clone(), window })
+        let mut spec = spec;
+        let text = match spec.instruction {
+            InstructionMode::Text => {
+                let enc = SentenceEncoder::open(
+                    &SentenceEncoder::default_dir(),
+                    &burn::prelude::Device::flex(),
+                )?;
+                spec.text_encoder = Some(enc.sha256().to_string());
+                Some(enc)
+            }
+            _ => None,
+        };
+        let data =
+            Self { sets, items, io, spec, stats, stages, text, config: config.clone(), window };
+        if let Some(enc) = &data.text {
+            // Every sentence once, up front: a row without a task string fails here, and the
+            // loader threads only read the encoder's cache.
+            let mut texts: Vec<&str> = Vec::new();
+            for &(set, row) in &data.items {
+                texts.push(data.sentence(set, row)?);
+            }
+            texts.sort_unstable();
+            texts.dedup();
+            enc.embed(&texts)?;
+        }
+        Ok(data)
+    }
+
+    /// The sentence of a text-instructed sample: its episode's task string; in a dataset with
+    /// stages (`stage_key`), the part of the row's stage ([`vip_nn::text::stage_text`]).
+    pub(super) fn sentence(&self, set: usize, row: usize) -> Result<&str> {
+        let ds = &self.sets[set].ds;
+        let task = ds.task_of_row(row).ok_or_else(|| {
+            TrainError::Usage(format!(
+                "{}: row {row} has no task string; --instruction text needs one per episode",
+                ds.root.display()
+            ))
+        })?;
+        Ok(match ds.ints(&self.config.stage_key) {
+            Some(stages) => vip_nn::text::stage_text(task, stages[row].max(0) as usize),
+            None => task,
+        })
+    }
+
+    /// The sub-task stage of a row (`stage_key`, 0 without the column).
+    pub(super) fn stage_of(&self, set: usize, row: usize) -> i64 {
+        self.sets[set].ds.ints(&self.config.stage_key).map(|v| v[row]).unwrap_or(0)
     }
 }
 
@@ -208,6 +255,7 @@ fn data_spec(
         future_offset: config.future_offset,
         source_size: Some(camera_size(ds, &cameras[0])?),
         relative_position_offset,
+        text_encoder: None, // set once the encoder is open (TrainData::open)
     })
 }
 

@@ -77,7 +77,9 @@ pub struct EpisodeArgs {
     #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
     pub seed: u64,
     /// Instruction: crop (the target's crop from the simulator's segmentation), future (the
-    /// expert's future frame: an oracle), none. Default: what the checkpoint was trained with.
+    /// expert's future frame: an oracle), none, text (the task's words, per stage; for
+    /// policies fine-tuned with `--instruction text`). Default: what the checkpoint was trained
+    /// with.
     #[arg(long)]
     pub instruction: Option<InstructionMode>,
     /// Camera perturbation: none, brightness[:FACTOR] (0.6), noise[:SIGMA] (10), blur.

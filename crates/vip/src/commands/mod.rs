@@ -16,6 +16,7 @@ pub mod sim;
 pub mod teleop;
 pub mod train;
 pub mod view;
+pub mod viz;
 
 /// An error and its causes on one line: `outer: cause: root`.
 pub fn one_line(err: &anyhow::Error) -> String {

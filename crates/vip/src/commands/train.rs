@@ -187,7 +187,9 @@ pub struct FinetuneArgs {
     #[arg(long, value_enum, default_value_t = Transfer::EncoderDecoder, conflicts_with = "from_scratch")]
     transfer: Transfer,
     /// Instruction: crop (target crop from the dataset's boxes), future (ground-truth future
-    /// frame), none.
+    /// frame), none, or text (VIRT only: the episode's task string, per stage the part split at
+    /// ", then ", as an all-MiniLM-L6-v2 embedding from `make setup`'s
+    /// third_party/text/all-minilm-l6-v2, or the folder $VIP_TEXT_ENCODER names).
     #[arg(long, default_value = "crop")]
     instruction: InstructionMode,
     /// Camera the target crop comes from (default: the first policy camera).
