@@ -159,3 +159,31 @@ fn a_dataset_without_stats_json_is_refused_with_the_fix() {
     let e = try_open(&root2).err().expect("refused").to_string();
     assert!(e.contains("no statistics for feature 'action'"), "{e}");
 }
+
+#[test]
+fn fine_tuning_on_the_future_frame_shows_the_crop_cameras() {
+    use burn::prelude::Device;
+    use vip_nn::preprocess::{ImageRef, InputBatch, InstructionInput};
+    let dir = tempfile::tempdir().unwrap();
+    let data = try_open(&dataset(dir.path())).unwrap();
+    assert_eq!(data.spec.crop_camera, 0);
+    let samples: Vec<usize> = (0..data.len()).collect();
+    let got = data.assemble(0, &samples).unwrap().inputs.into_tensors(&Device::flex()).unwrap().1;
+    // The same samples with the front camera's frame t+5 (clipped to the episode) as instruction.
+    let src = &data.sets[0];
+    let frame = |cam: usize, r: usize| ImageRef {
+        rgb: src.frames.frame(cam, r),
+        width: src.frames.width,
+        height: src.frames.height,
+    };
+    let mut want = InputBatch::new(&data.io);
+    for &(_, row) in &data.items {
+        let e = &src.ds.episodes[src.ds.episode_of(row)];
+        let future = (row + 5).min(e.to_index - 1);
+        let proprio = vec![0.0; data.io.history * data.io.proprio_dim];
+        let image = InstructionInput::Image { image: frame(0, future), bbox: [0.0, 0.0, 1.0, 1.0] };
+        want.push(&[frame(0, row), frame(1, row)], &proprio, image).unwrap();
+    }
+    let want = want.into_tensors(&Device::flex()).unwrap().1;
+    assert_eq!(got.image.into_data(), want.image.into_data(), "not the front camera's future");
+}

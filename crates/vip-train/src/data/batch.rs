@@ -10,6 +10,7 @@ use vip_nn::policy::Batch;
 use vip_nn::preprocess::{choose_crop, ImageRef, InputBatch, InstructionInput};
 
 use super::{HostBatch, SourceDataset, TrainData};
+use crate::config::Stage;
 use crate::error::{Result, TrainError};
 
 impl TrainData {
@@ -59,7 +60,12 @@ impl TrainData {
             }
             match self.spec.instruction {
                 InstructionMode::Future => {
-                    let cam = self.instruction_camera(src, row, &mut rng);
+                    // Pre-training shows a random camera's future (with its flows); fine-tuning
+                    // the crop camera's, the one evaluation and world models show.
+                    let cam = match cfg.stage {
+                        Stage::Pretrain => self.instruction_camera(src, row, &mut rng),
+                        Stage::Finetune => self.spec.crop_camera,
+                    };
                     inputs.push(
                         &cameras,
                         &proprio,
