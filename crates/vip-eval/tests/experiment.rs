@@ -84,7 +84,7 @@ fn the_shipped_specs_cover_the_papers_simulated_cells() {
     }
     let count = |name: &str| per_spec[name].len();
     assert_eq!(count("baselines"), 24, "Table 1");
-    assert_eq!(count("instructions"), 12, "Table 2 (all but the world-model Future row)");
+    assert_eq!(count("instructions"), 15, "Table 2");
     assert_eq!(count("ablation"), 12, "Table 3");
     assert_eq!(count("scaling"), 18, "Table 4");
     assert_eq!(count("robustness"), 12, "Table 5");
@@ -99,7 +99,12 @@ fn the_shipped_specs_cover_the_papers_simulated_cells() {
     let scratch = per_spec["scaling"].iter().find(|c| !c.pretrained).unwrap();
     assert_eq!(scratch.variant, "pre0-fine100");
     // The oracle future frame is not the paper's world-model future: no number beside it.
-    assert!(per_spec["instructions"].iter().all(|c| c.instruction != "future"));
+    assert!(per_spec["instructions"].iter().all(|c| c.instruction != "future-oracle"));
+    let future = per_spec["instructions"]
+        .iter()
+        .find(|c| c.instruction == "future" && c.task == "stack_boxes")
+        .unwrap();
+    assert_eq!((future.variant.as_str(), future.paper), ("F+S-future", 0.54));
     let text = per_spec["instructions"].iter().find(|c| c.instruction == "text").unwrap();
     assert_eq!(
         (text.variant.as_str(), text.task.as_str(), text.paper),

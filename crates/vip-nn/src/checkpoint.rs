@@ -37,7 +37,8 @@ pub enum InstructionMode {
     /// Crop of the target object in the current frame (fine-tuning and inference).
     #[default]
     Crop,
-    /// The ground-truth future frame t+K (pre-training; an upper-bound comparison).
+    /// The ground-truth future frame t+K (pre-training; at inference a world model's
+    /// prediction of it, or the true one as an oracle).
     Future,
     /// No instruction (a blank image with a zero box).
     None,

@@ -6,6 +6,7 @@
 //!   ACT, Diffusion Policy and ConvMLP baselines.
 //! - [`checkpoint`]: safetensors weights + JSON config + normalisation stats + data spec.
 //! - [`text`]: the all-MiniLM-L6-v2 sentence encoder of text instructions.
+//! - [`worldmodel`]: the conditional U-Net predicting a camera's future frame (Table 2 "Future").
 //! - [`preprocess`]: raw images / boxes / proprio → input tensors; [`runner`]: a loaded policy
 //!   answering raw requests in robot units (evaluation, serving).
 //!
@@ -30,5 +31,6 @@ pub mod tokens;
 pub mod transformer;
 pub mod unet1d;
 pub mod vit;
+pub mod worldmodel;
 
 pub use error::{NnError, Result};

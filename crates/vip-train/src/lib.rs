@@ -6,6 +6,7 @@
 //! - [`optim`]: AdamW, global-norm clipping, parameter identities for exact resume.
 //! - [`run`]: the run folder, atomic checkpoints, `last`.
 //! - [`trainer`]: the loop ([`trainer::train`], [`trainer::resume`]).
+//! - [`worldmodel`]: training the future-frame world model and judging it (PSNR / SSIM).
 
 #![warn(missing_docs)]
 
@@ -15,6 +16,7 @@ pub mod error;
 pub mod optim;
 pub mod run;
 pub mod trainer;
+pub mod worldmodel;
 
 pub use config::{Stage, TrainConfig};
 pub use error::{Result, TrainError};

@@ -37,6 +37,8 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Neural-net tools: run the DINOv2 encoder on an image.
     Nn(commands::nn::NnArgs),
+    /// A world model predicting a camera's future frame (the paper's Table 2 "Future" instruction): train, judge.
+    Worldmodel(commands::worldmodel::WorldModelArgs),
     /// Figures of a policy's inside: attention maps over the cameras (the paper's Fig. 1).
     Viz(commands::viz::VizArgs),
     /// Benchmarks: a policy preset's forward and training-step time; a policy server under load.
@@ -73,6 +75,7 @@ fn main() {
         Command::Experiment(args) => commands::experiment::run(args),
         Command::Nn(args) => commands::nn::run(args),
         Command::Viz(args) => commands::viz::run(args),
+        Command::Worldmodel(args) => commands::worldmodel::run(args),
         Command::Bench(args) => commands::bench_model::run(args),
         Command::Serve(args) => commands::serve::run(args),
         Command::Rollout(args) => commands::rollout::run(args),

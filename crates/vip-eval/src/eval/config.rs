@@ -23,6 +23,10 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Instruction (default: what the checkpoint was trained with).
     pub instruction: Option<InstructionMode>,
+    /// With the `future` instruction: the world model (run folder or file, from `vip
+    /// worldmodel train`) whose prediction from the current frame is the instruction. None:
+    /// the scripted expert's true future frame (an oracle).
+    pub world_model: Option<PathBuf>,
     /// Image perturbation applied to every camera image the policy sees.
     pub perturb: Perturbation,
     /// Parallel simulators.
@@ -52,6 +56,7 @@ impl EvalConfig {
             episodes,
             seed: DEFAULT_EVAL_SEED,
             instruction: None,
+            world_model: None,
             perturb: Perturbation::None,
             workers: 1,
             video_every: 0,

@@ -6,12 +6,14 @@ use std::collections::VecDeque;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use vip_collect::observe::action_vector;
+use vip_collect::observe::{action_vector, state_feature};
 use vip_nn::checkpoint::InstructionMode;
-use vip_nn::preprocess::expand_box;
+use vip_nn::policy::resize_bilinear_rgb;
+use vip_nn::preprocess::{expand_box, ImageRef};
 use vip_nn::runner::{OwnedInstruction, PolicyBackend};
 use vip_nn::text::stage_text;
-use vip_sim::camera::CameraRig;
+use vip_nn::worldmodel::WorldModelRunner;
+use vip_sim::camera::{CameraImage, CameraRig};
 use vip_sim::env::{Action, TabletopEnv};
 use vip_sim::expert::Expert;
 
@@ -32,6 +34,8 @@ pub(super) struct EpisodeRunner<'a> {
     pub env: TabletopEnv,
     pub rig: CameraRig,
     pub policy: PolicyLink,
+    /// The world model predicting the `future` instruction (None: the expert's true future).
+    pub world_model: Option<WorldModelRunner>,
 }
 
 impl EpisodeRunner<'_> {
@@ -41,7 +45,9 @@ impl EpisodeRunner<'_> {
         let (env, rig) = (&mut self.env, &mut self.rig);
         let seed = cfg.seed + k as u64;
         let future = match p.instruction {
-            InstructionMode::Future => Some(expert_future_frames(p, env, rig, seed)?),
+            InstructionMode::Future if self.world_model.is_none() => {
+                Some(expert_future_frames(p, env, rig, seed)?)
+            }
             _ => None,
         };
         let layout = env.reset(seed);
@@ -76,10 +82,15 @@ impl EpisodeRunner<'_> {
                     let target = layout.instruction.object_at_stage(stage.stage());
                     let instruction = match p.instruction {
                         InstructionMode::Crop => p.crop_instruction(env, &frames, target),
-                        InstructionMode::Future => {
-                            let f = future.as_ref().expect("rendered above");
-                            p.whole_image(f[(t + p.future_offset).min(f.len() - 1)].clone())
-                        }
+                        InstructionMode::Future => match (&self.world_model, &future) {
+                            (Some(wm), _) => {
+                                p.whole_image(predicted_future(wm, p, env, &frames[p.crop_camera])?)
+                            }
+                            (None, Some(f)) => {
+                                p.whole_image(f[(t + p.future_offset).min(f.len() - 1)].clone())
+                            }
+                            (None, None) => unreachable!("the oracle's frames are rendered above"),
+                        },
                         InstructionMode::None => OwnedInstruction::Blank,
                         InstructionMode::Text => {
                             let task = layout.instruction.text();
@@ -132,6 +143,22 @@ impl EpisodeRunner<'_> {
             video: video.finish()?,
         })
     }
+}
+
+/// The world model's prediction of the crop camera's frame `future_offset` steps ahead, at
+/// the policy's camera size.
+fn predicted_future(
+    wm: &WorldModelRunner,
+    p: &Plumbing,
+    env: &TabletopEnv,
+    frame: &CameraImage,
+) -> Result<Vec<u8>> {
+    let (w, h) = p.size;
+    let state = state_feature(&env.robot_state(), &wm.info.state_key).expect("checked in plumbing");
+    let image = ImageRef { rgb: &frame.rgb, width: w, height: h };
+    let pred = wm.predict(&[image], &[&state])?.remove(0);
+    let c = &wm.info.config;
+    Ok(resize_bilinear_rgb(&pred, c.width, c.height, w, h))
 }
 
 /// Frames of the crop camera along the expert's episode of this seed (the "future" oracle).

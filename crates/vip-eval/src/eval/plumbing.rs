@@ -3,10 +3,13 @@
 //! state to features is `vip_collect::observe`, the one collection recorded the training
 //! data with.
 
+use std::path::{Path, PathBuf};
+
 use vip_collect::observe::{camera_index, state_feature, target_boxes, STATE_FEATURES};
 use vip_nn::checkpoint::{DataSpec, InstructionMode};
 use vip_nn::preprocess::choose_crop;
 use vip_nn::runner::{OwnedImage, OwnedInstruction, OwnedRunnerInput, PolicyBackend};
+use vip_nn::worldmodel::WorldModelRunner;
 use vip_sim::camera::CameraImage;
 use vip_sim::env::TabletopEnv;
 use vip_sim::scene::{BoxColor, CAMERA_NAMES};
@@ -26,6 +29,9 @@ pub(super) struct Plumbing {
     pub crop_camera: usize,
     pub crop_expand: f32,
     pub future_offset: usize,
+    /// The world model predicting the future instruction (checked against the policy here;
+    /// each worker loads its own copy).
+    pub world_model: Option<PathBuf>,
     pub history: usize,
     pub chunk: usize,
     pub action_dim: usize,
@@ -99,20 +105,57 @@ pub(super) fn plumbing(backend: &dyn PolicyBackend, cfg: &EvalConfig) -> Result<
             "--stage-source head: this policy has no stage head (its config has stages = 0); use --stage-source rule".into(),
         ));
     }
+    let instruction = cfg.instruction.unwrap_or(spec.instruction);
+    if let Some(path) = &cfg.world_model {
+        check_world_model(path, spec, instruction)?;
+    }
     Ok(Plumbing {
         cameras,
         size: spec.source_size.unwrap_or((io.image_width, io.image_height)),
         state_keys: spec.state_keys.clone(),
         end_effector,
-        instruction: cfg.instruction.unwrap_or(spec.instruction),
+        instruction,
         crop_camera: spec.crop_camera,
         crop_expand: spec.crop_expand,
         future_offset: spec.future_offset,
+        world_model: cfg.world_model.clone(),
         history: io.history,
         chunk: io.chunk,
         action_dim: io.action_dim,
         stage_source: cfg.stage_source,
     })
+}
+
+/// A world model can instruct this policy: the instruction is the future frame, and the model
+/// predicts the policy's crop camera the policy's future offset ahead from a state the
+/// simulator provides.
+fn check_world_model(path: &Path, spec: &DataSpec, instruction: InstructionMode) -> Result<()> {
+    if instruction != InstructionMode::Future {
+        return Err(EvalError::Usage(format!(
+            "--world-model predicts the future frame, but the instruction is `{instruction}`: use --instruction future"
+        )));
+    }
+    let info = WorldModelRunner::load(path, &burn::prelude::Device::flex())?.info;
+    let camera = &spec.cameras[spec.crop_camera];
+    if &info.camera != camera {
+        return Err(EvalError::Usage(format!(
+            "the world model predicts `{}`, the policy's instruction camera is `{camera}`: train one on that camera (vip worldmodel train --camera)",
+            info.camera
+        )));
+    }
+    if info.horizon != spec.future_offset {
+        return Err(EvalError::Usage(format!(
+            "the world model predicts {} steps ahead, the policy was trained on futures {} steps ahead: train one with --horizon {}",
+            info.horizon, spec.future_offset, spec.future_offset
+        )));
+    }
+    if !STATE_FEATURES.contains(&info.state_key.as_str()) {
+        return Err(EvalError::Usage(format!(
+            "the world model's state `{}` is not one the simulator provides",
+            info.state_key
+        )));
+    }
+    Ok(())
 }
 
 impl Plumbing {

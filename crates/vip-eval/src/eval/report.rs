@@ -47,6 +47,9 @@ pub struct EvalReport {
     pub policy: String,
     /// Instruction used.
     pub instruction: InstructionMode,
+    /// With the `future` instruction, the world model that predicted it (None: the expert's
+    /// true future, an oracle).
+    pub world_model: Option<String>,
     /// Perturbation used.
     pub perturbation: Perturbation,
     /// Seed of episode 0.
@@ -99,6 +102,7 @@ impl EvalReport {
             task: cfg.task.name().to_string(),
             policy: backend.kind().to_string(),
             instruction: plumbing.instruction,
+            world_model: plumbing.world_model.as_ref().map(|p| p.display().to_string()),
             perturbation: cfg.perturb,
             seed: cfg.seed,
             episodes: n,
@@ -132,13 +136,23 @@ pub fn write_report(dir: &Path, report: &EvalReport, checkpoint: &str) -> Result
     write_whole(dir, "eval.json", &json)
 }
 
+/// The instruction as `vip eval --instruction` names it, with the world model if one predicted
+/// the future frame.
+fn instruction_name(r: &EvalReport) -> String {
+    match (r.instruction, &r.world_model) {
+        (InstructionMode::Future, Some(wm)) => format!("future (world model `{wm}`)"),
+        (InstructionMode::Future, None) => "future-oracle (the expert's true future frame)".into(),
+        (i, _) => i.to_string(),
+    }
+}
+
 /// The Markdown summary of an evaluation.
 pub fn markdown(r: &EvalReport, checkpoint: &str) -> String {
     let mut s = format!(
         "# Evaluation: {} on `{}`\n\nCheckpoint: `{checkpoint}`  \nInstruction: {}; perturbation: {}; seeds {}..{}; {} workers\n\n",
         r.policy,
         r.task,
-        r.instruction,
+        instruction_name(r),
         perturbation_name(&r.perturbation),
         r.seed,
         r.seed + r.episodes as u64 - 1,

@@ -8,6 +8,7 @@ use std::time::Instant;
 use crossbeam_channel::{bounded, unbounded, Receiver, Sender};
 use vip_core::thread::{catch, join_all};
 use vip_nn::runner::{OwnedRunnerInput, PolicyBackend, RunnerInput, RunnerOutput};
+use vip_nn::worldmodel::WorldModelRunner;
 use vip_sim::camera::{CameraRig, RenderOptions};
 use vip_sim::env::TabletopEnv;
 
@@ -170,17 +171,25 @@ fn worker(
     abort: &AtomicBool,
     link: PolicyLink,
 ) {
-    let set_up = catch(|| simulator(cfg, p.size)).unwrap_or_else(|m| {
+    let set_up = catch(|| {
+        let sim = simulator(cfg, p.size)?;
+        let world_model = match &p.world_model {
+            Some(path) => Some(WorldModelRunner::load(path, &burn::prelude::Device::flex())?),
+            None => None,
+        };
+        Ok((sim, world_model))
+    })
+    .unwrap_or_else(|m| {
         Err(EvalError::Usage(format!("setting up a simulator: it panicked ({m})")))
     });
-    let (env, rig) = match set_up {
+    let ((env, rig), world_model) = match set_up {
         Ok(x) => x,
         Err(e) => {
             let _ = link.to_policy.send(ToPolicy::Done(Err(e)));
             return;
         }
     };
-    let mut runner = EpisodeRunner { cfg, plumbing: p, env, rig, policy: link };
+    let mut runner = EpisodeRunner { cfg, plumbing: p, env, rig, policy: link, world_model };
     loop {
         let k = next.fetch_add(1, Ordering::Relaxed);
         if k >= cfg.episodes || abort.load(Ordering::Relaxed) {

@@ -199,6 +199,15 @@ pub fn run_experiment(
     for task in &spec.tasks {
         let ds = collect(&mut r, task, z.finetune_episodes_for(task), 0)?;
         let steps = z.finetune_steps_for(task);
+        // The world model of the `future` cells: one per task, on its fine-tuning dataset.
+        let world_model = out.join("runs").join(format!("worldmodel-{task}"));
+        let predicts = rows.iter().any(|v| v.instructions(spec).contains(&"future"));
+        if predicts && !world_model.join("run.json").is_file() {
+            let mut args = vec![s("worldmodel"), s("train"), s("--dataset"), s(ds.display())];
+            args.extend([s("--out"), s(world_model.display())]);
+            args.extend(z.worldmodel_args.iter().cloned());
+            r.run(&args)?;
+        }
         for v in &rows {
             let instructions = v.instructions(spec);
             for &(policy, pt) in arms.iter().filter(|(_, pt)| v.runs_arm(*pt)) {
@@ -221,8 +230,8 @@ pub fn run_experiment(
                     }
                     let base = without_flags(&z.finetune_args_for(task), &v.without_args);
                     let mut extra = replace_flags(&base, &v.finetune_args);
-                    if let Some(i) = &v.instruction {
-                        extra = replace_flags(&extra, &[s("--instruction"), i.clone()]);
+                    if let Some(i) = v.finetune_instruction() {
+                        extra = replace_flags(&extra, &[s("--instruction"), s(i)]);
                     }
                     args.extend(z.training_flags(steps, seed, &w, &run, extra));
                     train(&mut r, &run, steps, args)?;
@@ -241,7 +250,8 @@ pub fn run_experiment(
                             let dir = out
                                 .join("evals")
                                 .join(format!("{tag}-{instruction}-{perturbation}"));
-                            results.push(evaluate(&mut r, z, &cell, &run, &dir, &w)?);
+                            let wm = (instruction == "future").then_some(world_model.as_path());
+                            results.push(evaluate(&mut r, z, &cell, &run, &dir, &w, wm)?);
                         }
                     }
                 }
@@ -284,6 +294,7 @@ fn evaluate(
     run: &Path,
     dir: &Path,
     workers: &str,
+    world_model: Option<&Path>,
 ) -> Result<CellResult> {
     let eval_seed = z.eval_seed(c.seed).expect("checked by ExperimentSpec::from_file");
     let read = || -> Result<serde_json::Value> {
@@ -301,6 +312,9 @@ fn evaluate(
         args.extend([s("--instruction"), s(c.instruction), s("--perturb"), s(c.perturbation)]);
         args.extend([s("--workers"), s(workers), s("--video-every"), s(z.eval_episodes.max(1))]);
         args.extend([s("--out"), s(dir.display()), s("--json")]);
+        if let Some(wm) = world_model {
+            args.extend([s("--world-model"), s(wm.display())]);
+        }
         args.extend(z.eval_args.iter().cloned());
         r.run(&args)?;
     }

@@ -48,6 +48,10 @@ pub struct SizePreset {
     /// Extra arguments for `vip eval` (not `--seed` or `--episodes`: the grid sets them).
     #[serde(default)]
     pub eval_args: Vec<String>,
+    /// Extra arguments for `vip worldmodel train`, which the grid runs once per task on the
+    /// task's fine-tuning dataset when a cell is evaluated with the `future` instruction.
+    #[serde(default)]
+    pub worldmodel_args: Vec<String>,
     /// Settings of one task that differ from the size's (e.g. the paper's 50 / 100 / 100
     /// fine-tuning episodes, or what the policy sees of a stacking task).
     #[serde(default)]
@@ -94,8 +98,10 @@ pub struct Variant {
     pub without_args: Vec<String>,
     /// Only this arm (true: pre-trained, false: from scratch); default: the spec's `pretrain`.
     pub pretrain: Option<bool>,
-    /// Instruction this row fine-tunes and evaluates with, instead of the spec's
-    /// `instructions` (which then are the inference instructions of the other rows).
+    /// Instruction this row is evaluated with (`vip eval --instruction`), instead of the
+    /// spec's `instructions` (which then are the inference instructions of the other rows); the
+    /// row also fine-tunes with it, `future` and `future-oracle` both as `future` (the true
+    /// future frame). `future` at inference is the world model's prediction.
     pub instruction: Option<String>,
     /// The paper's success rate of this row by task, where it reports one.
     #[serde(default)]
@@ -106,6 +112,11 @@ impl Variant {
     /// Whether this row trains the arm `pretrained`, given the spec's arms.
     pub fn runs_arm(&self, pretrained: bool) -> bool {
         self.pretrain.is_none_or(|p| p == pretrained)
+    }
+
+    /// The `vip finetune --instruction` of this row, if it has its own.
+    pub fn finetune_instruction(&self) -> Option<&str> {
+        self.instruction.as_deref().map(|i| if i == "future-oracle" { "future" } else { i })
     }
 
     /// The instructions this row's runs are evaluated with: its own, or the spec's.
@@ -150,8 +161,9 @@ pub struct ExperimentSpec {
     pub pretrain: Vec<bool>,
     /// Tasks.
     pub tasks: Vec<String>,
-    /// Inference instructions (`crop`, `future`, `none`; `text` belongs to a row that
-    /// fine-tunes on text, as its own `instruction`).
+    /// Inference instructions (`crop`, `future`: a world model's prediction, `future-oracle`:
+    /// the expert's true future, `none`; `text` belongs to a row that fine-tunes on text, as
+    /// its own `instruction`).
     #[serde(default = "default_instructions")]
     pub instructions: Vec<String>,
     /// Perturbations (`none`, `brightness`, `noise`, `blur`).
@@ -265,6 +277,14 @@ impl ExperimentSpec {
     /// Variant names usable as folder names and given once; each row trains an arm the spec
     /// has; paper numbers only for tasks the spec runs.
     fn check_variants(&self) -> std::result::Result<(), String> {
+        const INSTRUCTIONS: [&str; 5] = ["crop", "future", "future-oracle", "none", "text"];
+        let given =
+            self.instructions.iter().chain(self.variants.iter().flat_map(|v| &v.instruction));
+        for i in given {
+            if !INSTRUCTIONS.contains(&i.as_str()) {
+                return Err(format!("instruction `{i}`: use one of {INSTRUCTIONS:?}"));
+            }
+        }
         let mut seen = Vec::new();
         for v in &self.variants {
             let ok = |c: char| c.is_ascii_alphanumeric() || "-_.+".contains(c);

@@ -76,12 +76,14 @@ pub struct EpisodeArgs {
     /// Seed of episode 0 (the default is far from the training seeds of `vip collect`).
     #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
     pub seed: u64,
-    /// Instruction: crop (the target's crop from the simulator's segmentation), future (the
-    /// expert's future frame: an oracle), none, text (the task's words, per stage; for
-    /// policies fine-tuned with `--instruction text`). Default: what the checkpoint was trained
-    /// with.
+    /// Instruction. Default: what the checkpoint was trained with (for `future`: the oracle,
+    /// or the world model when --world-model is given).
+    #[arg(long, value_enum)]
+    pub instruction: Option<EvalInstruction>,
+    /// World model (run folder of `vip worldmodel train`, or its file) predicting the future
+    /// frame from the current one: the `future` instruction.
     #[arg(long)]
-    pub instruction: Option<InstructionMode>,
+    pub world_model: Option<PathBuf>,
     /// Camera perturbation: none, brightness[:FACTOR] (0.6), noise[:SIGMA] (10), blur.
     #[arg(long, default_value = "none")]
     pub perturb: Perturbation,
@@ -128,10 +130,20 @@ impl EpisodeArgs {
     }
 
     /// The evaluation settings for `task`, writing videos into `out`.
-    pub fn config(&self, task: TaskKind, out: PathBuf) -> EvalConfig {
+    pub fn config(&self, task: TaskKind, out: PathBuf) -> Result<EvalConfig> {
         let mut cfg = EvalConfig::new(task, self.episodes);
         cfg.seed = self.seed;
-        cfg.instruction = self.instruction;
+        match (self.instruction, &self.world_model) {
+            (Some(EvalInstruction::Future), None) => anyhow::bail!(
+                "--instruction future takes its frame from a world model: add --world-model RUN (vip worldmodel train), or use --instruction future-oracle for the expert's true future"
+            ),
+            (Some(EvalInstruction::FutureOracle), Some(_)) => anyhow::bail!(
+                "--instruction future-oracle shows the expert's true future; drop --world-model, or use --instruction future"
+            ),
+            (None, Some(_)) => cfg.instruction = Some(InstructionMode::Future),
+            (i, _) => cfg.instruction = i.map(EvalInstruction::mode),
+        }
+        cfg.world_model = self.world_model.clone();
         cfg.perturb = self.perturb;
         cfg.workers = self.workers.unwrap_or_else(super::default_workers);
         cfg.video_every = self.video_every;
@@ -141,7 +153,34 @@ impl EpisodeArgs {
         cfg.allow_task_mismatch = self.allow_task_mismatch;
         cfg.stage_source = self.stage_source;
         cfg.gripper = self.gripper;
-        cfg
+        Ok(cfg)
+    }
+}
+
+/// What instructs the policy in `vip eval` and `vip rollout`.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EvalInstruction {
+    /// The target's crop from the simulator's segmentation.
+    Crop,
+    /// The world model's prediction of the crop camera's future frame (needs --world-model).
+    Future,
+    /// The scripted expert's true future frame of the same seed: an oracle, no paper row.
+    FutureOracle,
+    /// None (a blank image).
+    None,
+    /// The task's words, per stage (policies fine-tuned with `--instruction text`).
+    Text,
+}
+
+impl EvalInstruction {
+    /// The instruction mode the policy is fed with.
+    pub fn mode(self) -> InstructionMode {
+        match self {
+            Self::Crop => InstructionMode::Crop,
+            Self::Future | Self::FutureOracle => InstructionMode::Future,
+            Self::None => InstructionMode::None,
+            Self::Text => InstructionMode::Text,
+        }
     }
 }
 

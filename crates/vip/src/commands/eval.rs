@@ -40,7 +40,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| path.parent().unwrap_or(&path).join(format!("eval-{}", task.name())));
-    let cfg = a.episodes.config(task, out.clone());
+    let cfg = a.episodes.config(task, out.clone())?;
     if a.open_loop {
         let (err, n) = vip_eval::eval::open_loop_error(&runner, &cfg, cfg.seed)?;
         println!("{}", serde_json::json!({ "seed": cfg.seed, "steps": n, "mean_abs_error": err }));

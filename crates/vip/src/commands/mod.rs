@@ -17,6 +17,7 @@ pub mod teleop;
 pub mod train;
 pub mod view;
 pub mod viz;
+pub mod worldmodel;
 
 /// An error and its causes on one line: `outer: cause: root`.
 pub fn one_line(err: &anyhow::Error) -> String {

@@ -77,7 +77,7 @@ pub fn run(a: RolloutArgs) -> Result<()> {
     let backend: Timed = Intercept { inner: remote, state: Mutex::new(Vec::new()), call: timed };
     let task = a.episodes.task(&backend)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("rollout-{}", task.name())));
-    let cfg = a.episodes.config(task, out.clone());
+    let cfg = a.episodes.config(task, out.clone())?;
     let bar = progress_bar(cfg.episodes as u64, "rollout");
     let report = evaluate(&backend, &cfg, &|done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
