@@ -44,6 +44,9 @@ fn a_world_model_trains_is_judged_and_instructs_a_policy() {
     assert!(last < first, "the loss did not fall: {first} -> {last}");
     let again = train_world_model(&ds, &tmp.path().join("wm2"), &["--steps", "60"]);
     assert_eq!(run["loss_last"], again["loss_last"], "same seed, another run");
+    let mut over = vip();
+    over.args(["worldmodel", "train", "--steps", "1", "--dataset"]).arg(&ds).arg("--out").arg(&wm);
+    fails_with(&mut over, "already holds a world model");
 
     let report: serde_json::Value = serde_json::from_str(
         run_ok(vip().args(["worldmodel", "eval", "--json", "--run"]).arg(&wm))
@@ -122,6 +125,7 @@ fn bad_world_model_settings_are_refused_in_one_line() {
     fails_with(&mut train(&["--camera", "nope"]), "camera `nope`");
     fails_with(&mut train(&["--size", "62x48"]), "multiples of 4");
     fails_with(&mut train(&["--lr", "0"]), "--lr");
+    fails_with(&mut train(&["--horizon", "0"]), "--horizon");
     fails_with(
         vip().args(["worldmodel", "eval", "--run"]).arg(tmp.path().join("missing")),
         "missing",

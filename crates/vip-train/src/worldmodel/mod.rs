@@ -189,6 +189,15 @@ pub fn train(
     if !(config.lr.is_finite() && config.lr > 0.0) {
         return Err(TrainError::Usage(format!("--lr {}: must be a positive number", config.lr)));
     }
+    if config.horizon == 0 {
+        return Err(TrainError::Usage("--horizon must be at least 1 step".into()));
+    }
+    if out.join("run.json").exists() {
+        return Err(TrainError::Usage(format!(
+            "{} already holds a world model; choose another --out (or delete it)",
+            out.display()
+        )));
+    }
     let data = FutureFrames::open(dataset, &config.camera, config.size)?;
     let episodes = data.ds.episodes.len();
     if config.held_out >= episodes {
@@ -199,6 +208,9 @@ pub fn train(
     }
     let split = episodes - config.held_out;
     let train_pairs = data.pairs(&(0..split).collect::<Vec<_>>(), config.horizon);
+    if train_pairs.is_empty() {
+        return Err(TrainError::Usage(format!("{}: no frames to train on", dataset.display())));
+    }
     let (mean, std) = state_stats(&data, &train_pairs);
     let info = WorldModelInfo {
         config: WorldModelConfig::new(data.frames.width, data.frames.height, data.state_dim)
