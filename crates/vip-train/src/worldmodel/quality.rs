@@ -72,18 +72,20 @@ pub fn evaluate(
     }
     let (w, h) = (data.frames.width, data.frames.height);
     let mut per_episode = Vec::new();
+    let lists: Vec<Vec<(usize, usize)>> = episodes
+        .iter()
+        .map(|&e| {
+            let all = data.pairs(&[e], info.horizon).into_iter().filter(|(r, f)| r != f);
+            all.step_by(stride.max(1)).collect()
+        })
+        .collect();
+    // The contact sheet's pairs, evenly spaced over all judged pairs (only those are kept).
+    let total: usize = lists.iter().map(Vec::len).sum();
+    let rows = sheet.map_or(0, |(_, rows)| rows.clamp(1, total.max(1)));
+    let chosen: std::collections::BTreeSet<usize> = (0..rows).map(|k| k * total / rows).collect();
     let mut shown: Vec<(usize, usize, Vec<u8>)> = Vec::new();
     let mut pairs = 0;
-    for &e in episodes {
-        let list: Vec<(usize, usize)> = data
-            .pairs(&[e], info.horizon)
-            .into_iter()
-            .filter(|(r, f)| r != f)
-            .step_by(stride.max(1))
-            .collect();
-        if list.is_empty() {
-            continue;
-        }
+    for list in lists.iter().filter(|l| !l.is_empty()) {
         let (mut mse, mut copy_mse, mut ssim_sum, mut copy_ssim_sum) = (0.0, 0.0, 0.0, 0.0);
         for chunk in list.chunks(BATCH) {
             let frames: Vec<ImageRef> = chunk.iter().map(|&(r, _)| data.frame(r)).collect();
@@ -102,13 +104,13 @@ pub fn evaluate(
                 copy_mse += mean_squared_error(now, truth);
                 ssim_sum += ssim(&pred, truth, w, h);
                 copy_ssim_sum += ssim(now, truth, w, h);
-                if sheet.is_some() {
+                if chosen.contains(&pairs) {
                     shown.push((r, f, pred));
                 }
+                pairs += 1;
             }
         }
         let n = list.len() as f64;
-        pairs += list.len();
         per_episode.push([psnr(mse / n), psnr(copy_mse / n), ssim_sum / n, copy_ssim_sum / n]);
     }
     if per_episode.is_empty() {
@@ -117,8 +119,8 @@ pub fn evaluate(
                 .into(),
         ));
     }
-    if let Some((path, rows)) = sheet {
-        contact_sheet(data, &shown, rows, path)?;
+    if let Some((path, _)) = sheet {
+        contact_sheet(data, &shown, path)?;
     }
     let mean = |k: usize| per_episode.iter().map(|v| v[k]).sum::<f64>() / per_episode.len() as f64;
     Ok(QualityReport {
@@ -209,18 +211,15 @@ fn bootstrap_gain(per_episode: &[[f64; 4]], a: usize, b: usize) -> (f64, f64) {
     )
 }
 
-/// `rows` of the judged pairs, evenly spaced: input | truth | prediction, 3x enlarged.
+/// A row per shown pair: input | truth | prediction, 3x enlarged.
 fn contact_sheet(
     data: &FutureFrames,
     shown: &[(usize, usize, Vec<u8>)],
-    rows: usize,
     path: &Path,
 ) -> Result<()> {
     let (w, h) = (data.frames.width, data.frames.height);
-    let rows = rows.clamp(1, shown.len());
-    let mut tiles: Vec<&[u8]> = Vec::with_capacity(3 * rows);
-    for k in 0..rows {
-        let (r, f, pred) = &shown[k * shown.len() / rows];
+    let mut tiles: Vec<&[u8]> = Vec::with_capacity(3 * shown.len());
+    for (r, f, pred) in shown {
         tiles.extend([data.frame(*r).rgb, data.frame(*f).rgb, pred.as_slice()]);
     }
     let sheet = RgbImage::tile(&tiles, w, h, 3).upscale(3);
