@@ -297,12 +297,26 @@ pub fn inputs(
     states: &[&[f32]],
     device: &Device,
 ) -> crate::Result<(Tensor<4>, Tensor<2>)> {
+    Ok((images(info, frames, device), normalized_states(info, states, device)?))
+}
+
+/// `frames` resized to the model's size as `[batch, 3, h, w]` in `[0, 1]` (inputs or targets).
+pub fn images(info: &WorldModelInfo, frames: &[ImageRef], device: &Device) -> Tensor<4> {
     let (w, h) = (info.config.width, info.config.height);
-    let d = info.config.state_dim;
     let mut pixels = Vec::with_capacity(frames.len() * 3 * h * w);
     for f in frames {
         pixels.extend(rgb_to_chw(f, w, h));
     }
+    Tensor::from_data(TensorData::new(pixels, [frames.len(), 3, h, w]), device)
+}
+
+/// The raw `states` normalised with the model's statistics as `[batch, state_dim]`.
+fn normalized_states(
+    info: &WorldModelInfo,
+    states: &[&[f32]],
+    device: &Device,
+) -> crate::Result<Tensor<2>> {
+    let d = info.config.state_dim;
     let mut state = Vec::with_capacity(states.len() * d);
     for s in states {
         if s.len() != d {
@@ -315,11 +329,7 @@ pub fn inputs(
             s.iter().enumerate().map(|(i, v)| (v - info.state_mean[i]) / info.state_std[i]),
         );
     }
-    let b = frames.len();
-    Ok((
-        Tensor::from_data(TensorData::new(pixels, [b, 3, h, w]), device),
-        Tensor::from_data(TensorData::new(state, [b, d]), device),
-    ))
+    Ok(Tensor::from_data(TensorData::new(state, [states.len(), d]), device))
 }
 
 /// An RGB image resized to `w` x `h` as channel-first values in `[0, 1]`.

@@ -158,6 +158,9 @@ fn predicted_future(
     let image = ImageRef { rgb: &frame.rgb, width: w, height: h };
     let pred = wm.predict(&[image], &[&state])?.remove(0);
     let c = &wm.info.config;
+    if (c.width, c.height) == (w, h) {
+        return Ok(pred);
+    }
     Ok(resize_bilinear_rgb(&pred, c.width, c.height, w, h))
 }
 

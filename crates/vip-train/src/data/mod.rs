@@ -27,6 +27,8 @@ mod batch;
 mod loader;
 mod open;
 
+pub(crate) use open::resolve_cameras;
+
 pub use loader::Loader;
 
 impl TrainData {

@@ -433,7 +433,11 @@ fn drop_idle_rows(ds: &LeRobotDataset, action_key: &str, rows: Vec<usize>) -> Ve
 }
 
 /// Policy cameras: the configured ones, or the first `n` camera features (front first).
-fn resolve_cameras(ds: &LeRobotDataset, wanted: &[String], n: usize) -> Result<Vec<String>> {
+pub(crate) fn resolve_cameras(
+    ds: &LeRobotDataset,
+    wanted: &[String],
+    n: usize,
+) -> Result<Vec<String>> {
     let all = camera_features(ds);
     if all.is_empty() {
         return Err(TrainError::Usage(format!("{} has no camera features", ds.root.display())));

@@ -18,7 +18,7 @@ use vip_core::fs::write_atomic;
 use vip_data::frames::FrameStore;
 use vip_data::LeRobotDataset;
 use vip_nn::preprocess::ImageRef;
-use vip_nn::worldmodel::{self, inputs, WorldModelConfig, WorldModelInfo};
+use vip_nn::worldmodel::{self, images, inputs, WorldModelConfig, WorldModelInfo};
 
 use crate::error::{Result, TrainError};
 
@@ -104,22 +104,10 @@ impl FutureFrames {
     /// (None: the camera's size rounded down to multiples of 4).
     pub fn open(path: &Path, camera: &str, size: Option<(usize, usize)>) -> Result<Self> {
         let ds = LeRobotDataset::open(path)?;
-        let cameras: Vec<String> = ds.info.features.cameras().map(|(n, _)| n.to_string()).collect();
-        let camera = if camera.is_empty() {
-            cameras
-                .iter()
-                .find(|c| c.ends_with(".front"))
-                .or(cameras.first())
-                .cloned()
-                .ok_or_else(|| TrainError::Usage(format!("{} has no camera", path.display())))?
-        } else {
-            ds.resolve_camera(camera).ok_or_else(|| {
-                TrainError::Usage(format!(
-                    "camera `{camera}` is not in {} (it has {cameras:?})",
-                    path.display()
-                ))
-            })?
-        };
+        // The policies' rule: the named camera, else `.front`, else the first.
+        let wanted: Vec<String> =
+            Some(camera).filter(|c| !c.is_empty()).map(String::from).into_iter().collect();
+        let camera = crate::data::resolve_cameras(&ds, &wanted, 1)?.remove(0);
         let (w, h) = match size {
             Some(s) => s,
             None => {
@@ -238,7 +226,7 @@ pub fn train(
         let states: Vec<&[f32]> = batch.iter().map(|&(r, _)| data.state(r)).collect();
         let futures: Vec<ImageRef> = batch.iter().map(|&(_, f)| data.frame(f)).collect();
         let (image, state) = inputs(&info, &frames, &states, &device)?;
-        let (future, _) = inputs(&info, &futures, &states, &device)?;
+        let future = images(&info, &futures, &device);
         let loss = model.loss(image, state, future);
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {

@@ -71,6 +71,12 @@ pub fn evaluate(
         )));
     }
     let (w, h) = (data.frames.width, data.frames.height);
+    if (w, h) != (info.config.width, info.config.height) {
+        return Err(TrainError::Usage(format!(
+            "frames of {w}x{h} for a world model of {}x{}: open the dataset at the model's size",
+            info.config.width, info.config.height
+        )));
+    }
     let mut per_episode = Vec::new();
     let lists: Vec<Vec<(usize, usize)>> = episodes
         .iter()
@@ -92,13 +98,6 @@ pub fn evaluate(
             let states: Vec<&[f32]> = chunk.iter().map(|&(r, _)| data.state(r)).collect();
             let predicted = model.predict(&frames, &states)?;
             for (&(r, f), pred) in chunk.iter().zip(predicted) {
-                let pred = vip_nn::policy::resize_bilinear_rgb(
-                    &pred,
-                    info.config.width,
-                    info.config.height,
-                    w,
-                    h,
-                );
                 let (now, truth) = (data.frame(r).rgb, data.frame(f).rgb);
                 mse += mean_squared_error(&pred, truth);
                 copy_mse += mean_squared_error(now, truth);
