@@ -39,6 +39,9 @@ pub enum NnError {
     /// A tensor given to a model has the wrong shape.
     #[error("bad input shape: {0}")]
     Shape(String),
+    /// A device this binary cannot run on (its backend is not compiled in).
+    #[error("{0}")]
+    Device(String),
     /// A configuration is inconsistent or could not be parsed.
     #[error("bad config: {0}")]
     Config(String),

@@ -381,6 +381,22 @@ mod tests {
     }
 
     #[test]
+    fn relative_difference_is_per_tensor_and_sees_nan() {
+        let m = |pairs: &[(&str, Vec<f32>)]| -> TensorMap {
+            let raw = |d: &Vec<f32>| RawTensor { shape: vec![d.len()], data: d.clone() };
+            pairs.iter().map(|(k, d)| (k.to_string(), raw(d))).collect()
+        };
+        let a = m(&[("big", vec![100.0, 1.0]), ("small", vec![0.011, 0.0])]);
+        let b = m(&[("big", vec![100.0, 2.0]), ("small", vec![0.01, 0.0])]);
+        let (d, name) = max_relative_difference(&a, &b).unwrap();
+        assert_eq!(name, "small"); // 0.001 / 0.01 beats 1 / 100
+        assert!((d - 0.1).abs() < 1e-4, "{d}");
+        let nan = m(&[("big", vec![f32::NAN, 1.0]), ("small", vec![0.01, 0.0])]);
+        assert_eq!(max_relative_difference(&nan, &b).unwrap().0, f32::INFINITY);
+        assert!(max_relative_difference(&m(&[("other", vec![1.0])]), &b).is_err());
+    }
+
+    #[test]
     fn detects_formats_and_prefixes() {
         let mut hf = TensorMap::new();
         hf.insert(

@@ -10,12 +10,13 @@
 //! - [`preprocess`]: raw images / boxes / proprio → input tensors; [`runner`]: a loaded policy
 //!   answering raw requests in robot units (evaluation, serving).
 //!
-//! Everything runs on burn's `flex` CPU backend (`Device::flex()`). The crate's `wgpu` and `cuda`
-//! features only compile burn's GPU backends in; no command selects them yet.
+//! Models are written once against burn's dispatch backend; [`device`] says where they run:
+//! burn's `flex` CPU backend by default, wgpu or CUDA when the crate features of those names are on.
 
 #![warn(missing_docs)]
 
 pub mod checkpoint;
+pub mod device;
 pub mod error;
 pub mod gradcheck;
 pub mod import;
@@ -33,4 +34,5 @@ pub mod unet1d;
 pub mod vit;
 pub mod worldmodel;
 
+pub use device::DeviceSpec;
 pub use error::{NnError, Result};

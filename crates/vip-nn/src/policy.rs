@@ -53,6 +53,41 @@ pub struct Batch {
     pub stage: Option<Tensor<1, Int>>,
 }
 
+/// Rows `start..start + len` of a tensor's first dimension, on `device`.
+fn rows<const D: usize, K: burn::tensor::kind::Basic>(
+    t: &Tensor<D, K>,
+    start: usize,
+    len: usize,
+    device: &Device,
+) -> Tensor<D, K> {
+    t.clone().narrow(0, start, len).to_device(device)
+}
+
+impl Batch {
+    /// Samples `start..start + len` of the batch, on `device` (one replica's share of a
+    /// data-parallel step).
+    pub fn rows(&self, start: usize, len: usize, device: &Device) -> Batch {
+        let (o, i) = (&self.observation, &self.instruction);
+        let opt2 = |t: &Option<Tensor<2>>| t.as_ref().map(|t| rows(t, start, len, device));
+        Batch {
+            observation: Observation {
+                images: rows(&o.images, start, len, device),
+                proprio: rows(&o.proprio, start, len, device),
+            },
+            instruction: Instruction {
+                image: rows(&i.image, start, len, device),
+                boxes: rows(&i.boxes, start, len, device),
+                flows: i.flows.as_ref().map(|t| rows(t, start, len, device)),
+                flow_valid: opt2(&i.flow_valid),
+                text: opt2(&i.text),
+            },
+            actions: rows(&self.actions, start, len, device),
+            action_valid: rows(&self.action_valid, start, len, device),
+            stage: self.stage.as_ref().map(|t| rows(t, start, len, device)),
+        }
+    }
+}
+
 /// A scalar loss and its named parts (for logging).
 #[derive(Debug, Clone)]
 pub struct LossOutput {

@@ -120,6 +120,12 @@ pub struct TrainConfig {
     /// Scale of the flow-masking schedule: α_n = min(flow_mask_rate · n / N, 1) (paper: 1.25,
     /// so flows are gone by 80 % of training).
     pub flow_mask_rate: f64,
+    /// Where the run trains (`cpu`, `wgpu[:N]`, `cuda[:N]`). Several devices train data-parallel:
+    /// each step's batch is split into near-equal parts, one per device, and their gradients are
+    /// summed on the first device, where the optimiser runs. The same device may be listed twice
+    /// (the replicas then run one after the other on it). A checkpoint does not depend on the
+    /// device: `--resume` may name others.
+    pub devices: Vec<vip_nn::DeviceSpec>,
 }
 
 /// Steps ahead an action must stay put for its row to count as idle ([`TrainConfig::skip_idle`]).
@@ -166,6 +172,7 @@ impl Default for TrainConfig {
             relative_actions: false,
             proprio_noise: 0.0,
             skip_idle: false,
+            devices: vec![vip_nn::DeviceSpec::Cpu],
         }
     }
 }
@@ -264,6 +271,15 @@ impl TrainConfig {
         at_least("flow_mask_rate", self.flow_mask_rate, 0.0)?;
         if !(self.episode_fraction > 0.0 && self.episode_fraction <= 1.0) {
             return bad("episode_fraction", self.episode_fraction, "a number in (0, 1]");
+        }
+        if self.devices.is_empty() {
+            return bad("devices", &self.devices, "at least one device");
+        }
+        count("batch_size", self.batch_size, self.devices.len(), MAX_BATCH_SIZE).map_err(|e| {
+            crate::TrainError::Usage(format!("{e} (one sample per device at least)"))
+        })?;
+        for d in &self.devices {
+            d.device()?;
         }
         if self.stage == Stage::Pretrain && !self.use_flows && !self.use_future {
             return bad(

@@ -3,7 +3,7 @@
 //! save/load so AdamW's state can be resumed.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, MultiGradientsParams};
 use burn::prelude::*;
 use vip_nn::policy::{Batch, LossOutput, Policy};
 
@@ -45,6 +45,80 @@ pub fn step<P: Policy>(
     let grad_norm = clip_global_norm(&policy, &mut grads, clip_norm);
     let policy = optimizer.step(lr, policy, grads).after_step();
     (policy, StepOutput { loss, grad_norm })
+}
+
+/// [`step`] with the batch split over `devices` (data parallelism; `devices[0]` is the policy's
+/// own). Replica k, the policy forked onto `devices[k]`, takes the k-th of `devices.len()`
+/// near-equal shares of the rows, its device seeded with `seed(k)` first. Each share's gradient
+/// is weighted by its share of the samples and all are summed on the policy's device by burn's
+/// [`MultiGradientsParams`]; clipping and AdamW then run there as in [`step`]. As with PyTorch's
+/// `DistributedDataParallel`, this equals [`step`] on the whole batch when the loss is a mean over
+/// samples (VIRT's is a mean over valid action steps: equal when every step of the chunk is
+/// valid). The reported loss is the same weighting of the replicas' losses.
+pub fn step_parallel<P: Policy>(
+    policy: P,
+    optimizer: &mut ModuleOptimizer,
+    batch: &Batch,
+    devices: &[Device],
+    seed: impl Fn(usize) -> u64,
+    lr: f64,
+    clip_norm: f32,
+) -> (P, StepOutput) {
+    let rows = batch.actions.dims()[0];
+    let k = devices.len().clamp(1, rows.max(1));
+    if k == 1 {
+        devices[0].seed(seed(0));
+        return step(policy, optimizer, batch, lr, clip_norm);
+    }
+    let mut multi = MultiGradientsParams::default();
+    let mut loss: Option<LossOutput> = None;
+    let home = &devices[0];
+    for (i, device) in devices.iter().take(k).enumerate() {
+        let (start, end) = (i * rows / k, (i + 1) * rows / k);
+        let weight = (end - start) as f32 / rows as f32;
+        let replica = if i == 0 { policy.clone() } else { policy.clone().fork(device) };
+        device.seed(seed(i));
+        let part = replica.loss(&batch.rows(start, end - start, device));
+        let grads = GradientsParams::from_grads((part.total.clone() * weight).backward(), &replica);
+        multi.grads.push((grads, device.clone()));
+        let scaled = |t: Tensor<1>| t.to_device(home).detach() * weight;
+        loss = Some(match loss {
+            None => LossOutput {
+                total: scaled(part.total),
+                parts: part.parts.into_iter().map(|(n, t)| (n, scaled(t))).collect(),
+            },
+            Some(acc) => LossOutput {
+                total: acc.total + scaled(part.total),
+                parts: acc
+                    .parts
+                    .into_iter()
+                    .zip(part.parts)
+                    .map(|((n, a), (_, t))| (n, a + scaled(t)))
+                    .collect(),
+            },
+        });
+    }
+    let mut gather = Gather { multi, home, grads: GradientsParams::new() };
+    policy.visit(&mut gather);
+    let mut grads = gather.grads;
+    let grad_norm = clip_global_norm(&policy, &mut grads, clip_norm);
+    let policy = optimizer.step(lr, policy, grads).after_step();
+    (policy, StepOutput { loss: loss.expect("at least one device"), grad_norm })
+}
+
+/// Sums each parameter's gradients from every replica onto `home`.
+struct Gather<'a> {
+    multi: MultiGradientsParams,
+    home: &'a Device,
+    grads: GradientsParams,
+}
+
+impl ModuleVisitor for Gather<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some((g, _)) = self.multi.remove::<D>(param.id) {
+            self.grads.register(param.id, g.to_device(self.home));
+        }
+    }
 }
 
 struct SquaredNorm<'a> {

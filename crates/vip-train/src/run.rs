@@ -240,6 +240,12 @@ impl RunDir {
         Ok((Self { root: root.to_path_buf() }, meta))
     }
 
+    /// Rewrites `run.json` (a resumed run that moved to other devices says so).
+    pub fn save_meta(&self, meta: &RunMeta) -> Result<()> {
+        let path = self.root.join("run.json");
+        write_atomic(&path, &json(meta)).map_err(io_err(&path))
+    }
+
     /// `checkpoints/`.
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoints")

@@ -18,11 +18,12 @@ use vip_nn::checkpoint;
 use vip_nn::import::{module_tensor_shapes, VitFormat};
 use vip_nn::policies::{AnyPolicy, PolicyConfig, Transfer};
 use vip_nn::policy::scalar;
+use vip_nn::DeviceSpec;
 
 use crate::config::{Stage, TrainConfig};
 use crate::data::{Loader, TrainData};
 use crate::error::{Result, TrainError};
-use crate::optim::{adamw, param_ids, step, with_param_ids, StepOutput};
+use crate::optim::{adamw, param_ids, step_parallel, with_param_ids, StepOutput};
 use crate::run::{
     resolve_checkpoint, CheckpointContent, EncoderWeights, RunDir, RunMeta, TrainingState, FRESH,
     FROM_CHECKPOINT, FROM_ENCODER_WEIGHTS, MODEL_FILE, RUN_FORMAT,
@@ -189,7 +190,7 @@ type StartRecord = (Option<EncoderWeights>, BTreeMap<String, String>);
 /// Step 0 of a run: the policy initialised from the run's seed, its encoder loaded from
 /// `encoder_weights` and then its pre-trained prefixes from `init_from`, and a new optimiser.
 fn fresh_start(meta: &RunMeta) -> Result<(LoopStart, StartRecord)> {
-    let device = Device::flex().autodiff();
+    let device = devices(&meta.train)?.remove(0);
     device.seed(meta.train.seed);
     let mut policy = meta.policy.init(&device)?;
     let mut sources: BTreeMap<String, &str> =
@@ -263,10 +264,11 @@ fn by_module(sources: &BTreeMap<String, &str>) -> BTreeMap<String, String> {
 pub fn resume(
     root: &Path,
     cache_dir: Option<&Path>,
+    on_devices: Option<&[DeviceSpec]>,
     stop_after: Option<usize>,
     on_event: &mut dyn FnMut(&TrainEvent),
 ) -> Result<TrainSummary> {
-    let (run, meta) = RunDir::open(root)?;
+    let (run, mut meta) = RunDir::open(root)?;
     run.clean_partial();
     let last = match run.last() {
         Some(dir) => Some((RunDir::training_state(&dir)?, dir)),
@@ -279,7 +281,15 @@ pub fn resume(
         }
     }
     let in_run = |e: TrainError| TrainError::Usage(format!("{}: run.json: {e}", root.display()));
+    let moved = on_devices.filter(|d| *d != meta.train.devices.as_slice());
+    if let Some(devices) = moved {
+        // Checkpoints do not depend on the device: the run continues where it is told to.
+        meta.train.devices = devices.to_vec();
+    }
     meta.train.validate().map_err(in_run)?;
+    if moved.is_some() {
+        run.save_meta(&meta)?; // run.json says where the run trains now
+    }
     meta.policy.validate().map_err(|e| in_run(e.into()))?;
     let data = TrainData::open(
         &meta.datasets,
@@ -297,7 +307,7 @@ pub fn resume(
     let from = match last {
         None => fresh_start(&meta)?.0,
         Some((state, last)) => {
-            let device = Device::flex().autodiff();
+            let device = devices(&meta.train)?.remove(0);
             let loaded = checkpoint::load(&last.join(MODEL_FILE), &device)?;
             if let (Some(spec), Some(enc)) = (&loaded.spec, &data.text) {
                 // The encoder at hand must be the one the run was trained with.
@@ -346,6 +356,11 @@ fn tenths(losses: &[f32]) -> (f32, f32) {
     (mean(&losses[..tenth]), mean(&losses[losses.len() - tenth..]))
 }
 
+/// The run's autodiff devices, the first the policy's own.
+fn devices(cfg: &TrainConfig) -> Result<Vec<Device>> {
+    cfg.devices.iter().map(|d| Ok(d.device()?.autodiff())).collect()
+}
+
 fn step_seed(seed: u64, step: usize) -> u64 {
     seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
@@ -382,7 +397,7 @@ fn run_loop(
         samples: data.len(),
         parameters: policy.num_params(),
     });
-    let device = Device::flex().autodiff();
+    let devices = devices(cfg)?;
     let mut metrics = run.metrics_writer(start)?;
     let mut loader =
         Loader::new(data.clone(), cfg.batch_size, cfg.seed, start, cfg.workers, cfg.prefetch);
@@ -390,12 +405,13 @@ fn run_loop(
     let mut losses = Vec::new();
     let mut last_ckpt = run.last().map(|d| d.join(MODEL_FILE));
     for n in start..end {
-        device.seed(step_seed(cfg.seed, n));
         let host = loader.next_batch()?;
-        let batch = host.into_batch(&device)?;
+        let batch = host.into_batch(&devices[0])?;
         let lr = cfg.lr_at(n);
+        // Replica k > 0 draws its masks from its own stream (one device: the old single stream).
+        let seed = |k: usize| step_seed(cfg.seed, n).wrapping_add(k as u64);
         let (next, StepOutput { loss: out, grad_norm }) =
-            step(policy, &mut optim, &batch, lr, cfg.clip_grad_norm);
+            step_parallel(policy, &mut optim, &batch, &devices, seed, lr, cfg.clip_grad_norm);
         policy = next;
         let loss = scalar(&out.total);
         if !loss.is_finite() {

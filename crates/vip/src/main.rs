@@ -54,6 +54,14 @@ enum Command {
 }
 
 fn main() {
+    // burn's `Device::default()` (where burn makes tensors without being told a device, e.g. an
+    // optimiser state while it loads) is a GPU backend when one is compiled in. Every model here
+    // names its device (`--device`), so the default stays the CPU: a wgpu build resumes a run on
+    // `--device cpu` without opening a GPU. Set before any thread starts.
+    if std::env::var_os("BURN_DEVICE").is_none() {
+        // The first statement of main: no other thread exists yet to read the environment.
+        std::env::set_var("BURN_DEVICE", "flex");
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("VIP_LOG")

@@ -3,13 +3,10 @@
 
 mod common;
 
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
 
-use common::{collect_move_box, finetune_tiny, run_ok, vip};
+use common::{collect_move_box, finetune_tiny, run_ok, vip, Server};
 
 /// A briefly trained move_box checkpoint (one 64x48 episode, a few steps), made once.
 fn checkpoint() -> &'static Path {
@@ -143,30 +140,14 @@ fn a_checkpoint_for_another_task_or_camera_set_is_refused() {
 fn rollout_through_the_server_reproduces_eval() {
     // Rollout takes eval's episode flags (one shared block): the same seeds give the same episodes.
     let tmp = tempfile::tempdir().unwrap();
-    let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     // The run folder, as `vip eval` is given it: serve resolves it to the same `last` checkpoint.
-    let mut server = vip()
-        .arg("serve")
-        .arg("--checkpoint")
-        .arg(checkpoint())
-        .args(["--port", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "server did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let url = format!("ws://127.0.0.1:{port}");
+    let server = Server::start(checkpoint(), &[]);
     let remote = vip()
-        .args(["rollout", "--server", &url, "--episodes", "3", "--json", "--out"])
+        .args(["rollout", "--server", &server.url, "--episodes", "3", "--json", "--out"])
         .arg(tmp.path().join("r"))
         .output()
         .unwrap();
-    let _ = server.kill();
-    let _ = server.wait();
+    drop(server);
     assert!(remote.status.success(), "{}", String::from_utf8_lossy(&remote.stderr));
     let remote = String::from_utf8_lossy(&remote.stdout).to_string();
     let local = eval_json(&["--workers", "1"], &tmp.path().join("l"));

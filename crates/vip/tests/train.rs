@@ -192,6 +192,18 @@ fn bad_training_inputs_are_one_line_errors() {
             ],
             "not a run folder",
         ),
+        (
+            vec![
+                "pretrain".into(),
+                "--dataset".into(),
+                dataset().display().to_string(),
+                "--device".into(),
+                "cuda:1".into(),
+                "--out".into(),
+                tmp.path().join("z").display().to_string(),
+            ],
+            "--features cuda",
+        ),
     ];
     for (args, needle) in cases {
         let out = vip().args(&args).output().unwrap();
@@ -199,6 +211,35 @@ fn bad_training_inputs_are_one_line_errors() {
         assert!(!out.status.success() && err.contains(needle), "{args:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
+}
+
+fn devices_in_run_json(run: &Path) -> Vec<String> {
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    serde_json::from_value(meta["train"]["devices"].clone()).unwrap()
+}
+
+#[test]
+fn a_run_trains_data_parallel_and_resumes_on_another_device() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    run_ok(
+        vip()
+            .arg("pretrain")
+            .arg("--dataset")
+            .arg(dataset())
+            .arg("--out")
+            .arg(&run)
+            .args(["--devices", "cpu,cpu", "--stop-after", "20"])
+            .args(TINY),
+    );
+    assert_eq!(devices_in_run_json(&run), ["cpu", "cpu"]);
+    run_ok(vip().args(["pretrain", "--resume", "--device", "cpu", "--out"]).arg(&run));
+    assert_eq!(devices_in_run_json(&run), ["cpu"], "run.json names where the run trains now");
+    let l = losses(&run);
+    assert_eq!(l.len(), 40);
+    assert!(l.iter().all(|(_, x)| x.is_finite()));
+    assert!(mean(&l[30..]) < mean(&l[..10]), "loss did not go down across the move: {l:?}");
 }
 
 /// Writes the dataset's own `sim.target_bbox` as a box file in pixels (only the visible boxes

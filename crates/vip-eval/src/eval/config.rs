@@ -27,6 +27,8 @@ pub struct EvalConfig {
     /// worldmodel train`) whose prediction from the current frame is the instruction. None:
     /// the scripted expert's true future frame (an oracle).
     pub world_model: Option<PathBuf>,
+    /// Where the world model runs (the policy runs where its backend was loaded).
+    pub device: vip_nn::DeviceSpec,
     /// Image perturbation applied to every camera image the policy sees.
     pub perturb: Perturbation,
     /// Parallel simulators.
@@ -57,6 +59,7 @@ impl EvalConfig {
             seed: DEFAULT_EVAL_SEED,
             instruction: None,
             world_model: None,
+            device: vip_nn::DeviceSpec::Cpu,
             perturb: Perturbation::None,
             workers: 1,
             video_every: 0,

@@ -174,7 +174,7 @@ fn worker(
     let set_up = catch(|| {
         let sim = simulator(cfg, p.size)?;
         let world_model = match &p.world_model {
-            Some(path) => Some(WorldModelRunner::load(path, &burn::prelude::Device::flex())?),
+            Some(path) => Some(WorldModelRunner::load(path, &cfg.device.device()?)?),
             None => None,
         };
         Ok((sim, world_model))

@@ -165,3 +165,28 @@ pub fn module_tensors<M: Module>(module: &M) -> Result<TensorMap> {
     }
     Ok(out)
 }
+
+/// How far two models' tensors are apart: over every tensor of `a`, the largest |a − b| divided
+/// by the largest |b| of that tensor (at least 1e-6), and the tensor where it is largest. The
+/// measure parity checks use (a training step on two devices, a split step against one).
+pub fn max_relative_difference(a: &TensorMap, b: &TensorMap) -> Result<(f32, String)> {
+    let mut worst = (0.0f32, String::new());
+    for (name, x) in a {
+        let y = b.get(name).filter(|y| y.shape == x.shape).ok_or_else(|| {
+            NnError::Format(format!("`{name}` {:?} has no match in the other model", x.shape))
+        })?;
+        let scale = y.data.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        let diff = x.data.iter().zip(&y.data).fold(0.0f32, |m, (p, q)| {
+            let d = (p - q).abs();
+            if d.is_nan() {
+                f32::INFINITY // a NaN on either side is as far apart as can be
+            } else {
+                m.max(d)
+            }
+        });
+        if diff / scale >= worst.0 {
+            worst = (diff / scale, name.clone());
+        }
+    }
+    Ok(worst)
+}

@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -48,6 +47,9 @@ pub struct WorldModelTrainConfig {
     pub seed: u64,
     /// Episodes at the end of the dataset kept out of training.
     pub held_out: usize,
+    /// Where it trains (the weights do not depend on it).
+    #[serde(default)]
+    pub device: vip_nn::DeviceSpec,
 }
 
 impl Default for WorldModelTrainConfig {
@@ -62,6 +64,7 @@ impl Default for WorldModelTrainConfig {
             lr: 1e-3,
             seed: 0,
             held_out: 10,
+            device: vip_nn::DeviceSpec::Cpu,
         }
     }
 }
@@ -211,7 +214,7 @@ pub fn train(
     };
     info.validate()?;
     std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
-    let device = Device::flex().autodiff();
+    let device = config.device.device()?.autodiff();
     device.seed(config.seed);
     let mut model = info.config.init(&device);
     let mut optimizer = AdamWConfig::new().with_weight_decay(1e-4).init();

@@ -9,6 +9,7 @@ use clap::{Args, ValueEnum};
 use vip_eval::eval::{EvalConfig, GripperMode, StageSource, DEFAULT_EVAL_SEED};
 use vip_nn::checkpoint::InstructionMode;
 use vip_nn::runner::PolicyBackend;
+use vip_nn::DeviceSpec;
 use vip_sim::perturb::Perturbation;
 use vip_sim::task::TaskKind;
 
@@ -26,21 +27,23 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     Ok(vip_train::run::resolve_checkpoint(path)?)
 }
 
-/// Where a policy runs.
-#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum DeviceArg {
-    /// burn's `flex` CPU backend.
-    #[default]
-    #[value(alias = "flex")]
-    Cpu,
+/// The help of every `--device` flag.
+pub const DEVICE_HELP: &str = "Where the model runs: cpu (burn's flex backend, the default), wgpu \
+(wgpu's best adapter; a software one such as lavapipe on a machine without a GPU), wgpu:N (the N-th \
+discrete GPU), cuda or cuda:N. wgpu and cuda need a binary built with that feature: \
+cargo build --release -p vip --features wgpu (README, Devices)";
+
+/// `--device`: where a model runs.
+#[derive(Args, Debug, Clone, Copy, Default)]
+pub struct DeviceArgs {
+    #[arg(long, default_value = "cpu", value_name = "cpu|wgpu[:N]|cuda[:N]", help = DEVICE_HELP)]
+    pub device: DeviceSpec,
 }
 
-impl DeviceArg {
-    /// The burn device.
-    pub fn device(self) -> burn::prelude::Device {
-        match self {
-            Self::Cpu => burn::prelude::Device::flex(),
-        }
+impl DeviceArgs {
+    /// The burn device (a one-line error when this binary lacks its backend).
+    pub fn device(&self) -> Result<burn::prelude::Device> {
+        Ok(self.device.device()?)
     }
 }
 
@@ -113,6 +116,9 @@ pub struct EpisodeArgs {
     /// 2.5 cm) or continuous (as predicted).
     #[arg(long, value_enum, default_value_t = GripperMode::Latch)]
     pub gripper: GripperMode,
+    /// Where the policy (vip eval) and the world model run.
+    #[command(flatten)]
+    pub device: DeviceArgs,
 }
 
 impl EpisodeArgs {
@@ -144,6 +150,7 @@ impl EpisodeArgs {
             (i, _) => cfg.instruction = i.map(EvalInstruction::mode),
         }
         cfg.world_model = self.world_model.clone();
+        cfg.device = self.device.device;
         cfg.perturb = self.perturb;
         cfg.workers = self.workers.unwrap_or_else(super::default_workers);
         cfg.video_every = self.video_every;

@@ -1,14 +1,13 @@
-//! `vip bench model`: forward time (batch 1, inference) and training-step time (batch 8: the
-//! step training runs, `vip_train::optim::step` — loss, backward, global-norm clipping, AdamW)
-//! of a policy preset on burn's flex CPU backend.
+//! `vip bench model`: forward time (inference) and training-step time (the step training runs,
+//! `vip_train::optim::step` — loss, backward, global-norm clipping, AdamW) of a policy preset on
+//! a device (`--device`, burn's flex CPU backend by default).
 
-use super::args::{parse_image_size, PresetArg};
+use super::args::{parse_image_size, DeviceArgs, PresetArg};
 use super::{load_preset, print_result};
 use std::time::Instant;
 
 use anyhow::Result;
 use burn::module::Module;
-use burn::prelude::*;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use vip_nn::policies::PolicyConfig;
@@ -25,7 +24,7 @@ pub struct BenchArgs {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
-    /// Time a policy's forward pass (batch 1) and training step (batch 8).
+    /// Time a policy's forward pass (batch 1) and training step (batch 8) on a device.
     Model(ModelArgs),
     /// Load-test a policy server: N concurrent clients on loopback, p50/p99 latency and throughput.
     Serve(super::serve::ServeBenchArgs),
@@ -46,6 +45,14 @@ struct ModelArgs {
     /// Timed repetitions of each measurement (after one warm-up); the median is reported.
     #[arg(long, default_value_t = 3)]
     iters: usize,
+    /// Samples of the timed forward pass.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Samples of the timed training step.
+    #[arg(long, default_value_t = 8)]
+    train_batch: usize,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Sparse point flows per sample in the benchmark batches.
     #[arg(long, default_value_t = 32)]
     flows: usize,
@@ -59,15 +66,17 @@ struct ModelArgs {
 struct ModelReport {
     preset: String,
     kind: &'static str,
-    backend: &'static str,
+    device: String,
     threads: usize,
     cameras: usize,
     image: String,
     chunk: usize,
     parameters: usize,
     iters: usize,
-    forward_ms_batch1: f64,
-    train_step_ms_batch8: f64,
+    batch: usize,
+    forward_ms: f64,
+    train_batch: usize,
+    train_step_ms: f64,
 }
 
 /// Runs `vip bench`.
@@ -114,20 +123,23 @@ fn model(a: ModelArgs) -> Result<()> {
     let shapes = config.io().clone();
     let stages = config.stages();
 
-    let device = Device::flex();
+    if a.batch == 0 || a.train_batch == 0 || a.batch > 4096 || a.train_batch > 4096 {
+        anyhow::bail!("--batch and --train-batch must be in 1..=4096");
+    }
+    let device = a.device.device()?;
     device.seed(0);
     let policy = config.init(&device)?;
     let parameters = policy.num_params();
-    let batch1 = Batch::random(&shapes, 1, a.flows, stages, &device);
+    let batch1 = Batch::random(&shapes, a.batch, a.flows, stages, &device);
     let forward_ms = median_ms(a.iters, || {
         let out = policy.predict_chunk(&batch1.observation, &batch1.instruction);
         let _ = out.into_data(); // wait for the result
     });
     drop(policy);
 
-    let train_device = Device::flex().autodiff();
+    let train_device = device.autodiff();
     let mut policy = Some(config.init(&train_device)?);
-    let batch8 = Batch::random(&shapes, 8, a.flows, stages, &train_device);
+    let batch8 = Batch::random(&shapes, a.train_batch, a.flows, stages, &train_device);
     // The default training settings (AdamW betas, weight decay, clipping) at a small rate.
     let train = TrainConfig::default();
     let mut optim = adamw(&train);
@@ -141,20 +153,23 @@ fn model(a: ModelArgs) -> Result<()> {
     let report = ModelReport {
         preset: a.preset.clone(),
         kind: config.kind(),
-        backend: "flex (CPU)",
+        device: a.device.device.to_string(),
         threads: rayon::current_num_threads(),
         cameras: shapes.cameras,
         image: format!("{}x{}", shapes.image_width, shapes.image_height),
         chunk: shapes.chunk,
         parameters,
         iters: a.iters,
-        forward_ms_batch1: forward_ms,
-        train_step_ms_batch8: train_ms,
+        batch: a.batch,
+        forward_ms,
+        train_batch: a.train_batch,
+        train_step_ms: train_ms,
     };
     print_result(a.json, &report, || {
         println!(
-            "{} ({}, {} params, {} cameras {}): forward {:.1} ms (batch 1), train step {:.1} ms (batch 8), median of {}",
-            report.preset, report.kind, report.parameters, report.cameras, report.image, forward_ms, train_ms, a.iters
+            "{} ({}, {} params, {} cameras {}, on {}): forward {:.1} ms (batch {}), train step {:.1} ms (batch {}), median of {}",
+            report.preset, report.kind, report.parameters, report.cameras, report.image, report.device,
+            forward_ms, a.batch, train_ms, a.train_batch, a.iters
         );
         Ok(())
     })

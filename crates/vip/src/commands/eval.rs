@@ -33,7 +33,7 @@ pub struct EvalArgs {
 /// Runs `vip eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let path = resolve_checkpoint(&a.checkpoint)?;
-    let runner = PolicyRunner::load(&path, &burn::prelude::Device::flex())
+    let runner = PolicyRunner::load(&path, &a.episodes.device.device()?)
         .with_context(|| format!("loading {}", path.display()))?;
     let task = a.episodes.task(&runner)?;
     let out = a

@@ -1,7 +1,7 @@
 //! `vip nn …`: the neural-net pieces on their own, e.g. the bare DINOv2 encoder on one image
 //! so that parity with a reference implementation can be checked from outside the tests.
 
-use super::args::{parse_image_size, PresetArg};
+use super::args::{parse_image_size, DeviceArgs, PresetArg};
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -77,6 +77,8 @@ struct FeaturesArgs {
     /// Output safetensors file; the tokens are the tensor `tokens`, `[1, 1 + patches, dim]`.
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 /// Runs `vip nn`.
@@ -95,7 +97,7 @@ fn read_png_rgb(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
 }
 
 fn features(a: FeaturesArgs) -> Result<()> {
-    let device = Device::flex();
+    let device = a.device.device()?;
     let (_, mut vit, _) = import::vit_from_file(&a.weights, a.format, a.heads, &device)
         .with_context(|| format!("loading {}", a.weights.display()))?;
     match a.interpolation {

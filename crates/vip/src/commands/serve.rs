@@ -13,7 +13,7 @@ use vip_nn::runner::{PolicyBackend, PolicyRunner};
 use vip_serve::load::{self, LoadConfig, LoadReport};
 use vip_serve::{Server, ServerConfig, ServerStats};
 
-use super::args::{parse_image_size, resolve_checkpoint, DeviceArg, ServerTarget, TOKEN_ENV};
+use super::args::{parse_image_size, resolve_checkpoint, DeviceArgs, ServerTarget, TOKEN_ENV};
 
 /// Arguments of `vip serve`.
 #[derive(Args, Debug)]
@@ -36,9 +36,8 @@ pub struct ServeArgs {
     /// TCP port.
     #[arg(long, default_value_t = 8000)]
     port: u16,
-    /// Where the policy runs.
-    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
-    device: DeviceArg,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Shared secret clients must send as `Authorization: Bearer T` (openpi-client: `api_key=T`,
     /// sent as `Api-Key T`, is accepted too). Default: the VIP_SERVE_TOKEN environment
     /// variable, which keeps the token out of the process list; none: no authentication.
@@ -94,9 +93,9 @@ fn server_config(
     })
 }
 
-fn load_runner(checkpoint: &Path, device: DeviceArg) -> Result<Arc<PolicyRunner>> {
+fn load_runner(checkpoint: &Path, device: DeviceArgs) -> Result<Arc<PolicyRunner>> {
     let path = resolve_checkpoint(checkpoint)?;
-    let runner = PolicyRunner::load(&path, &device.device())
+    let runner = PolicyRunner::load(&path, &device.device()?)
         .with_context(|| format!("loading checkpoint {}", path.display()))?;
     Ok(Arc::new(runner))
 }
@@ -175,8 +174,8 @@ pub struct ServeBenchArgs {
     #[arg(long, default_value_t = 8)]
     max_batch: usize,
     /// With --checkpoint: where the policy runs.
-    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
-    device: DeviceArg,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Print one JSON object last instead of the human summary.
     #[arg(long)]
     json: bool,

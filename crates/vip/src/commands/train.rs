@@ -10,6 +10,7 @@ use vip_nn::import::VitFormat;
 use vip_nn::policies::{paper_preset, PolicyConfig, Transfer};
 use vip_nn::resnet::ResNetConfig;
 use vip_nn::tokens::PixelMaskKind;
+use vip_nn::DeviceSpec;
 use vip_train::run::resolve_checkpoint;
 use vip_train::trainer::{self, TrainEvent, TrainPlan};
 use vip_train::{Stage, TrainConfig};
@@ -114,6 +115,17 @@ pub struct CommonArgs {
     /// Memory-map decoded frames in this folder instead of holding them in memory.
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Where to train (cpu, wgpu, wgpu:N, cuda, cuda:N; default cpu); several, comma-separated,
+    /// train data-parallel: each step's batch is split over them and their gradients summed on
+    /// the first. wgpu and cuda need a binary built with that feature (README, Devices). With
+    /// --resume: continue there (checkpoints do not depend on the device; run.json is updated).
+    #[arg(
+        long,
+        visible_alias = "devices",
+        value_delimiter = ',',
+        value_name = "DEVICE[,DEVICE...]"
+    )]
+    device: Option<Vec<DeviceSpec>>,
     /// Start VIRT's ViT encoder from these weights (DINOv2 layouts: Hugging Face `Dinov2Model`,
     /// timm or torch-hub; .safetensors or .pth, as `vip nn features` reads). The position
     /// embedding is resized to the policy's grid; every other tensor must match the preset's
@@ -296,6 +308,9 @@ fn train_config(a: &CommonArgs, stage: Stage) -> Result<TrainConfig> {
         cameras,
         episode_fraction
     );
+    if let Some(d) = &a.device {
+        c.devices = d.clone();
+    }
     c.validate()?;
     Ok(c)
 }
@@ -373,7 +388,10 @@ fn run_plan(plan: &TrainPlan, a: &CommonArgs) -> Result<()> {
 
 fn resume(a: &CommonArgs) -> Result<()> {
     let mut events = Progress::new("resume");
-    let summary = trainer::resume(&a.out, a.cache.as_deref(), a.stop_after, &mut |e| events.on(e))?;
+    let summary =
+        trainer::resume(&a.out, a.cache.as_deref(), a.device.as_deref(), a.stop_after, &mut |e| {
+            events.on(e)
+        })?;
     events.finish();
     report(&summary, a.json)
 }

@@ -9,7 +9,7 @@ use vip_eval::eval::{attention_map, EvalConfig, DEFAULT_EVAL_SEED};
 use vip_nn::runner::{PolicyBackend, PolicyRunner};
 use vip_sim::task::TaskKind;
 
-use super::args::resolve_checkpoint;
+use super::args::{resolve_checkpoint, DeviceArgs};
 
 /// Arguments of `vip viz`.
 #[derive(Args, Debug)]
@@ -44,6 +44,8 @@ struct AttentionArgs {
     /// Output PNG.
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 /// Runs `vip viz`.
@@ -61,7 +63,7 @@ fn attention(a: AttentionArgs) -> Result<()> {
     let mut task = a.task;
     for c in &a.checkpoint {
         let path = resolve_checkpoint(c)?;
-        let runner = PolicyRunner::load(&path, &burn::prelude::Device::flex())
+        let runner = PolicyRunner::load(&path, &a.device.device()?)
             .with_context(|| format!("loading {}", path.display()))?;
         let t = match task {
             Some(t) => t,

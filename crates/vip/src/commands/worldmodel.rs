@@ -5,12 +5,11 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use burn::prelude::Device;
 use clap::{Args, Subcommand};
 use vip_nn::worldmodel::WorldModelRunner;
 use vip_train::worldmodel::{self, quality, FutureFrames, WorldModelTrainConfig};
 
-use super::args::parse_image_size;
+use super::args::{parse_image_size, DeviceArgs};
 use super::{print_result, progress_bar};
 
 /// Arguments of `vip worldmodel`.
@@ -70,6 +69,8 @@ struct TrainArgs {
     /// Episodes at the end of the dataset kept out of training (judged by `eval`).
     #[arg(long, default_value_t = 10)]
     held_out: usize,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Print the run summary as one line of JSON.
     #[arg(long)]
     json: bool,
@@ -93,6 +94,8 @@ struct EvalArgs {
     /// Pairs on the contact sheet.
     #[arg(long, default_value_t = 6)]
     sheet_rows: usize,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Print the report as one line of JSON.
     #[arg(long)]
     json: bool,
@@ -122,6 +125,7 @@ fn train(a: TrainArgs) -> Result<()> {
         lr: a.lr,
         seed: a.seed,
         held_out: a.held_out,
+        device: a.device.device,
     };
     let bar = progress_bar(a.steps as u64, "world model");
     let run = worldmodel::train(&a.dataset, &config, &a.out, |step, loss| {
@@ -148,7 +152,7 @@ fn train(a: TrainArgs) -> Result<()> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let model = WorldModelRunner::load(&a.run, &Device::flex())?;
+    let model = WorldModelRunner::load(&a.run, &a.device.device()?)?;
     let run_dir = if a.run.is_dir() {
         a.run.clone()
     } else {

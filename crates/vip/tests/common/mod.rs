@@ -60,3 +60,42 @@ pub fn losses(run: &Path) -> Vec<(u64, f64)> {
         })
         .collect()
 }
+
+/// A `vip serve --checkpoint CHECKPOINT EXTRA…` on a free loopback port, up and answering;
+/// killed when dropped.
+pub struct Server {
+    child: std::process::Child,
+    /// `ws://127.0.0.1:PORT`.
+    pub url: String,
+}
+
+impl Server {
+    pub fn start(checkpoint: &Path, extra: &[&str]) -> Server {
+        use std::time::{Duration, Instant};
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let child = vip()
+            .arg("serve")
+            .arg("--checkpoint")
+            .arg(checkpoint)
+            .args(["--port", &port.to_string()])
+            .args(extra)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let server = Server { child, url: format!("ws://127.0.0.1:{port}") };
+        let t0 = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(t0.elapsed() < Duration::from_secs(120), "server did not start");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        server
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
