@@ -27,15 +27,17 @@ demo: build
 	@./scripts/demo.sh "$(VIP)" "$(OUT)"
 
 # One test at a time: burn's random stream is process-wide, so model tests that seed it must not
-# interleave (the suites are small; most of the time is one sequential overfit test).
+# interleave (the suites are small; most of the time is one sequential overfit test). Built with
+# the wgpu backend, so crates/vip/tests/wgpu.rs checks it against the CPU on Mesa's lavapipe (a
+# software Vulkan adapter from `make setup`); every other test runs on the CPU as without it.
 test: setup
-	$(CARGO) test --release --locked --workspace -- --test-threads=1
+	$(CARGO) test --release --locked --workspace --features vip/wgpu -- --test-threads=1
 
 # The format and lint gate CI runs before the tests: rustfmt (rustfmt.toml) and clippy, warnings
-# as errors, over every crate and target.
+# as errors, over every crate and target with the features `make test` builds.
 lint: setup
 	$(CARGO) fmt --all --check
-	$(CARGO) clippy --release --locked --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --release --locked --workspace --all-targets --features vip/wgpu -- -D warnings
 
 # The ONNX tracker and detector against hand-made models (tests/fixtures/gen_*_onnx.py).
 test-onnx: setup-onnx
