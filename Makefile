@@ -20,8 +20,10 @@ setup-onnx: setup
 setup-encoder: build
 	@./scripts/fetch-encoder.sh "$(VIP)"
 
+# With the wgpu backend (`--device wgpu`; the default stays the CPU), and the workspace's feature
+# set, so the build shares its compiled dependencies with `make test`'s.
 build: setup
-	$(CARGO) build --release --locked -p vip
+	$(CARGO) build --release --locked --workspace --features vip/wgpu
 
 demo: build
 	@./scripts/demo.sh "$(VIP)" "$(OUT)"
